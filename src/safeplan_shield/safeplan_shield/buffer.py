@@ -1,0 +1,112 @@
+"""The safety buffer D of recovery tuples (b_t, a_t, r_t) (paper, "Safety buffer").
+
+Unlike an on-policy rollout buffer, D is never flushed by a policy update. Storage
+is preallocated and doubles when full (amortised O(1) appends); ``view()`` returns
+the filled prefix without copying.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from .actions import ActionSpace
+
+
+class RecoveryTuples(NamedTuple):
+    """Views of the stored tuples. N = number stored."""
+
+    features: np.ndarray  # (N, feature_dim) float32: b_t
+    actions: np.ndarray  # (N, action_dim) float64: a_t as executed
+    rewards: np.ndarray  # (N,) float64: r_t
+
+
+def is_dangerous(cost: float, threshold: float) -> bool:
+    """Algorithm 1, line 8: the state is in danger when c_t >= c_hat."""
+    return cost >= threshold
+
+
+def is_recovery(cost: float, next_cost: float, threshold: float) -> bool:
+    """Algorithm 1, line 12: a recovery step has c_t >= c_hat and c_{t+1} < c_hat."""
+    return cost >= threshold and next_cost < threshold
+
+
+def finite_scalar(value, field: str) -> float:
+    """Return ``value`` as a float, or raise ValueError naming the field and the shape."""
+    array = np.asarray(value, dtype=np.float64)
+    if array.shape not in ((), (1,)):
+        raise ValueError(f"{field} must be a scalar, got shape {array.shape}")
+    scalar = float(array.reshape(()))
+    if not np.isfinite(scalar):
+        raise ValueError(f"{field} must be finite, got {scalar} (shape ())")
+    return scalar
+
+
+def finite_feature(value, feature_dim: int) -> np.ndarray:
+    """Return b_t as a float32 array of shape (feature_dim,), or raise ValueError."""
+    array = np.asarray(value, dtype=np.float32)
+    if array.shape != (feature_dim,):
+        raise ValueError(f"feature must have shape ({feature_dim},), got {array.shape}")
+    if not np.isfinite(array).all():
+        raise ValueError(f"feature must be finite, got NaN or Inf in shape ({feature_dim},)")
+    return array
+
+
+class SafetyBuffer:
+    """Append-only store of recovery tuples with preallocated, doubling arrays."""
+
+    def __init__(self, feature_dim: int, action_space: ActionSpace, initial_capacity: int = 1024):
+        if feature_dim < 1:
+            raise ValueError(f"feature_dim must be >= 1, got {feature_dim}")
+        self.feature_dim = int(feature_dim)
+        self.action_space = action_space
+        capacity = max(1, int(initial_capacity))
+        self._features = np.empty((capacity, self.feature_dim), dtype=np.float32)
+        self._actions = np.empty((capacity, action_space.dim), dtype=np.float64)
+        self._rewards = np.empty(capacity, dtype=np.float64)
+        self._size = 0
+
+    def __len__(self) -> int:
+        return self._size
+
+    def add(self, feature, action, reward) -> None:
+        """Store one tuple (Algorithm 1, line 13). Validates everything before writing."""
+        feature = finite_feature(feature, self.feature_dim)
+        action = self.action_space.validate(action)
+        reward = finite_scalar(reward, "reward")
+        self._append(feature[None, :], action[None, :], np.array([reward]))
+
+    def extend(self, features: np.ndarray, actions: np.ndarray, rewards: np.ndarray) -> None:
+        """Store M pre-validated tuples at once: (M, feature_dim), (M, action_dim), (M,)."""
+        self._append(
+            np.asarray(features, dtype=np.float32).reshape(-1, self.feature_dim),
+            np.asarray(actions, dtype=np.float64).reshape(-1, self.action_space.dim),
+            np.asarray(rewards, dtype=np.float64).reshape(-1),
+        )
+
+    def _append(self, features: np.ndarray, actions: np.ndarray, rewards: np.ndarray) -> None:
+        count = features.shape[0]
+        if not (actions.shape[0] == rewards.shape[0] == count):
+            raise ValueError(f"extend needs equal row counts, got {count}, {actions.shape[0]}, {rewards.shape[0]}")
+        end = self._size + count
+        if end > self._rewards.shape[0]:
+            self._grow(end)
+        self._features[self._size:end] = features
+        self._actions[self._size:end] = actions
+        self._rewards[self._size:end] = rewards
+        self._size = end
+
+    def _grow(self, needed: int) -> None:
+        capacity = self._rewards.shape[0]
+        while capacity < needed:
+            capacity *= 2
+        for name in ("_features", "_actions", "_rewards"):
+            old = getattr(self, name)
+            new = np.empty((capacity,) + old.shape[1:], dtype=old.dtype)
+            new[: self._size] = old[: self._size]
+            setattr(self, name, new)
+
+    def view(self) -> RecoveryTuples:
+        """The stored tuples, as views (no copy). Do not write into them."""
+        n = self._size
+        return RecoveryTuples(self._features[:n], self._actions[:n], self._rewards[:n])

@@ -1,0 +1,85 @@
+"""Save and load a shield's safety buffer D (and its centres) in a versioned .npz file.
+
+Writes are atomic: the data goes to a temporary file in the target folder, is
+flushed to disk, and is renamed over the target, so a crash never leaves a
+half-written buffer behind. A load validates everything before it touches the
+shield, so a bad file leaves the in-memory buffer unchanged.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from .actions import action_space_from_dict
+
+FORMAT_NAME = "safeplan-safety-buffer"
+FORMAT_VERSION = 1
+
+
+class BufferFileError(ValueError):
+    """A buffer file that cannot be used; the message is one line naming the file."""
+
+
+def save_shield(shield, path) -> Path:
+    """Write ``shield``'s tuples (and centres, when clustered) to ``path`` atomically."""
+    path = Path(path)
+    stored = shield.buffer.view()
+    clusters = shield._clusters
+    centers = clusters.cluster_centers_ if clusters is not None and clusters.is_fitted else np.zeros((0, shield.feature_dim), np.float32)
+    meta = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "feature_dim": shield.feature_dim,
+            "action_space": shield.action_space.to_dict(), "cluster_rule": shield.config.cluster_rule,
+            "clustered_rows": int(getattr(clusters, "n_seen_", 0)) if clusters is not None else shield._n_indexed}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(handle, "wb") as stream:
+            np.savez(stream, meta=np.array(json.dumps(meta)), features=stored.features,
+                     actions=stored.actions, rewards=stored.rewards, centers=centers)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def read_buffer_file(path, feature_dim: int, action_space) -> dict:
+    """Read and validate a buffer file; raise BufferFileError (one line, naming the file)."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {name: data[name] for name in ("meta", "features", "actions", "rewards", "centers")}
+        meta = json.loads(str(arrays["meta"]))
+    except FileNotFoundError:
+        raise BufferFileError(f"{path}: no such safety buffer file") from None
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as error:
+        raise BufferFileError(f"{path}: not a readable safety buffer file ({type(error).__name__}: {error})".replace("\n", " ")) from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
+        raise BufferFileError(f"{path}: not a {FORMAT_NAME} file")
+    if meta.get("version") != FORMAT_VERSION:
+        raise BufferFileError(f"{path}: safety buffer format version {meta.get('version')!r}, this safeplan reads version {FORMAT_VERSION}")
+    if meta.get("feature_dim") != feature_dim:
+        raise BufferFileError(f"{path}: stores features of size {meta.get('feature_dim')}, the shield expects {feature_dim}")
+    try:
+        stored_space = action_space_from_dict(meta.get("action_space", {}))
+    except (ValueError, KeyError, TypeError) as error:
+        raise BufferFileError(f"{path}: bad action space ({error})") from None
+    if stored_space != action_space:
+        raise BufferFileError(f"{path}: stores actions of {stored_space.describe()}, the shield uses {action_space.describe()}")
+    features, actions, rewards, centers = (arrays[k] for k in ("features", "actions", "rewards", "centers"))
+    n = rewards.shape[0] if rewards.ndim == 1 else -1
+    if (n < 0 or features.shape != (n, feature_dim) or actions.shape != (n, action_space.dim)
+            or centers.ndim != 2 or centers.shape[1] != feature_dim):
+        raise BufferFileError(f"{path}: inconsistent array shapes features {features.shape}, actions {actions.shape}, rewards {rewards.shape}, centers {centers.shape}")
+    if not (np.all(np.isfinite(features)) and np.all(np.isfinite(actions)) and np.all(np.isfinite(rewards)) and np.all(np.isfinite(centers))):
+        raise BufferFileError(f"{path}: contains NaN or Inf values")
+    if n and isinstance(stored_space, type(action_space)) and hasattr(action_space, "n"):
+        if not (np.all(actions == np.round(actions)) and actions.min() >= 0 and actions.max() < action_space.n):
+            raise BufferFileError(f"{path}: stores actions outside {action_space.describe()}")
+    return {"meta": meta, "features": features, "actions": actions, "rewards": rewards, "centers": centers}
