@@ -92,7 +92,7 @@ class RecoveryClusters:
     "brute_force"), ``refit_rows``, ``refresh_rows``, ``max_iter`` and ``random_state``.
     """
 
-    def __init__(self, rule: str = "sqrt", refit_rows: int = 20000, refresh_rows: int = 16384,
+    def __init__(self, rule: str = "sqrt", refit_rows: int = 2048, refresh_rows: int = 16384,
                  max_iter: int = 100, random_state: int = 0):
         if rule not in CLUSTER_RULES or CLUSTER_RULES[rule] is None:
             raise ValueError(f"RecoveryClusters needs a k-means rule, got {rule!r}")
@@ -116,6 +116,7 @@ class RecoveryClusters:
             self._full_fit(X, n_clusters)
         else:
             self._incremental(X, n_clusters)
+        self._cache_live_centers()
         self.n_seen_ = n_tuples
         return self
 
@@ -126,13 +127,18 @@ class RecoveryClusters:
         self._sums = np.zeros(self.cluster_centers_.shape, dtype=np.float64)
         np.add.at(self._sums, self.labels_, X)
         self._counts = np.bincount(self.labels_, minlength=self.n_clusters_).astype(np.int64)
+        self._cache_live_centers()
         self.n_seen_ = X.shape[0]
         return self
 
     def nearest(self, feature: np.ndarray) -> int:
-        """Index of the cached centre nearest to one feature (d,) float32."""
-        distances = self._sq_norms - 2.0 * (self.cluster_centers_ @ feature)
-        return int(distances.argmin())
+        """Id of the non-empty cluster whose cached centre is nearest to one feature (d,) float32.
+
+        Empty clusters (duplicate centres of a fit on few distinct points, or clusters
+        emptied by the incremental sweep) are never returned.
+        """
+        distances = self._live_sq_norms - 2.0 * (self._live_centers @ feature)
+        return int(self._live_ids[distances.argmin()])
 
     def inertia(self, X: np.ndarray) -> float:
         """Sum of squared distances of X's rows to the centres of their current labels."""
@@ -144,6 +150,12 @@ class RecoveryClusters:
         self.cluster_centers_ = centers
         self.n_clusters_ = centers.shape[0]
         self._sq_norms = np.einsum("ij,ij->i", centers, centers)
+
+    def _cache_live_centers(self) -> None:
+        """Cache the centres of non-empty clusters for per-step lookups."""
+        self._live_ids = np.flatnonzero(self._counts > 0)
+        self._live_centers = np.ascontiguousarray(self.cluster_centers_[self._live_ids])
+        self._live_sq_norms = self._sq_norms[self._live_ids]
 
     def _full_fit(self, X: np.ndarray, n_clusters: int) -> None:
         if self.is_fitted and n_clusters >= self.n_clusters_:

@@ -29,7 +29,7 @@ class ShieldConfig:
     danger_threshold: float = 0.5  # c_hat: a state is dangerous when c_t >= c_hat (paper: 0.5)
     cluster_rule: str = "sqrt"  # Table II: sqrt, pow_1_10, cbrt, pow_8_10 or brute_force
     action_bins: int = 10  # grid buckets per dimension for continuous actions
-    refit_rows: int = 20000  # up to this many tuples, every rebuild is a full warm-started k-means
+    refit_rows: int = 2048  # up to this many tuples, every rebuild is a full warm-started k-means
     refresh_rows: int = 16384  # above it, older tuples re-assigned per rebuild (round-robin)
     max_iter: int = 100  # Lloyd iterations of a full k-means fit
     seed: int = 0  # k-means initialisation

@@ -1,0 +1,32 @@
+# Sourced by scripts/run.sh and scripts/test.sh: create or reuse .venv, install
+# everything pinned in requirements.txt plus the three packages (editable), and
+# keep DDS on this machine. Reinstalls only when requirements or setup files change.
+set -euo pipefail
+REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+VENV="$REPO/.venv"
+PYTHON_BIN="${PYTHON:-python3.11}"
+command -v "$PYTHON_BIN" >/dev/null 2>&1 || PYTHON_BIN=python3
+if ! "$PYTHON_BIN" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))'; then
+  echo "safeplan: needs Python 3.11 (the ROS 2 Jazzy wheels are cp311); found $("$PYTHON_BIN" --version 2>&1)" >&2
+  exit 1
+fi
+[ -x "$VENV/bin/python" ] || "$PYTHON_BIN" -m venv "$VENV"
+STAMP="$VENV/.safeplan-installed"
+WANT="$(cat "$REPO/requirements.txt" "$REPO"/src/*/setup.py "$REPO"/src/*/setup.cfg | sha256sum | cut -d' ' -f1)"
+if [ "$(cat "$STAMP" 2>/dev/null)" != "$WANT" ]; then
+  echo "safeplan: installing into $VENV (log: $VENV/install.log) ..."
+  if ! "$VENV/bin/python" -m pip install --disable-pip-version-check -r "$REPO/requirements.txt" \
+       -e "$REPO/src/safeplan_shield" -e "$REPO/src/safeplan_sim" -e "$REPO/src/safeplan_learner" \
+       > "$VENV/install.log" 2>&1; then
+    grep -v "^WARNING: Location" "$VENV/install.log" | tail -20 >&2
+    echo "safeplan: install failed; full log in $VENV/install.log" >&2
+    exit 1
+  fi
+  echo "$WANT" > "$STAMP"
+  echo "safeplan: install done"
+fi
+export PATH="$VENV/bin:$PATH"
+# DDS stays on loopback. Multi-host use is an explicit opt-in: set SAFEPLAN_DDS_RANGE=SUBNET.
+export ROS_AUTOMATIC_DISCOVERY_RANGE="${SAFEPLAN_DDS_RANGE:-LOCALHOST}"
+# A domain per run, so parallel runs on one machine never talk to each other.
+export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$(( ($$ % 100) + 1 ))}"

@@ -1,0 +1,1 @@
+"""safeplan_learner: learners (core, no rclpy), the policy and learner nodes, and the ``safeplan`` command."""

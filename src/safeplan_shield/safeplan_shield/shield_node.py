@@ -1,0 +1,165 @@
+"""ROS 2 shield node: thin glue over ShieldSession (no shield logic lives here).
+
+Subscribes ``step`` and ``proposed_action``; publishes ``executed_action`` and
+``intervention``. Topics remap with ``--ros-args -r step:=/my/step``. Layouts and
+parameters: docs/interfaces.md.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import fields
+from pathlib import Path
+
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray, String
+
+from .actions import DiscreteActions, GridActions
+from .persistence import BufferFileError
+from .ros_env import keep_dds_local
+from .session import ShieldSession
+from .shield import SafetyShield, ShieldConfig
+from .wire import ActionRecord, pack_action, unpack_action, unpack_step
+
+_DEFAULTS = ShieldConfig()
+_HELP = {f.name: f.name.replace("_", " ") for f in fields(ShieldConfig)}
+_HELP.update(danger_threshold="c_hat: the state is dangerous when cost >= this (0, 1]",
+             cluster_rule="k-means cluster count rule: sqrt, pow_1_10, cbrt, pow_8_10, brute_force")
+# Parameters fixed at start-up: they shape the buffer itself.
+_STRUCTURAL = ("feature_dim", "action_kind", "n_actions", "action_low", "action_high", "action_bins", "cluster_rule", "buffer_path")
+
+
+class ShieldNode(Node):
+    def __init__(self, **node_options):
+        super().__init__("shield_node", **node_options)
+        self._declare_parameters()
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.session = ShieldSession(self._build_shield())
+        self._load_buffer()
+        self._executed_pub = self.create_publisher(Float64MultiArray, "executed_action", 10)
+        self._intervention_pub = self.create_publisher(String, "intervention", 10)
+        self.create_subscription(Float64MultiArray, "step", self._on_step, 10)
+        self.create_subscription(Float64MultiArray, "proposed_action", self._on_action, 10)
+        self.get_logger().info(f"shield ready: feature_dim={self.shield.feature_dim}, actions {self.shield.action_space.describe()}, "
+                               f"{len(self.shield.buffer)} stored recoveries")
+
+    @property
+    def shield(self) -> SafetyShield:
+        return self.session.shield
+
+    # -- parameters ---------------------------------------------------------------
+    def _declare_parameters(self) -> None:
+        def declare(name, default, description, read_only=False):
+            self.declare_parameter(name, default, ParameterDescriptor(description=description, read_only=read_only))
+
+        for field in fields(ShieldConfig):
+            declare(field.name, getattr(_DEFAULTS, field.name), _HELP[field.name], field.name in _STRUCTURAL)
+        declare("feature_dim", 64, "size of the safety feature b(s)", True)
+        declare("action_kind", "discrete", "discrete or continuous", True)
+        declare("n_actions", 5, "number of discrete actions", True)
+        declare("action_low", [-1.0], "continuous action lower bounds", True)
+        declare("action_high", [1.0], "continuous action upper bounds", True)
+        declare("buffer_path", "", "safety buffer file, loaded at start and saved on shutdown ('' = none)", True)
+        declare("save_every_episodes", 10, "also save the buffer every N episodes (0 = only on shutdown)")
+
+    def _value(self, name):
+        return self.get_parameter(name).value
+
+    def _config(self, overrides=None) -> ShieldConfig:
+        values = {f.name: self._value(f.name) for f in fields(ShieldConfig)}
+        values.update(overrides or {})
+        return ShieldConfig(**values).validate()
+
+    def _on_set_parameters(self, parameters) -> SetParametersResult:
+        overrides = {p.name: p.value for p in parameters if p.name in {f.name for f in fields(ShieldConfig)}}
+        try:
+            config = self._config(overrides)
+            for p in parameters:
+                if p.name == "save_every_episodes" and (p.type_ != ParameterType.PARAMETER_INTEGER or p.value < 0):
+                    raise ValueError(f"save_every_episodes must be an integer >= 0, got {p.value!r}")
+                if p.name == "feature_dim" and p.value < 1:
+                    raise ValueError(f"feature_dim must be >= 1, got {p.value}")
+        except (ValueError, TypeError) as error:
+            return SetParametersResult(successful=False, reason=str(error))
+        if hasattr(self, "session"):
+            self.shield.config = config  # only non-structural values can change after start
+        return SetParametersResult(successful=True)
+
+    def _build_shield(self) -> SafetyShield:
+        config = self._config()
+        if self._value("action_kind") == "discrete":
+            space = DiscreteActions(self._value("n_actions"))
+        elif self._value("action_kind") == "continuous":
+            space = GridActions(tuple(self._value("action_low")), tuple(self._value("action_high")), config.action_bins)
+        else:
+            raise ValueError(f"action_kind must be 'discrete' or 'continuous', got {self._value('action_kind')!r}")
+        return SafetyShield(self._value("feature_dim"), space, config)
+
+    # -- persistence ----------------------------------------------------------------
+    def _load_buffer(self) -> None:
+        path = self._value("buffer_path")
+        if path and Path(path).exists():
+            self.shield.load(path)
+            self.get_logger().info(f"loaded {len(self.shield.buffer)} recoveries from {path}")
+
+    def save_buffer(self) -> None:
+        path = self._value("buffer_path")
+        if path:
+            self.shield.save(path)
+            self.get_logger().info(f"saved {len(self.shield.buffer)} recoveries to {path}")
+
+    # -- callbacks --------------------------------------------------------------------
+    def _on_step(self, msg: Float64MultiArray) -> None:
+        try:
+            step = unpack_step(msg.data, self.shield.feature_dim)
+            ended = self.session.on_step(step)
+        except ValueError as error:
+            self.session.dropped["malformed"] += 1
+            self.get_logger().warning(f"dropped malformed step: {error}")
+            return
+        every = self._value("save_every_episodes")
+        if ended and every and self.session.episodes_finished % every == 0:
+            self.save_buffer()
+
+    def _on_action(self, msg: Float64MultiArray) -> None:
+        try:
+            record = unpack_action(msg.data, self.shield.action_space.dim)
+        except ValueError:
+            self.session.dropped["malformed"] += 1
+            return
+        executed = self.session.on_action(record)
+        if executed is None:
+            return
+        self._executed_pub.publish(Float64MultiArray(data=pack_action(ActionRecord(executed.episode, executed.step, executed.action_row)).tolist()))
+        decision = executed.decision
+        self._intervention_pub.publish(String(data=json.dumps({
+            "episode": executed.episode, "step": executed.step, "reason": decision.reason.value,
+            "cluster": decision.cluster, "candidates": decision.candidates,
+            "proposed": record.action.tolist(), "executed": executed.action_row.tolist()})))
+
+
+def main(args=None) -> int:
+    keep_dds_local()
+    rclpy.init(args=args)
+    try:
+        node = ShieldNode()
+    except (ValueError, BufferFileError) as error:
+        print(f"shield_node: {error}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.save_buffer()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

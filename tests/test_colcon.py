@@ -1,0 +1,80 @@
+"""colcon builds the three ament_python packages, and the executables sit where `ros2 run` looks."""
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+COLCON = shutil.which("colcon") or str(Path(sys.executable).with_name("colcon"))
+PACKAGES = ("safeplan_shield", "safeplan_sim", "safeplan_learner")
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory):
+    root = tmp_path_factory.mktemp("colcon_ws")
+    result = subprocess.run(
+        [COLCON, "--log-base", str(root / "log"), "build", "--base-paths", str(REPO / "src"),
+         "--build-base", str(root / "build"), "--install-base", str(root / "install")],
+        cwd=root, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return root / "install"
+
+
+def sourced_env(install: Path) -> dict:
+    """The environment after `. install/setup.sh`, as on a ROS 2 machine."""
+    out = subprocess.run(["sh", "-c", f". '{install}/setup.sh' && env -0"], capture_output=True, check=True).stdout
+    return dict(item.split("=", 1) for item in out.decode().split("\0") if "=" in item)
+
+
+def ros2_run_path(env: dict, package: str, executable: str) -> Path:
+    """What `ros2 run PKG EXE` resolves: <ament prefix of PKG>/lib/PKG/EXE."""
+    for prefix in env["AMENT_PREFIX_PATH"].split(os.pathsep):
+        if (Path(prefix) / "share/ament_index/resource_index/packages" / package).is_file():
+            return Path(prefix) / "lib" / package / executable
+    raise AssertionError(f"{package} is not in the ament index")
+
+
+def test_every_package_is_indexed_with_its_manifest(workspace):
+    env = sourced_env(workspace)
+    for package in PACKAGES:
+        prefix = ros2_run_path(env, package, "x").parents[2]
+        assert (prefix / "share" / package / "package.xml").is_file()
+    assert (workspace / "safeplan_shield/share/safeplan_shield/config/shield.yaml").is_file()
+
+
+def test_shield_node_starts_from_the_ros2_run_location_and_stops_on_sigint(workspace, tmp_path):
+    env = sourced_env(workspace)
+    executable = ros2_run_path(env, "safeplan_shield", "shield_node")
+    assert executable.is_file() and os.access(executable, os.X_OK)
+    buffer = tmp_path / "buffer.npz"
+    process = subprocess.Popen(
+        [str(executable), "--ros-args",
+         "--params-file", str(workspace / "safeplan_shield/share/safeplan_shield/config/shield.yaml"),
+         "-p", "feature_dim:=4", "-p", f"buffer_path:={buffer}"],
+        env={**env, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": os.environ["ROS_DOMAIN_ID"]},
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = []
+        deadline = time.monotonic() + 30
+        while not any("shield ready" in line for line in lines):
+            assert time.monotonic() < deadline and process.poll() is None, "".join(lines)
+            lines.append(process.stdout.readline())
+        process.send_signal(signal.SIGINT)
+        output, _ = process.communicate(timeout=20)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 0, "".join(lines) + output
+    assert buffer.is_file()  # the buffer is saved on shutdown
+
+
+def test_safeplan_command_is_installed_and_answers(workspace):
+    env = sourced_env(workspace)
+    result = subprocess.run([str(ros2_run_path(env, "safeplan_learner", "safeplan")), "--help"],
+                            env=env, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0 and "bench-shield" in result.stdout

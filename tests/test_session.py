@@ -1,0 +1,72 @@
+import numpy as np
+
+from safeplan_shield import DiscreteActions, SafetyShield
+from safeplan_shield.session import ShieldSession
+from safeplan_shield.wire import ActionRecord, StepRecord, pack_action, pack_step, unpack_action, unpack_step
+
+
+def step(episode, index, cost, reward=0.0, feature=(0.0, 0.0), terminated=False, truncated=False):
+    return StepRecord(episode, index, reward, cost, terminated, truncated, np.array(feature), np.zeros(0))
+
+
+def act(episode, index, action):
+    return ActionRecord(episode, index, np.array([float(action)]))
+
+
+def new_session():
+    return ShieldSession(SafetyShield(2, DiscreteActions(3)))
+
+
+def test_a_recovery_is_stored_with_the_next_steps_reward():
+    session = new_session()
+    session.on_step(step(0, 0, cost=0.9, feature=(1.0, 2.0)))
+    executed = session.on_action(act(0, 0, 2))
+    assert executed.action_row.tolist() == [2.0] and executed.decision.reason.value == "no_candidate"
+    session.on_step(step(0, 1, cost=0.1, reward=3.5))
+    stored = session.shield.buffer.view()
+    assert stored.features.tolist() == [[1.0, 2.0]] and stored.actions.tolist() == [[2.0]] and stored.rewards.tolist() == [3.5]
+
+
+def test_stale_duplicate_and_malformed_actions_are_dropped_and_counted():
+    session = new_session()
+    session.on_step(step(0, 0, cost=0.9))
+    assert session.on_action(act(0, 1, 1)) is None  # answers a step that has not happened
+    assert session.on_action(act(1, 0, 1)) is None  # another episode
+    assert session.on_action(act(0, 0, 7)) is None  # outside Discrete(3)
+    assert session.on_action(act(0, 0, 1)) is not None
+    assert session.on_action(act(0, 0, 0)) is None  # second answer to the same step
+    assert session.dropped == {"stale": 2, "duplicate": 1, "malformed": 1}
+
+
+def test_episode_end_rebuilds_and_the_final_step_takes_no_action():
+    session = new_session()
+    session.on_step(step(0, 0, cost=0.9))
+    session.on_action(act(0, 0, 1))
+    assert session.on_step(step(0, 1, cost=0.0, reward=1.0, terminated=True))
+    assert session.episodes_finished == 1 and session.shield.n_clusters == 1
+    assert session.on_action(act(0, 1, 0)) is None
+    session.on_step(step(1, 0, cost=0.9))
+    assert session.on_action(act(1, 0, 0)).action_row.tolist() == [1.0]  # replaced from the buffer
+
+
+def test_an_episode_cut_off_without_a_final_step_still_rebuilds():
+    session = new_session()
+    session.on_step(step(0, 0, cost=0.9))
+    session.on_action(act(0, 0, 1))
+    session.on_step(step(0, 1, cost=0.1, reward=1.0))
+    session.on_step(step(1, 0, cost=0.2))
+    assert session.episodes_finished == 1 and len(session.shield.buffer) == 1
+
+
+def test_wire_round_trip_and_malformed_layouts():
+    record = step(3, 7, cost=0.6, reward=-1.5, feature=(0.25, 0.5), truncated=True)
+    back = unpack_step(pack_step(record), 2)
+    assert (back.episode, back.step, back.reward, back.cost, back.terminated, back.truncated) == (3, 7, -1.5, 0.6, False, True)
+    assert back.feature.tolist() == [0.25, 0.5]
+    assert unpack_action(pack_action(act(2, 4, 1)), 1).step == 4
+    for bad, size in (([0, 1, 2], 2), ([0.5, 1, 2], 1), ([-1, 0, 0], 1)):
+        try:
+            unpack_action(bad, size)
+        except ValueError:
+            continue
+        raise AssertionError(f"{bad} was accepted")

@@ -1,0 +1,142 @@
+"""The shield node over rclpy, in-process (DDS on localhost, per-run domain: see conftest)."""
+import json
+import time
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from std_msgs.msg import Float64MultiArray, String  # noqa: E402
+
+from safeplan_shield.shield_node import ShieldNode  # noqa: E402
+from safeplan_shield.wire import StepRecord, pack_step  # noqa: E402
+
+
+@pytest.fixture
+def ros_context():
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    yield context
+    rclpy.try_shutdown(context=context)
+
+
+class Harness:
+    """A peer node that plays sim and policy, plus an executor spinning both."""
+
+    def __init__(self, context, shield):
+        self.shield = shield
+        self.peer = rclpy.create_node("peer", context=context)
+        self.executor = SingleThreadedExecutor(context=context)
+        self.executor.add_node(shield)
+        self.executor.add_node(self.peer)
+        self.step_pub = self.peer.create_publisher(Float64MultiArray, "step", 10)
+        self.action_pub = self.peer.create_publisher(Float64MultiArray, "proposed_action", 10)
+        self.executed, self.interventions = [], []
+        self.peer.create_subscription(Float64MultiArray, "executed_action", lambda m: self.executed.append(list(m.data)), 10)
+        self.peer.create_subscription(String, "intervention", lambda m: self.interventions.append(json.loads(m.data)), 10)
+        self.spin_until(lambda: self.step_pub.get_subscription_count() and self.action_pub.get_subscription_count()
+                        and shield._executed_pub.get_subscription_count())
+
+    def spin_until(self, condition, timeout=10.0):
+        deadline = time.monotonic() + timeout
+        while not condition():
+            assert time.monotonic() < deadline, "timed out waiting on the ROS graph"
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def send_step(self, episode, index, cost, reward=0.0, terminated=False):
+        record = StepRecord(episode, index, reward, cost, terminated, False, np.zeros(2), np.zeros(0))
+        self.step_pub.publish(Float64MultiArray(data=pack_step(record).tolist()))
+        expected = self.shield.session.current
+        self.spin_until(lambda: self.shield.session.current is not expected)
+
+    def send_action(self, data):
+        self.action_pub.publish(Float64MultiArray(data=[float(x) for x in data]))
+
+    def close(self):
+        self.executor.shutdown()
+        self.peer.destroy_node()
+        self.shield.destroy_node()
+
+
+def make_node(context, **parameters):
+    parameters = {"feature_dim": 2, "n_actions": 3, **parameters}
+    return ShieldNode(context=context, parameter_overrides=[Parameter(k, value=v) for k, v in parameters.items()])
+
+
+def test_node_filters_actions_and_explains_each_decision(ros_context):
+    harness = Harness(ros_context, make_node(ros_context))
+    try:
+        harness.send_step(0, 0, cost=0.9)
+        harness.send_action([0, 0, 2])
+        harness.spin_until(lambda: harness.interventions)
+        assert harness.executed == [[0.0, 0.0, 2.0]]
+        assert harness.interventions[0] == {"episode": 0, "step": 0, "reason": "no_candidate", "cluster": -1,
+                                                  "candidates": 0, "proposed": [2.0], "executed": [2.0]}
+        harness.send_step(0, 1, cost=0.1, reward=1.0, terminated=True)  # a recovery, then episode end
+        harness.send_step(1, 0, cost=0.9)
+        harness.send_action([1, 0, 0])
+        harness.spin_until(lambda: len(harness.interventions) == 2)
+        assert harness.executed[1] == [1.0, 0.0, 2.0]
+        assert harness.interventions[1]["reason"] == "replaced" and harness.interventions[1]["candidates"] == 1
+    finally:
+        harness.close()
+
+
+def test_malformed_and_stale_actions_never_reach_the_output(ros_context):
+    harness = Harness(ros_context, make_node(ros_context))
+    try:
+        harness.send_step(0, 0, cost=0.9)
+        for data in ([0, 0], [0, 0, 1, 1], [0, 0, float("nan")], [0, 0, 5], [0, 3, 1]):
+            harness.send_action(data)
+        harness.send_action([0, 0, 1])
+        harness.spin_until(lambda: harness.executed)
+        assert harness.executed == [[0.0, 0.0, 1.0]]
+        assert harness.shield.session.dropped == {"stale": 1, "duplicate": 0, "malformed": 4}
+    finally:
+        harness.close()
+
+
+def test_bad_parameter_values_are_rejected_and_the_old_value_kept(ros_context):
+    node = make_node(ros_context)
+    try:
+        for name, value, reason in (("danger_threshold", 1.5, "danger_threshold must be in"),
+                                    ("save_every_episodes", -1, "save_every_episodes"),
+                                    ("cluster_rule", "sqrt", "read-only")):
+            result = node.set_parameters([Parameter(name, value=value)])[0]
+            assert not result.successful and reason in result.reason
+        assert node.get_parameter("danger_threshold").value == 0.5
+        assert node.set_parameters([Parameter("danger_threshold", value=0.7)])[0].successful
+        assert node.shield.config.danger_threshold == 0.7
+    finally:
+        node.destroy_node()
+
+
+def test_buffer_survives_a_restart(ros_context, tmp_path):
+    path = str(tmp_path / "shield_buffer.npz")
+    harness = Harness(ros_context, make_node(ros_context, buffer_path=path))
+    try:
+        harness.send_step(0, 0, cost=0.9)
+        harness.send_action([0, 0, 2])
+        harness.spin_until(lambda: harness.executed)
+        harness.send_step(0, 1, cost=0.1, reward=1.0, terminated=True)
+        harness.shield.save_buffer()  # what main() does on shutdown
+    finally:
+        harness.close()
+    restarted = make_node(ros_context, buffer_path=path)
+    try:
+        assert len(restarted.shield.buffer) == 1
+        assert restarted.shield.decide(0, [0, 0], 0.9).action == 2
+    finally:
+        restarted.destroy_node()
+
+
+def test_an_unreadable_buffer_file_stops_start_up_with_one_line(tmp_path, capsys):
+    from safeplan_shield.shield_node import main
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"garbage")
+    assert main(["shield_node", "--ros-args", "-p", "feature_dim:=2", "-p", f"buffer_path:={bad}"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("shield_node: ") and str(bad) in err and "\n" not in err
+    assert bad.read_bytes() == b"garbage"
