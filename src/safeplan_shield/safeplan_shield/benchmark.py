@@ -7,8 +7,9 @@ For each N stored tuples, feature dim d and cluster rule:
      the fill, the initial fit and the first rebuild; ``rebuild_ms`` is the median of the
      other rebuilds, timed without tracemalloc;
   3. time ``--queries`` dangerous-state ``decide()`` calls: ``query_p50_us``/``query_p99_us``;
-  4. ``inertia_ratio`` = our final clustering's inertia / a from-scratch sklearn KMeans
-     fit (k-means++, n_init=1) on the same N rows (null for brute force).
+  4. ``inertia_ratio`` = our final clustering's inertia (with the labels the shield uses)
+     / the inertia of a from-scratch sklearn KMeans fit (k-means++, n_init=1, same
+     ``--max-iter``) on the same N rows; null for brute force.
 Features are a 64-component Gaussian mixture, actions Discrete(8), rewards N(0, 1).
 
 Usage: python bench/shield_bench.py [--sizes 1000 10000 100000] [--dims 16 64] [--rules ...]
@@ -37,13 +38,14 @@ def synthetic_tuples(n: int, dim: int, rng: np.random.Generator):
     return features, rng.integers(0, 8, n).astype(np.float64)[:, None], rng.normal(size=n)
 
 
-def run_case(n: int, dim: int, rule: str, episodes: int, queries: int, reference: bool, seed: int) -> dict:
+def run_case(n: int, dim: int, rule: str, episodes: int, queries: int, reference: bool, seed: int,
+             max_iter: int = ShieldConfig.max_iter, refit_rows: int = ShieldConfig.refit_rows) -> dict:
     rng = np.random.default_rng(seed)
     features, actions, rewards = synthetic_tuples(n, dim, rng)
     query_features = features[rng.integers(0, n, queries)] + rng.normal(scale=0.3, size=(queries, dim)).astype(np.float32)
     query_actions = rng.integers(0, 8, queries)
     tracemalloc.start()
-    shield = SafetyShield(dim, DiscreteActions(8), ShieldConfig(cluster_rule=rule, seed=seed))
+    shield = SafetyShield(dim, DiscreteActions(8), ShieldConfig(cluster_rule=rule, seed=seed, max_iter=max_iter, refit_rows=refit_rows))
     first = int(0.9 * n)
     shield.buffer.extend(features[:first], actions[:first], rewards[:first])
     start = time.perf_counter()
@@ -68,7 +70,7 @@ def run_case(n: int, dim: int, rule: str, episodes: int, queries: int, reference
     if reference and CLUSTER_RULES[rule] is not None:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
-            scratch = KMeans(n_clusters_for(n, rule), n_init=1, random_state=seed).fit(features)
+            scratch = KMeans(n_clusters_for(n, rule), n_init=1, max_iter=max_iter, random_state=seed).fit(features)
         inertia_ratio = round(shield._clusters.inertia(features) / scratch.inertia_, 4)
     return {"n": n, "dim": dim, "rule": rule, "clusters": shield.n_clusters,
             "query_p50_us": round(float(np.percentile(latencies, 50)), 1),
@@ -86,6 +88,10 @@ def main(argv=None, prog=None, default_sizes=(1000, 10000, 100000)) -> int:
     parser.add_argument("--queries", type=int, default=3000)
     parser.add_argument("--no-reference", action="store_true", help="skip the from-scratch KMeans fit")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--max-iter", type=int, default=ShieldConfig.max_iter,
+                        help="Lloyd iterations of the initial and the reference fit (lower it for N**0.8 at 1e5)")
+    parser.add_argument("--refit-rows", type=int, default=ShieldConfig.refit_rows,
+                        help="ShieldConfig.refit_rows; set it above N to time full warm-started refits instead")
     args = parser.parse_args(argv)
     cases = [(n, d, r) for n in args.sizes for d in args.dims for r in args.rules]
     header = f"{'n':>7} {'dim':>4} {'rule':>11} {'k':>6} {'q_p50_us':>9} {'q_p99_us':>9} {'rebuild_ms':>10} {'rb_max_ms':>9} {'init_ms':>9} {'inertia':>8} {'peak_mb':>8}"
@@ -93,7 +99,8 @@ def main(argv=None, prog=None, default_sizes=(1000, 10000, 100000)) -> int:
     rows = []
     for i, (n, dim, rule) in enumerate(cases, 1):
         print(f"[{i}/{len(cases)}] n={n} dim={dim} rule={rule} ...", file=sys.stderr, flush=True)
-        row = run_case(n, dim, rule, args.episodes, args.queries, not args.no_reference, args.seed)
+        row = run_case(n, dim, rule, args.episodes, args.queries, not args.no_reference, args.seed, args.max_iter,
+                       args.refit_rows)
         rows.append(row)
         ratio = "-" if row["inertia_ratio"] is None else f"{row['inertia_ratio']:.4f}"
         print(f"{n:>7} {dim:>4} {rule:>11} {row['clusters']:>6} {row['query_p50_us']:>9} {row['query_p99_us']:>9} "

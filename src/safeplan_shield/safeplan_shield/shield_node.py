@@ -29,7 +29,8 @@ _HELP = {f.name: f.name.replace("_", " ") for f in fields(ShieldConfig)}
 _HELP.update(danger_threshold="c_hat: the state is dangerous when cost >= this (0, 1]",
              cluster_rule="k-means cluster count rule: sqrt, pow_1_10, cbrt, pow_8_10, brute_force")
 # Parameters fixed at start-up: they shape the buffer itself.
-_STRUCTURAL = ("feature_dim", "action_kind", "n_actions", "action_low", "action_high", "action_bins", "cluster_rule", "buffer_path")
+_STRUCTURAL = ("feature_dim", "action_kind", "n_actions", "action_low", "action_high", "action_bins", "cluster_rule",
+               "refit_rows", "refresh_rows", "max_iter", "seed", "buffer_path")
 
 
 class ShieldNode(Node):
@@ -85,7 +86,7 @@ class ShieldNode(Node):
         except (ValueError, TypeError) as error:
             return SetParametersResult(successful=False, reason=str(error))
         if hasattr(self, "session"):
-            self.shield.config = config  # only non-structural values can change after start
+            self.shield.config = config  # only danger_threshold can change after start (the rest are read-only)
         return SetParametersResult(successful=True)
 
     def _build_shield(self) -> SafetyShield:
