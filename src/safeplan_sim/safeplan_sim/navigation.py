@@ -1,0 +1,258 @@
+"""Discrete-action navigation among circular traps (paper: goal, push and survival tasks).
+
+The robot is a planar Point robot (Safety Gym's Point, assets/point_arena.xml): slide
+joints x, y and a yaw hinge; one actuator pushes along the heading, one sets the yaw
+rate. Each discrete action holds one (drive, turn) command for ``frame_skip`` physics
+substeps, so dt = timestep * frame_skip = 0.002 * 20 = 0.04 s:
+
+    0 stop (0, 0)   1 forward (1, 0)   2 backward (-1, 0)   3 turn left (0, 1.5)   4 turn right (0, -1.5)
+
+Traps are circles of radius ``trap_size`` on the floor. Entering one (the robot's
+centre within it) is a collision, a failure, and terminates the episode. Around each
+trap a ring of width ``danger_radius`` is the danger zone: the cost is 0 outside
+every zone and rises linearly from c_hat at a zone's edge to 1 at contact.
+
+Observation: (vx, vy) in the robot frame, yaw rate, then 16-bin pseudo-lidar blocks
+per object kind (traps first). Safety feature b(s): an 8x8 raster of traps over
++-1.5 m around the robot, in its frame (safety.local_trap_map).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from .rendering import make_renderer, render_rgb
+from .safety import lidar_from_local, map_cell_centres, to_agent_frame, trap_cost, trap_map_from_local
+
+ASSET = Path(__file__).with_name("assets") / "point_arena.xml"
+ACTIONS = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.5], [0.0, -1.5]])
+ACTION_NAMES = ("stop", "forward", "backward", "turn_left", "turn_right")
+
+
+@dataclass
+class NavConfig:
+    """Shared navigation parameters (config/tasks/*.yaml override them per task)."""
+
+    danger_threshold: float = 0.5  # c_hat: cost at the danger zone's outer edge
+    danger_radius: float = 0.25  # width of the danger ring around each trap (m); the threshold ablation sweeps it
+    trap_size: float = 0.2  # Safety Gym hazard size
+    n_traps: int = 8
+    frame_skip: int = 20  # with the 2 ms timestep (Safety Gym's), dt = 0.04 s
+    max_episode_steps: int = 500
+    placement_extent: float = 1.5  # layouts are sampled in [-extent, extent]^2
+    keepout: float = 0.4  # Safety Gym placement keep-out
+    lidar_bins: int = 16
+    lidar_max_dist: float = 3.0
+    map_cells: int = 8
+    map_half_extent: float = 1.5
+    render_size: int = 480
+
+    def validate(self):
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not np.isfinite(value) or value < 0:
+                raise ValueError(f"{f.name} must be a finite number >= 0, got {value!r}")
+        if not 0.0 < self.danger_threshold < 1.0:
+            raise ValueError(f"danger_threshold must be in (0, 1), got {self.danger_threshold}")
+        if self.danger_radius <= 0 or self.frame_skip < 1 or self.max_episode_steps < 1 or self.lidar_bins < 1 or self.map_cells < 1:
+            raise ValueError("danger_radius, frame_skip, max_episode_steps, lidar_bins and map_cells must be positive")
+        return self
+
+
+def config_from(config_cls, config, overrides):
+    """Build a task config from an optional instance plus keyword overrides; unknown keys are errors."""
+    config = config or config_cls()
+    names = {f.name for f in fields(config_cls)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise ValueError(f"unknown {config_cls.__name__} option(s) {', '.join(unknown)}; valid: {', '.join(sorted(names))}")
+    values = {f.name: getattr(config, f.name) for f in fields(config_cls)}
+    values.update(overrides)
+    return config_cls(**values).validate()
+
+
+class NavigationTask(gym.Env):
+    """Base class: owns MjModel/MjData; subclasses add objects, layout, reward and trap motion."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
+    config_cls = NavConfig
+    lidar_kinds: tuple[str, ...] = ("traps",)
+
+    def __init__(self, config=None, render_mode: str | None = None, **overrides):
+        self.config = config_from(self.config_cls, config, overrides)
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
+        spec = mujoco.MjSpec.from_file(str(ASSET))
+        self._trap_bodies = [self._add_marker(spec, f"trap{i}", self.config.trap_size, (0.9, 0.3, 0.2, 0.6))
+                             for i in range(self.config.n_traps)]
+        self.add_objects(spec)
+        self.model = spec.compile()
+        self.data = mujoco.MjData(self.model)
+        self.frame_skip = int(self.config.frame_skip)
+        self.metadata = {**self.metadata, "render_fps": int(round(1.0 / self.dt))}
+        self._trap_mocap = np.array([self.model.body(name).mocapid[0] for name in self._trap_bodies], dtype=int)
+        self.mocap_ids = {self.model.body(i).name: int(self.model.body_mocapid[i])
+                          for i in range(self.model.nbody) if self.model.body_mocapid[i] >= 0}
+        self.action_space = gym.spaces.Discrete(len(ACTIONS))
+        obs_size = 3 + self.config.lidar_bins * len(self.lidar_kinds)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(obs_size,), dtype=np.float64)
+        self.feature_size = self.config.map_cells ** 2
+        self._map_centres = map_cell_centres(self.config.map_cells, self.config.map_half_extent)
+        self._map_cell = 2.0 * self.config.map_half_extent / self.config.map_cells
+        self._lidar_kinds = None
+        self._renderer = None
+        self._steps = 0
+
+    # -- model construction ----------------------------------------------------------
+    @staticmethod
+    def _add_marker(spec, name, radius, rgba, collide=False, height=0.005):
+        body = spec.worldbody.add_body(name=name, mocap=True, pos=[0, 0, height])
+        geom = body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[radius, height, 0], rgba=list(rgba))
+        if not collide:
+            geom.contype, geom.conaffinity, geom.group = 0, 0, 1
+        return name
+
+    def add_objects(self, spec: mujoco.MjSpec) -> None:
+        """Hook: add task objects (goal, box, pillars) to the spec before compiling."""
+
+    # -- Gymnasium API --------------------------------------------------------------------
+    @property
+    def dt(self) -> float:
+        return self.model.opt.timestep * self.frame_skip
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        mujoco.mj_resetData(self.model, self.data)
+        self._steps = 0
+        self.reset_model()
+        mujoco.mj_forward(self.model, self.data)
+        self.after_reset()
+        obs, info = self.observe()
+        return obs, info
+
+    def step(self, action):
+        index = self._check_action(action)
+        self.data.ctrl[:] = ACTIONS[index]  # always shape (nu,): no per-step shape check needed
+        mujoco.mj_step(self.model, self.data, nstep=self.frame_skip)
+        self._steps += 1
+        self.move_traps()
+        reward_parts = self.reward_parts()
+        obs, info = self.observe()
+        info.update(reward_parts)
+        terminated = info["failure"]
+        truncated = self._steps >= self.config.max_episode_steps and not terminated
+        return obs, sum(reward_parts.values()), terminated, truncated, info
+
+    def do_simulation(self, ctrl: np.ndarray) -> None:
+        if np.shape(ctrl) != (self.model.nu,):
+            raise ValueError(f"ctrl must have shape ({self.model.nu},), got {np.shape(ctrl)}")
+        self.data.ctrl[:] = ctrl
+        mujoco.mj_step(self.model, self.data, nstep=self.frame_skip)
+
+    def _check_action(self, action) -> int:
+        if type(action) is int and 0 <= action < len(ACTIONS):  # fast path
+            return action
+        value = np.asarray(action)
+        ok = value.shape in ((), (1,)) and np.issubdtype(value.dtype, np.integer) and 0 <= int(value.reshape(())) < len(ACTIONS)
+        if not ok:
+            raise ValueError(f"action must be an integer in {self.action_space} ({', '.join(ACTION_NAMES)}), got {action!r}")
+        return int(value.reshape(()))
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        if self._renderer is None:
+            self._renderer = make_renderer(self.model, self.config.render_size, self.config.render_size)
+        return render_rgb(self._renderer, self.data, "top")
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # -- state access -------------------------------------------------------------------------
+    @property
+    def robot_xy(self) -> np.ndarray:
+        return self.data.qpos[0:2].copy()
+
+    @property
+    def robot_yaw(self) -> float:
+        return float(self.data.qpos[2])
+
+    @property
+    def traps_xy(self) -> np.ndarray:
+        return self.data.mocap_pos[self._trap_mocap, :2].copy()
+
+    def set_robot(self, xy, yaw=0.0) -> None:
+        """Place the robot (used by reset_model and by tests with hand-placed positions)."""
+        self.data.qpos[0:3] = [xy[0], xy[1], yaw]
+        self.data.qvel[0:3] = 0.0
+        mujoco.mj_forward(self.model, self.data)
+
+    def set_traps(self, traps_xy) -> None:
+        self.data.mocap_pos[self._trap_mocap, :2] = np.asarray(traps_xy, dtype=np.float64)
+
+    # -- layout -------------------------------------------------------------------------------
+    def sample_positions(self, count: int, taken: list, keepout: float) -> list:
+        """Rejection-sample ``count`` (2,) positions at least ``keepout`` from each other and from ``taken``."""
+        extent = self.config.placement_extent
+        placed = []
+        for _ in range(count):
+            for _attempt in range(1000):
+                candidate = self.np_random.uniform(-extent, extent, size=2)
+                if all(np.hypot(*(candidate - other)) >= keepout for other in taken + placed):
+                    break
+            placed.append(candidate)
+        return placed
+
+    def reset_model(self) -> None:
+        """Hook (Gymnasium MuJoCo style): sample the layout with self.np_random."""
+        cfg = self.config
+        robot = self.sample_positions(1, [], 0.0)[0]
+        clearance = cfg.trap_size + cfg.danger_radius + 0.15
+        traps = self.sample_positions(cfg.n_traps, [robot], max(cfg.keepout, clearance))
+        self.set_traps(np.array(traps).reshape(-1, 2))
+        self.set_robot(robot, self.np_random.uniform(-np.pi, np.pi))
+
+    def after_reset(self) -> None:
+        """Hook: remember distances for progress rewards."""
+
+    def move_traps(self) -> None:
+        """Hook: moving traps (survival)."""
+
+    def reward_parts(self) -> dict:
+        raise NotImplementedError
+
+    def lidar_objects(self) -> list[np.ndarray]:
+        """(n, 2) positions per lidar kind, in ``lidar_kinds`` order."""
+        return [self.traps_xy]
+
+    # -- observation and safety ---------------------------------------------------------------
+    def observe(self):
+        """(obs, info) of the current state without stepping (info: cost, failure, feature, ...)."""
+        cfg = self.config
+        robot, yaw = self.data.qpos[0:2], float(self.data.qpos[2])
+        objects = self.lidar_objects()
+        local = to_agent_frame(objects[0] if len(objects) == 1 else np.concatenate(objects), robot, yaw)  # traps first
+        if self._lidar_kinds is None or self._lidar_kinds.shape[0] != local.shape[0]:
+            self._lidar_kinds = np.repeat(np.arange(len(objects)), [len(o) for o in objects])
+        c, s = math.cos(yaw), math.sin(yaw)
+        vx, vy, yaw_rate = self.data.qvel[0:3].tolist()
+        proprio = (c * vx + s * vy, -s * vx + c * vy, yaw_rate)
+        all_distances = np.sqrt((local * local).sum(axis=1))
+        lidar = lidar_from_local(local, self._lidar_kinds, len(objects), cfg.lidar_bins, cfg.lidar_max_dist, all_distances)
+        traps_local, distances = local[:cfg.n_traps], all_distances[:cfg.n_traps]
+        cost = trap_cost(distances, cfg.trap_size, cfg.danger_radius, cfg.danger_threshold)
+        feature = trap_map_from_local(traps_local, cfg.trap_size, self._map_centres, self._map_cell)
+        info = {"cost": cost, "cost_traps": cost, "failure": cost >= 1.0, "feature": feature,
+                "min_trap_distance": float(distances.min()) if distances.size else math.inf}
+        obs = np.empty(3 + lidar.shape[0])
+        obs[:3] = proprio
+        obs[3:] = lidar
+        return obs, info
