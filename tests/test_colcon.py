@@ -45,6 +45,8 @@ def test_every_package_is_indexed_with_its_manifest(workspace):
         prefix = ros2_run_path(env, package, "x").parents[2]
         assert (prefix / "share" / package / "package.xml").is_file()
     assert (workspace / "safeplan_shield/share/safeplan_shield/config/shield.yaml").is_file()
+    assert len(list((workspace / "safeplan_sim/share/safeplan_sim/config/tasks").glob("*.yaml"))) == 6
+    assert list(workspace.glob("safeplan_sim/lib/python3*/site-packages/safeplan_sim/assets/point_arena.xml"))
 
 
 def test_shield_node_starts_from_the_ros2_run_location_and_stops_on_sigint(workspace, tmp_path):
