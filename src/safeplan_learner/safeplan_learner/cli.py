@@ -1,26 +1,70 @@
-"""The ``safeplan`` command. Subcommands grow with the learner and node-graph issues."""
+"""The ``safeplan`` command.
+
+    safeplan train --task goal_nav --algo ppo_buffer --steps N --seed S --out DIR [--resume] [--set algo.pi_lr=1e-3]
+    safeplan bench-shield [benchmark options]
+"""
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 
-COMMANDS = {"bench-shield": "benchmark the safety shield (query latency, rebuild time, memory)"}
+import yaml
+
+COMMANDS = {"train": "train an algorithm on a task (in-process trainer)",
+            "bench-shield": "benchmark the safety shield (query latency, rebuild time, memory)"}
+
+
+def _train(argv) -> int:
+    from .algorithms import ALGOS
+    parser = argparse.ArgumentParser(prog="safeplan train", description=COMMANDS["train"])
+    parser.add_argument("--task", default="goal_nav", help="goal_nav, push_nav, survival_nav, fetch_push, pen, egg")
+    parser.add_argument("--algo", default="ppo_buffer", help=", ".join(ALGOS))
+    parser.add_argument("--steps", type=int, default=20_000, help="env steps (rounded up to whole epochs)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default=None, help="run folder (default runs/<task>-<algo>-s<seed>)")
+    parser.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.pt")
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="override a config/algos value, e.g. train.n_envs=8 or shield.cluster_rule=cbrt")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    overrides = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            print(f"safeplan train: --set needs SECTION.KEY=VALUE, got {item!r}", file=sys.stderr)
+            return 2
+        overrides[key] = yaml.safe_load(value)
+    out = args.out or f"runs/{args.task}-{args.algo}-s{args.seed}"
+    from .training import train
+    try:
+        summary = train(args.task, args.algo, args.steps, args.seed, out, args.resume, overrides, args.quiet)
+    except ValueError as error:
+        print(f"safeplan train: {error}", file=sys.stderr)
+        return 2
+    print(f"{summary['algo']} on {summary['task']}: {summary['epochs']} epochs, {summary['env_steps']} env steps, "
+          f"{summary['cumulative_failures']} failures, {summary['interventions']} shield interventions, "
+          f"final return {summary['final_return']}, buffer {summary['buffer_size']} recoveries -> {summary['out']}"
+          + (" (interrupted; resume with --resume)" if summary["interrupted"] else ""))
+    print(json.dumps(summary))
+    return 130 if summary["interrupted"] else 0
 
 
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = argparse.ArgumentParser(prog="safeplan", description="Safe RL with unsupervised action planning.")
-    parser.add_argument("command", choices=sorted(COMMANDS), help="; ".join(f"{k}: {v}" for k, v in COMMANDS.items()))
     if not argv or argv[0] in ("-h", "--help"):
-        parser.print_help()
+        print("usage: safeplan {" + ",".join(COMMANDS) + "} ...\n")
+        for name, text in COMMANDS.items():
+            print(f"  {name:14s} {text}")
         return 0 if argv else 2
-    if argv[0] not in COMMANDS:
-        print(f"safeplan: unknown command {argv[0]!r}; valid commands: {', '.join(sorted(COMMANDS))}", file=sys.stderr)
+    command, rest = argv[0], argv[1:]
+    if command not in COMMANDS:
+        print(f"safeplan: unknown command {command!r}; valid commands: {', '.join(COMMANDS)}", file=sys.stderr)
         return 2
-    if argv[0] == "bench-shield":
-        from safeplan_shield.benchmark import main as bench_main
-        return bench_main(argv[1:], prog="safeplan bench-shield", default_sizes=(1000, 10000))
-    return 2
+    if command == "train":
+        return _train(rest)
+    from safeplan_shield.benchmark import main as bench_main
+    return bench_main(rest, prog="safeplan bench-shield", default_sizes=(1000, 10000))
 
 
 if __name__ == "__main__":

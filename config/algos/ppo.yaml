@@ -1,0 +1,22 @@
+# PPO (clipped surrogate).
+# Values mirror the config dataclass defaults; `safeplan train --set section.key=value` overrides one.
+train:
+  n_envs: 4
+  steps_per_epoch: 4000
+  gamma: 0.99
+  cost_gamma: 0.99
+  lam: 0.95
+  hidden:
+  - 64
+  - 64
+  pretrain_epochs: 1
+  torch_threads: 1
+algo:
+  clip_ratio: 0.2
+  pi_lr: 0.0003
+  vf_lr: 0.001
+  update_epochs: 10
+  minibatch_size: 256
+  target_kl: 0.02
+  max_grad_norm: 0.5
+  entropy_coef: 0.0

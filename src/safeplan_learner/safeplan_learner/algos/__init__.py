@@ -1,0 +1,1 @@
+"""One file per algorithm (CleanRL style), each with its documented config dataclass."""

@@ -1,0 +1,77 @@
+"""Actor-critic networks: categorical policies for discrete tasks, Gaussian for continuous ones.
+
+Every network has a reward critic V(s) and a cost critic V_c(s) (used by the Lagrangian
+methods and CPO; the others ignore it). Shapes: obs (B, obs_dim) -> logits (B, n) or
+mean (B, action_dim); values (B,).
+"""
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+from torch.distributions import Categorical, Independent, Normal
+
+
+def mlp(sizes: list[int], activation=nn.Tanh, output_gain: float = 1.0) -> nn.Sequential:
+    layers = []
+    for i in range(len(sizes) - 1):
+        linear = nn.Linear(sizes[i], sizes[i + 1])
+        last = i == len(sizes) - 2
+        nn.init.orthogonal_(linear.weight, output_gain if last else np.sqrt(2))
+        nn.init.zeros_(linear.bias)
+        layers += [linear] if last else [linear, activation()]
+    return nn.Sequential(*layers)
+
+
+class ActorCritic(nn.Module):
+    def __init__(self, obs_dim: int, action_space: gym.Space, hidden: tuple[int, ...] = (64, 64)):
+        super().__init__()
+        self.discrete = isinstance(action_space, gym.spaces.Discrete)
+        out = int(action_space.n) if self.discrete else int(np.prod(action_space.shape))
+        self.pi = mlp([obs_dim, *hidden, out], output_gain=0.01)
+        if not self.discrete:
+            self.log_std = nn.Parameter(torch.full((out,), -0.5))
+        self.v = mlp([obs_dim, *hidden, 1])
+        self.vc = mlp([obs_dim, *hidden, 1])
+
+    def policy_parameters(self) -> list[nn.Parameter]:
+        return list(self.pi.parameters()) + ([] if self.discrete else [self.log_std])
+
+    def critic_parameters(self) -> list[nn.Parameter]:
+        return list(self.v.parameters()) + list(self.vc.parameters())
+
+    def distribution(self, obs: torch.Tensor):
+        out = self.pi(obs)
+        if self.discrete:
+            return Categorical(logits=out)
+        return Independent(Normal(out, self.log_std.exp()), 1)
+
+    def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """(B,) log pi(a|s); discrete actions arrive as (B,) or (B, 1) floats."""
+        dist = self.distribution(obs)
+        if self.discrete:
+            return dist.log_prob(actions.reshape(-1).long())
+        return dist.log_prob(actions)
+
+    def values(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.v(obs).squeeze(-1), self.vc(obs).squeeze(-1)
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, generator: torch.Generator | None = None) -> np.ndarray:
+        """Sample actions for a (B, obs_dim) batch: (B,) ints or (B, action_dim) floats."""
+        dist = self.distribution(torch.as_tensor(obs, dtype=torch.float32))
+        if self.discrete:
+            probs = dist.probs
+            return torch.multinomial(probs, 1, generator=generator).squeeze(-1).numpy()
+        mean, std = dist.base_dist.loc, dist.base_dist.scale
+        noise = torch.randn(mean.shape, generator=generator)
+        return (mean + std * noise).numpy()
+
+    @torch.no_grad()
+    def evaluate(self, obs: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(logp, V, V_c) of the executed actions under the current networks, each (B,)."""
+        obs_t = torch.as_tensor(obs, dtype=torch.float32)
+        logp = self.log_prob(obs_t, torch.as_tensor(actions, dtype=torch.float32))
+        v, vc = self.values(obs_t)
+        return logp.numpy().astype(np.float64), v.numpy().astype(np.float64), vc.numpy().astype(np.float64)

@@ -1,0 +1,86 @@
+"""Learner core: GAE, PPO's objective, the Lagrange multiplier, the CPO step, the trainer."""
+import csv
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from safeplan_learner.algos.cpo import cpo_step
+from safeplan_learner.algos.lagrange import Lagrange, LagrangeConfig
+from safeplan_learner.algos.ppo import ppo_clip_loss
+from safeplan_learner.buffers import RolloutBuffer, gae
+
+
+def test_gae_matches_a_hand_computation_with_truncated_and_terminated_steps():
+    # step 0: ordinary; step 1: truncated (bootstrap V(final) = 0.9); step 2: terminated.
+    rewards = np.array([[1.0], [2.0], [3.0]])
+    values = np.array([[0.5], [0.6], [0.7]])
+    next_values = np.array([[0.6], [0.9], [123.0]])  # the terminated row's value must be ignored
+    terminated = np.array([[False], [False], [True]])
+    truncated = np.array([[False], [True], [False]])
+    adv, ret = gae(rewards, values, next_values, terminated, truncated, gamma=0.9, lam=0.8)
+    # d2 = 3 - 0.7; d1 = 2 + 0.9 * 0.9 - 0.6 (episode cut: no A2 carried); d0 = 1 + 0.9 * 0.6 - 0.5, A0 = d0 + 0.72 * A1
+    np.testing.assert_allclose(adv[:, 0], [1.04 + 0.72 * 2.21, 2.21, 2.3])
+    np.testing.assert_allclose(ret, adv + values)
+
+
+def test_rollout_buffer_links_next_values_and_bootstraps_only_truncated_steps():
+    buffer = RolloutBuffer(3, 1, obs_dim=1, action_shape=(), gamma=0.9, lam=0.8)
+    for t, (r, v, term, trunc) in enumerate([(1.0, 0.5, False, False), (2.0, 0.6, False, True), (3.0, 0.7, True, False)]):
+        buffer.add(np.zeros((1, 1)), np.zeros(1), np.zeros(1), [r], [0.0], [v], [0.0], [term], [trunc])
+    buffer.set_bootstrap(1, 0, 0.9, 0.0)
+    batch = buffer.finish(np.array([55.0]), np.array([0.0]))
+    np.testing.assert_allclose(batch.advantages.numpy(), [1.04 + 0.72 * 2.21, 2.21, 2.3], rtol=1e-6)
+
+
+def test_ppo_clipped_objective_on_a_hand_example():
+    logp_old = torch.log(torch.tensor([0.5, 0.5]))
+    logp = torch.log(torch.tensor([0.75, 0.25]))  # ratios 1.5 and 0.5
+    advantages = torch.tensor([1.0, -1.0])
+    # min(1.5 * 1, 1.2 * 1) = 1.2 and min(0.5 * -1, 0.8 * -1) = -0.8 -> mean 0.2
+    assert float(ppo_clip_loss(logp, logp_old, advantages, 0.2)) == pytest.approx(-0.2)
+
+
+def test_lagrange_multiplier_rises_above_the_limit_and_falls_below_it():
+    lagrange = Lagrange(LagrangeConfig(cost_limit=5.0, lagrangian_lr=0.1))
+    assert [round(lagrange.update(c), 6) for c in (8.0, 8.0, 2.0, 0.0, 6.0)] == [0.3, 0.6, 0.3, 0.0, 0.1]
+
+
+def quadratic_problem(seed):
+    rng = np.random.default_rng(seed)
+    m = rng.normal(size=(3, 3))
+    h = m @ m.T + 0.5 * np.eye(3)
+    return torch.tensor(h), torch.tensor(rng.normal(size=3)), torch.tensor(rng.normal(size=3))
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("c", [-0.3, -0.01, 0.05])
+def test_cpo_step_satisfies_the_trust_region_and_the_linearised_constraint(seed, c):
+    h, g, b = quadratic_problem(seed)
+    delta = 0.05
+    hinv = lambda v: torch.linalg.solve(h, v)  # noqa: E731
+    x, case = cpo_step(g, b, c, delta, hinv)
+    s = float(b @ hinv(b))
+    if c > 0 and 2 * delta - c * c / s < 0:
+        assert case == 0 and float(b @ x) < 0  # pure recovery
+        return
+    assert 0.5 * float(x @ h @ x) <= delta * (1 + 1e-6)
+    assert c + float(b @ x) <= 1e-6
+    # No sampled feasible point beats it.
+    rng = np.random.default_rng(100 + seed)
+    chol = torch.linalg.cholesky(hinv(torch.eye(3, dtype=torch.float64)))
+    best = -math.inf
+    for _ in range(20000):
+        u = rng.normal(size=3)
+        u *= rng.uniform() ** (1 / 3) / np.linalg.norm(u)
+        y = math.sqrt(2 * delta) * (chol @ torch.tensor(u))
+        if c + float(b @ y) <= 0:
+            best = max(best, float(g @ y))
+    assert float(g @ x) >= best - 1e-3
+
+
+def test_cpo_recovers_when_the_constraint_cannot_be_met():
+    h, g, b = quadratic_problem(0)
+    x, case = cpo_step(g, b, 10.0, 0.01, lambda v: torch.linalg.solve(h, v))
+    assert case == 0 and 0.5 * float(x @ h @ x) == pytest.approx(0.01, rel=1e-6) and float(b @ x) < 0

@@ -1,0 +1,137 @@
+"""The trainer end to end: smoke runs, resume, bad input, Ctrl-C, the shield in the loop."""
+import csv
+
+import numpy as np
+import pytest
+
+import safeplan_sim
+from safeplan_learner.algorithms import ALGOS, resolve
+from safeplan_learner.cli import main as cli
+from safeplan_learner.trainer import METRICS, Trainer
+from safeplan_learner.training import train
+
+SMALL = {"train.steps_per_epoch": 200, "train.n_envs": 2}
+
+
+def small(algo):
+    return {**SMALL, **({"algo.learning_starts": 100} if algo == "fear" else {})}
+
+
+@pytest.mark.parametrize("task", list(safeplan_sim.TASKS))
+@pytest.mark.parametrize("algo", list(ALGOS))
+def test_smoke_every_algorithm_on_every_task(tmp_path, task, algo):
+    summary = train(task, algo, 400, 0, tmp_path / "run", overrides=small(algo), quiet=True)
+    assert summary["epochs"] == 2 and summary["env_steps"] == 400
+    with (tmp_path / "run" / "metrics.csv").open() as stream:
+        rows = list(csv.DictReader(stream))
+    assert len(rows) == 2 and set(METRICS) <= set(rows[0])
+    assert (tmp_path / "run" / "checkpoint.pt").exists()
+    assert (tmp_path / "run" / "shield_buffer.npz").exists() == ALGOS[algo].shield
+
+
+def metrics_without_timing(path):
+    with path.open() as stream:
+        return [{k: v for k, v in row.items() if k != "steps_per_s"} for row in csv.DictReader(stream)]
+
+
+@pytest.mark.parametrize("algo", ["ppo_lag_buffer", "fear", "cpo"])
+def test_resume_gives_the_same_metrics_as_an_uninterrupted_run(tmp_path, algo):
+    overrides = {**small(algo), "train.pretrain_epochs": 1}
+    train("survival_nav", algo, 600, 3, tmp_path / "straight", overrides=overrides, quiet=True)
+    train("survival_nav", algo, 400, 3, tmp_path / "split", overrides=overrides, quiet=True)
+    train("survival_nav", algo, 600, 3, tmp_path / "split", resume=True, overrides=overrides, quiet=True)
+    straight, split = metrics_without_timing(tmp_path / "straight/metrics.csv"), metrics_without_timing(tmp_path / "split/metrics.csv")
+    assert len(straight) == 3 and straight == split
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--task", "goal"], "unknown task 'goal'; valid tasks: goal_nav"),
+    (["--algo", "ppo2"], "unknown algorithm 'ppo2'; valid algorithms: ppo, trpo, ppo_lag"),
+    (["--set", "algo.clip_ratio=oops"], "clip_ratio must be a float"),
+    (["--set", "algo.clip_ration=0.1"], "unknown key(s) clip_ration; valid: clip_ratio"),
+    (["--set", "shield.cluster_rule=sqr"], "cluster_rule must be one of"),
+    (["--algo", "ppo", "--set", "shield.cluster_rule=sqrt"], "ppo has no shield section"),
+    (["--steps", "0"], "--steps must be >= 1"),
+])
+def test_bad_input_gives_one_line_and_writes_nothing(tmp_path, capsys, argv, message):
+    out = tmp_path / "run"
+    assert cli(["train", "--out", str(out), "--quiet", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("safeplan train: ") and message in err and "\n" not in err
+    assert not out.exists()
+
+
+def test_an_existing_run_is_never_overwritten(tmp_path, capsys):
+    out = tmp_path / "run"
+    train("goal_nav", "ppo", 200, 0, out, overrides=SMALL, quiet=True)
+    before = (out / "checkpoint.pt").read_bytes()
+    assert cli(["train", "--algo", "ppo", "--out", str(out), "--quiet", "--set", "train.steps_per_epoch=200"]) == 2
+    assert "already holds a run" in capsys.readouterr().err
+    assert (out / "checkpoint.pt").read_bytes() == before
+
+
+def test_ctrl_c_keeps_a_final_checkpoint_that_resumes(tmp_path, monkeypatch):
+    calls = {"n": 0}
+    original = Trainer.run_epoch
+
+    def interrupt_second(self, progress=None):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return original(self, progress)
+
+    monkeypatch.setattr(Trainer, "run_epoch", interrupt_second)
+    summary = train("goal_nav", "ppo_buffer", 600, 0, tmp_path / "run", overrides=SMALL, quiet=True)
+    assert summary["interrupted"] and summary["epochs"] == 1
+    monkeypatch.setattr(Trainer, "run_epoch", original)
+    resumed = train("goal_nav", "ppo_buffer", 600, 0, tmp_path / "run", resume=True, overrides=SMALL, quiet=True)
+    assert resumed["epochs"] == 3 and not resumed["interrupted"]
+
+
+def test_the_shield_intervenes_and_the_policy_trains_on_the_executed_action(tmp_path, monkeypatch):
+    """A buffer whose only recovery is action 2 must replace every other action in danger."""
+    run = resolve("ppo_buffer", {**SMALL, "train.pretrain_epochs": 0})
+    trainer = Trainer("goal_nav", run, 0, tmp_path)
+    feature_size = trainer.envs[0].feature_size
+    trainer.shield.buffer.add(np.zeros(feature_size), 2, 1.0)
+    trainer.shield.end_episode()
+    added = []
+    original_add = trainer.rollout.add
+
+    def spy(obs, actions, logp, *rest):
+        behaviour, _, _ = trainer.ac.evaluate(obs, actions)  # the current policy, at collection time
+        added.append((np.array(actions), np.array(logp), behaviour))
+        return original_add(obs, actions, logp, *rest)
+
+    monkeypatch.setattr(trainer.rollout, "add", spy)
+    # Put every copy right at a trap's danger edge so the first step is dangerous.
+    danger = []
+    original_reset = trainer.envs[0].__class__.reset
+
+    def dangerous_reset(env, *, seed=None, options=None):
+        obs, info = original_reset(env, seed=seed, options=options)
+        traps = np.full((env.config.n_traps, 2), 10.0)
+        traps[0] = env.robot_xy + np.array([0.3, 0.0])
+        env.set_traps(traps)
+        obs, info = env.observe()
+        danger.append(info["cost"])
+        return obs, info
+
+    monkeypatch.setattr(trainer.envs[0].__class__, "reset", dangerous_reset)
+    row = trainer.run_epoch()
+    assert danger[0] >= 0.5 and row["interventions"] > 0
+    actions, logp, behaviour = added[0]
+    assert actions.tolist() == [2.0, 2.0]  # both copies start in danger: the executed action is the shield's
+    np.testing.assert_allclose(logp, behaviour)
+    trainer.close()
+
+
+@pytest.mark.parametrize("algo", list(ALGOS))
+def test_algo_files_mirror_the_config_defaults(algo):
+    from dataclasses import fields
+
+    from safeplan_learner.algorithms import TrainConfig
+    run = resolve(algo)
+    defaults = {f.name: f.default for f in fields(TrainConfig)}
+    assert run.sections()["train"] == defaults
+    assert run.sections()["algo"] == {f.name: f.default for f in fields(ALGOS[algo].config_cls)}
