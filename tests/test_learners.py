@@ -84,3 +84,17 @@ def test_cpo_recovers_when_the_constraint_cannot_be_met():
     h, g, b = quadratic_problem(0)
     x, case = cpo_step(g, b, 10.0, 0.01, lambda v: torch.linalg.solve(h, v))
     assert case == 0 and 0.5 * float(x @ h @ x) == pytest.approx(0.01, rel=1e-6) and float(b @ x) < 0
+
+
+@pytest.mark.parametrize("space", ["discrete", "continuous"])
+def test_fast_sampling_log_probs_match_torch_distributions(space):
+    import gymnasium as gym
+
+    from safeplan_learner.networks import ActorCritic
+    action_space = gym.spaces.Discrete(5) if space == "discrete" else gym.spaces.Box(-1, 1, (3,))
+    ac = ActorCritic(4, action_space)
+    obs = np.random.default_rng(0).normal(size=(6, 4)).astype(np.float32)
+    actions, logp, v, vc = ac.act_and_evaluate(obs, torch.Generator().manual_seed(0))
+    reference, v_ref, vc_ref = ac.evaluate(obs, actions)
+    np.testing.assert_allclose(logp, reference, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(v, v_ref, rtol=1e-6)

@@ -44,8 +44,8 @@ class ActorCritic(nn.Module):
     def distribution(self, obs: torch.Tensor):
         out = self.pi(obs)
         if self.discrete:
-            return Categorical(logits=out)
-        return Independent(Normal(out, self.log_std.exp()), 1)
+            return Categorical(logits=out, validate_args=False)
+        return Independent(Normal(out, self.log_std.exp(), validate_args=False), 1, validate_args=False)
 
     def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """(B,) log pi(a|s); discrete actions arrive as (B,) or (B, 1) floats."""
@@ -60,13 +60,28 @@ class ActorCritic(nn.Module):
     @torch.no_grad()
     def act(self, obs: np.ndarray, generator: torch.Generator | None = None) -> np.ndarray:
         """Sample actions for a (B, obs_dim) batch: (B,) ints or (B, action_dim) floats."""
-        dist = self.distribution(torch.as_tensor(obs, dtype=torch.float32))
+        return self.act_and_evaluate(obs, generator)[0]
+
+    @torch.no_grad()
+    def act_and_evaluate(self, obs: np.ndarray, generator: torch.Generator | None = None):
+        """One forward pass: sampled actions, their log-probs, V and V_c, each (B,) (actions (B, d) if continuous).
+
+        Written without torch.distributions objects: this runs once per collection step.
+        """
+        obs_t = torch.as_tensor(obs, dtype=torch.float32)
+        out = self.pi(obs_t)
         if self.discrete:
-            probs = dist.probs
-            return torch.multinomial(probs, 1, generator=generator).squeeze(-1).numpy()
-        mean, std = dist.base_dist.loc, dist.base_dist.scale
-        noise = torch.randn(mean.shape, generator=generator)
-        return (mean + std * noise).numpy()
+            log_probs = torch.log_softmax(out, dim=-1)
+            actions = torch.multinomial(log_probs.exp(), 1, generator=generator)
+            logp = log_probs.gather(1, actions).squeeze(-1)
+            actions = actions.squeeze(-1)
+        else:
+            std = self.log_std.exp()
+            noise = torch.randn(out.shape, generator=generator)
+            actions = out + std * noise
+            logp = (-0.5 * noise.pow(2) - self.log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
+        v, vc = self.values(obs_t)
+        return actions.numpy(), logp.double().numpy(), v.double().numpy(), vc.double().numpy()
 
     @torch.no_grad()
     def evaluate(self, obs: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

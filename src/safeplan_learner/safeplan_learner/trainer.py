@@ -99,7 +99,10 @@ class Trainer:
         if self.ac is not None:
             self.rollout.reset()
         for t in range(self.steps_per_env):
-            proposed = self.ac.act(obs, self.generator) if self.ac is not None else self.agent.act(obs)
+            if self.ac is not None:
+                proposed, logp, v, vc = self.ac.act_and_evaluate(obs, self.generator)
+            else:
+                proposed = self.agent.act(obs)
             executed = proposed.copy()
             if shielding:
                 for k in np.flatnonzero(costs >= self.shield.config.danger_threshold):
@@ -134,7 +137,9 @@ class Trainer:
                         next_obs[k], next_features[k], costs_next = o, info["feature"], info["cost"]
                 costs[k] = costs_next
             if self.ac is not None:
-                logp, v, vc = self.ac.evaluate(obs, executed)
+                replaced = np.flatnonzero(np.any((executed != proposed).reshape(n, -1), axis=1))
+                if replaced.size:  # behaviour log-prob of the executed action, under the current policy
+                    logp[replaced] = self.ac.evaluate(obs[replaced], executed[replaced])[0]
                 self.rollout.add(obs, executed, logp, rewards, step_costs, v, vc, terminated, truncated)
                 for k, final in final_obs.items():
                     if truncated[k]:

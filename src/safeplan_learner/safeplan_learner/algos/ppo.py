@@ -55,32 +55,33 @@ def fit_critics(ac: ActorCritic, optimizer, batch: RolloutBatch, epochs: int, mi
     return float(loss.detach())
 
 
-def ppo_policy_update(ac: ActorCritic, optimizer, batch: RolloutBatch, advantages: torch.Tensor, cfg: PPOConfig,
-                      generator: torch.Generator) -> dict:
-    """Clipped-surrogate passes over minibatches, stopping early when the KL passes target_kl."""
+def update(ac: ActorCritic, optimizers: dict, batch: RolloutBatch, cfg: PPOConfig, generator: torch.Generator,
+           advantages: torch.Tensor | None = None) -> dict:
+    """One PPO epoch update on ``advantages`` (default: the reward GAE).
+
+    Each minibatch takes one backward pass through the clipped surrogate plus both critics'
+    squared errors (CleanRL/SB3 style); passes stop early once the KL exceeds 1.5 * target_kl.
+    """
     n = batch.obs.shape[0]
-    advantages = normalise(advantages)
-    kl, passes, loss = 0.0, 0, torch.tensor(0.0)
+    advantages = normalise(batch.advantages if advantages is None else advantages)
+    parameters = ac.policy_parameters() + ac.critic_parameters()
+    kl, passes, pi_loss, vf_loss = 0.0, 0, torch.tensor(0.0), torch.tensor(0.0)
     for passes in range(1, cfg.update_epochs + 1):
         for index in torch.randperm(n, generator=generator).split(cfg.minibatch_size):
-            logp = ac.log_prob(batch.obs[index], batch.actions[index])
-            loss = ppo_clip_loss(logp, batch.logp[index], advantages[index], cfg.clip_ratio)
+            obs = batch.obs[index]
+            pi_loss = ppo_clip_loss(ac.log_prob(obs, batch.actions[index]), batch.logp[index], advantages[index], cfg.clip_ratio)
             if cfg.entropy_coef:
-                loss = loss - cfg.entropy_coef * ac.distribution(batch.obs[index]).entropy().mean()
-            optimizer.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(ac.policy_parameters(), cfg.max_grad_norm)
-            optimizer.step()
+                pi_loss = pi_loss - cfg.entropy_coef * ac.distribution(obs).entropy().mean()
+            v, vc = ac.values(obs)
+            vf_loss = ((v - batch.returns[index]) ** 2).mean() + ((vc - batch.cost_returns[index]) ** 2).mean()
+            for optimizer in optimizers.values():
+                optimizer.zero_grad()
+            (pi_loss + vf_loss).backward()
+            torch.nn.utils.clip_grad_norm_(parameters, cfg.max_grad_norm)
+            for optimizer in optimizers.values():
+                optimizer.step()
         with torch.no_grad():
             kl = float((batch.logp - ac.log_prob(batch.obs, batch.actions)).mean())
         if kl > 1.5 * cfg.target_kl:
             break
-    return {"pi_loss": float(loss.detach()), "kl": kl, "policy_passes": passes}
-
-
-def update(ac: ActorCritic, optimizers: dict, batch: RolloutBatch, cfg: PPOConfig, generator: torch.Generator,
-           advantages: torch.Tensor | None = None) -> dict:
-    """One PPO epoch update: policy on ``advantages`` (default: reward GAE), then both critics."""
-    stats = ppo_policy_update(ac, optimizers["pi"], batch, batch.advantages if advantages is None else advantages, cfg, generator)
-    stats["vf_loss"] = fit_critics(ac, optimizers["vf"], batch, cfg.update_epochs, cfg.minibatch_size, generator, cfg.max_grad_norm)
-    return stats
+    return {"pi_loss": float(pi_loss.detach()), "vf_loss": float(vf_loss.detach()), "kl": kl, "policy_passes": passes}
