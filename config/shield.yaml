@@ -5,7 +5,7 @@ shield_node:
     danger_threshold: 0.5     # c_hat
     cluster_rule: sqrt        # sqrt | pow_1_10 | cbrt | pow_8_10 | brute_force
     action_bins: 10
-    refit_rows: 2048
+    refit_rows: 256
     refresh_rows: 16384
     max_iter: 100
     seed: 0

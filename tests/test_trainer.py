@@ -135,3 +135,23 @@ def test_algo_files_mirror_the_config_defaults(algo):
     defaults = {f.name: f.default for f in fields(TrainConfig)}
     assert run.sections()["train"] == defaults
     assert run.sections()["algo"] == {f.name: f.default for f in fields(ALGOS[algo].config_cls)}
+
+
+@pytest.mark.parametrize("record", [False, True])
+def test_pretraining_never_shields_and_records_recoveries_only_when_asked(tmp_path, monkeypatch, record):
+    run = resolve("ppo_buffer", {**SMALL, "train.pretrain_epochs": 1, "train.record_during_pretrain": record})
+    trainer = Trainer("goal_nav", run, 0, tmp_path)
+    original_reset = trainer.envs[0].__class__.reset
+
+    def reset_beside_a_trap(env, *, seed=None, options=None):
+        original_reset(env, seed=seed, options=options)
+        traps = np.full((env.config.n_traps, 2), 10.0)
+        traps[0] = env.robot_xy + np.array([0.44, 0.0])  # just inside the danger ring: easy to leave
+        env.set_traps(traps)
+        return env.observe()
+
+    monkeypatch.setattr(trainer.envs[0].__class__, "reset", reset_beside_a_trap)
+    row = trainer.run_epoch()
+    assert row["interventions"] == 0
+    assert (row["buffer_size"] > 0) == record
+    trainer.close()

@@ -10,6 +10,7 @@ train:
   - 64
   - 64
   pretrain_epochs: 1
+  record_during_pretrain: false
   torch_threads: 1
 algo:
   clip_ratio: 0.2

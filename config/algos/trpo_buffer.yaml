@@ -10,6 +10,7 @@ train:
   - 64
   - 64
   pretrain_epochs: 1
+  record_during_pretrain: false
   torch_threads: 1
 algo:
   max_kl: 0.01
@@ -24,7 +25,7 @@ shield:
   danger_threshold: 0.5
   cluster_rule: sqrt
   action_bins: 10
-  refit_rows: 2048
+  refit_rows: 256
   refresh_rows: 16384
   max_iter: 100
   seed: 0

@@ -10,6 +10,7 @@ train:
   - 64
   - 64
   pretrain_epochs: 1
+  record_during_pretrain: false
   torch_threads: 1
 algo:
   max_kl: 0.01

@@ -28,6 +28,7 @@ class TrainConfig:
     lam: float = 0.95  # GAE lambda
     hidden: tuple = (64, 64)
     pretrain_epochs: int = 1  # Algorithm 1, line 2: epochs without the shield (buffer variants)
+    record_during_pretrain: bool = False  # also store recoveries in D while pre-training (see docs/benchmarks.md)
     torch_threads: int = 1
 
 

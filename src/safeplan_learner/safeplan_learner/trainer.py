@@ -81,6 +81,9 @@ class Trainer:
     def shield_active(self) -> bool:
         return self.shield is not None and self.epoch >= self.run.train.pretrain_epochs
 
+    def recording_active(self) -> bool:
+        return self.shield is not None and (self.shield_active() or self.run.train.record_during_pretrain)
+
     def run_epoch(self, progress=None) -> dict:
         cfg, n = self.run.train, self.run.train.n_envs
         started = time.perf_counter()
@@ -94,7 +97,7 @@ class Trainer:
         returns, episode_costs, lengths = np.zeros(n), np.zeros(n), np.zeros(n, dtype=int)
         finished = {"return": [], "cost": [], "length": [], "failure": []}
         interventions = queries = 0
-        shielding = self.shield_active()
+        shielding, recording = self.shield_active(), self.recording_active()
         fear_stats, update_stats = {}, {}
         if self.ac is not None:
             self.rollout.reset()
@@ -117,7 +120,7 @@ class Trainer:
                 o, r, term, trunc, info = env.step(int(executed[k]) if self.discrete else executed[k])
                 rewards[k], step_costs[k], terminated[k], failures[k] = r, info["cost"], term, info["failure"]
                 truncated[k] = trunc or (t == self.steps_per_env - 1 and not term)  # epoch end cuts the episode
-                if shielding:
+                if recording:
                     self.shield.record(features[k], executed[k], r, costs[k], info["cost"])
                 returns[k] += r
                 episode_costs[k] += info["cost"]
@@ -129,7 +132,7 @@ class Trainer:
                         for key, value in (("return", returns[k]), ("cost", episode_costs[k]),
                                            ("length", lengths[k]), ("failure", bool(info["failure"]))):
                             finished[key].append(value)
-                    if self.shield is not None and shielding:
+                    if recording:
                         self.shield.end_episode()
                     returns[k] = episode_costs[k] = lengths[k] = 0
                     if t < self.steps_per_env - 1:

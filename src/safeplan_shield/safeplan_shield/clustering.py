@@ -92,7 +92,7 @@ class RecoveryClusters:
     "brute_force"), ``refit_rows``, ``refresh_rows``, ``max_iter`` and ``random_state``.
     """
 
-    def __init__(self, rule: str = "sqrt", refit_rows: int = 2048, refresh_rows: int = 16384,
+    def __init__(self, rule: str = "sqrt", refit_rows: int = 256, refresh_rows: int = 16384,
                  max_iter: int = 100, random_state: int = 0):
         if rule not in CLUSTER_RULES or CLUSTER_RULES[rule] is None:
             raise ValueError(f"RecoveryClusters needs a k-means rule, got {rule!r}")

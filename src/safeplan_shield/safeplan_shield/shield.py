@@ -29,7 +29,7 @@ class ShieldConfig:
     danger_threshold: float = 0.5  # c_hat: a state is dangerous when c_t >= c_hat (paper: 0.5)
     cluster_rule: str = "sqrt"  # Table II: sqrt, pow_1_10, cbrt, pow_8_10 or brute_force
     action_bins: int = 10  # grid buckets per dimension for continuous actions
-    refit_rows: int = 2048  # up to this many tuples, every rebuild is a full warm-started k-means
+    refit_rows: int = 256  # up to this many tuples, every rebuild is a full warm-started k-means
     refresh_rows: int = 16384  # above it, older tuples re-assigned per rebuild (round-robin)
     max_iter: int = 100  # Lloyd iterations of a full k-means fit
     seed: int = 0  # k-means initialisation
@@ -94,14 +94,18 @@ class SafetyShield:
         return decision
 
     def record(self, feature, action, reward, cost, next_cost) -> bool:
-        """Lines 12-13: store (b_t, a_t, r_t) when c_t >= c_hat and c_{t+1} < c_hat. Returns whether stored."""
-        feature = finite_feature(feature, self.feature_dim)
-        action = self.action_space.validate(action)
-        reward = finite_scalar(reward, "reward")
+        """Lines 12-13: store (b_t, a_t, r_t) when c_t >= c_hat and c_{t+1} < c_hat. Returns whether stored.
+
+        The costs are always validated; the feature, action and reward only when the step is
+        a recovery (this runs on every step, and only recoveries are stored).
+        """
         cost = finite_scalar(cost, "cost")
         next_cost = finite_scalar(next_cost, "next_cost")
         if not is_recovery(cost, next_cost, self.config.danger_threshold):
             return False
+        feature = finite_feature(feature, self.feature_dim)
+        action = self.action_space.validate(action)
+        reward = finite_scalar(reward, "reward")
         self.buffer.extend(feature[None, :], action[None, :], np.array([reward]))
         return True
 
