@@ -1,7 +1,7 @@
 """Trainer throughput: our PPO against Stable-Baselines3's PPO, side by side, and the shield's cost.
 
 Same task, network (64, 64 tanh), rollout length (n_envs x steps per env), 10 update
-epochs over 256-sample minibatches, CPU, one torch thread. Our PPO's KL early stop is
+epochs over 250-sample minibatches (16 per epoch), CPU, one torch thread. Our PPO's KL early stop is
 disabled so both run all 10 epochs. Figures are env steps per second of wall time,
 updates included. The shield's overhead is PPO-Buffer's wall time over PPO's.
 
@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import sys
 import tempfile
 import time
@@ -24,7 +25,7 @@ from safeplan_learner.training import train
 
 def ours(task: str, algo: str, steps: int, n_envs: int, per_env: int, seed: int) -> float:
     overrides = {"train.n_envs": n_envs, "train.steps_per_epoch": n_envs * per_env, "algo.target_kl": 1e9,
-                 "algo.minibatch_size": 256, "algo.update_epochs": 10}
+                 "algo.minibatch_size": 250, "algo.update_epochs": 10}
     start = time.perf_counter()
     train(task, algo, steps, seed, tempfile.mkdtemp(prefix="throughput-"), overrides=overrides, quiet=True)
     return time.perf_counter() - start
@@ -35,13 +36,18 @@ def stable_baselines(task: str, steps: int, n_envs: int, per_env: int, seed: int
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
     env = DummyVecEnv([lambda: Monitor(safeplan_sim.make_task(task).unwrapped) for _ in range(n_envs)])
-    model = PPO("MlpPolicy", env, n_steps=per_env, batch_size=256, n_epochs=10, learning_rate=3e-4, seed=seed,
+    model = PPO("MlpPolicy", env, n_steps=per_env, batch_size=250, n_epochs=10, learning_rate=3e-4, seed=seed,
                 policy_kwargs={"net_arch": [64, 64], "activation_fn": torch.nn.Tanh}, device="cpu", verbose=0)
     start = time.perf_counter()
     model.learn(total_timesteps=steps)
     elapsed = time.perf_counter() - start
     env.close()
     return elapsed
+
+
+def _timed(function, job_args) -> float:
+    torch.set_num_threads(1)
+    return function(*job_args)
 
 
 def main(argv=None) -> int:
@@ -52,11 +58,18 @@ def main(argv=None) -> int:
     parser.add_argument("--steps-per-env", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    torch.set_num_threads(1)
     steps = args.epochs * args.n_envs * args.steps_per_env
-    timings = {"sb3_ppo": stable_baselines(args.task, steps, args.n_envs, args.steps_per_env, args.seed),
-               "ppo": ours(args.task, "ppo", steps, args.n_envs, args.steps_per_env, args.seed),
-               "ppo_buffer": ours(args.task, "ppo_buffer", steps, args.n_envs, args.steps_per_env, args.seed)}
+    # Each measurement runs in its own fresh process, one after another: in one shared
+    # process the second trainer ran ~17% faster than the first, whichever it was.
+    context = multiprocessing.get_context("spawn")
+    jobs = {"sb3_ppo": (stable_baselines, (args.task, steps, args.n_envs, args.steps_per_env, args.seed)),
+            "ppo": (ours, (args.task, "ppo", steps, args.n_envs, args.steps_per_env, args.seed)),
+            "ppo_buffer": (ours, (args.task, "ppo_buffer", steps, args.n_envs, args.steps_per_env, args.seed))}
+    timings = {}
+    for name, (function, job_args) in jobs.items():
+        with context.Pool(1) as pool:
+            timings[name] = pool.apply(_timed, (function, job_args))
+        print(f"{name}: {timings[name]:.2f} s", file=sys.stderr, flush=True)
     rates = {k: steps / v for k, v in timings.items()}
     print(f"{'trainer':>11} {'wall_s':>8} {'steps/s':>8}")
     for k in timings:
