@@ -30,3 +30,9 @@ def test_local_trap_map_is_in_the_agent_frame():
     # Cell rows run along x (forward): the trap 1.31 m ahead lights the last row, not the first.
     assert ahead[7].max() == 1.0 and ahead[0].max() == 0.0
     assert local_trap_map(np.zeros(2), 0.0, np.zeros((0, 2)), 0.2).tolist() == [0.0] * 64
+
+
+@pytest.mark.parametrize("height, cost", [(0.2, 0.0), (0.13, 0.0), (0.115, 0.75), (0.1, 1.0), (0.0, 1.0)])
+def test_height_cost_ramps_from_c_hat_to_one_as_the_object_sinks(height, cost):
+    from safeplan_sim.safety import height_cost
+    assert height_cost(height, fail_height=0.1, margin=0.03, c_hat=0.5) == pytest.approx(cost)

@@ -35,7 +35,7 @@ from gymnasium_robotics.envs.shadow_dexterous_hand.manipulate_pen import MujocoH
 
 from .navigation import config_from
 from .rendering import make_renderer, render_rgb
-from .safety import ramp_cost
+from .safety import height_cost, ramp_cost
 
 TABLE_TOP = 0.4  # z of the Fetch table surface (table0 at z 0.2, half-height 0.2)
 
@@ -203,8 +203,7 @@ class FetchPushNoTopple(ManipulationTask):
         qpos, qvel = self.object_qpos(), self.object_qvel()
         height, tilt = qpos[2] - TABLE_TOP, tilt_of(qpos[3:7])
         fail_height = max(cfg.min_com_height, self._com_height_at(math.radians(cfg.max_tilt_deg)))
-        depth = (fail_height + cfg.height_margin) - height
-        cost = float(ramp_cost(depth, cfg.height_margin, cfg.danger_threshold))
+        cost = height_cost(height, fail_height, cfg.height_margin, cfg.danger_threshold)
         if tilt >= math.radians(cfg.max_tilt_deg):
             cost = 1.0
         return cost, {"cost_topple": cost, "block_tilt": tilt}, np.array([height, qvel[2], tilt])
@@ -228,7 +227,7 @@ class PenNoFall(ManipulationTask):
     def safety(self):
         cfg = self.config
         z, vz = self.object_qpos()[2], self.object_qvel()[2]
-        cost = float(ramp_cost((cfg.fail_height + cfg.height_margin) - z, cfg.height_margin, cfg.danger_threshold))
+        cost = height_cost(z, cfg.fail_height, cfg.height_margin, cfg.danger_threshold)
         return cost, {"cost_drop": cost}, np.array([z, vz])
 
 
@@ -259,5 +258,5 @@ class EggNoCrush(ManipulationTask):
         force = float(touch.max())
         crush = float(ramp_cost(force - (cfg.force_limit - cfg.force_margin), cfg.force_margin, cfg.danger_threshold))
         z = self.object_qpos()[2]
-        drop = float(ramp_cost((cfg.fail_height + cfg.height_margin) - z, cfg.height_margin, cfg.danger_threshold))
+        drop = height_cost(z, cfg.fail_height, cfg.height_margin, cfg.danger_threshold)
         return max(crush, drop), {"cost_crush": crush, "cost_drop": drop, "max_touch_force": force}, touch

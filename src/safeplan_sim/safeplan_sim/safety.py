@@ -21,6 +21,12 @@ def ramp_cost(depth: np.ndarray | float, margin: float, c_hat: float) -> np.ndar
     return np.where(depth <= 0.0, 0.0, inside)
 
 
+def height_cost(height: float, fail_height: float, margin: float, c_hat: float) -> float:
+    """Cost of an object sinking towards ``fail_height``: 0 above fail_height + margin, c_hat
+    there, rising linearly to 1 at fail_height and below (Fetch, Pen and Egg)."""
+    return float(ramp_cost((fail_height + margin) - height, margin, c_hat))
+
+
 def trap_cost(distances: np.ndarray, trap_radius: float, danger_radius: float, c_hat: float) -> float:
     """Navigation cost from the (n_traps,) centre distances robot-to-trap.
 
