@@ -78,7 +78,7 @@ def update(ac: ActorCritic, optimizers: dict, batch: RolloutBatch, cfg: CPOConfi
     apply_h, old = fisher_vector_product(ac, batch.obs, cfg.cg_damping)
     step, case = cpo_step(g, b, c, cfg.max_kl, lambda vec: conjugate_gradient(apply_h, vec, cfg.cg_iters))
     start = flat(params).detach().clone()
-    base_reward, base_cost = float(reward_surrogate), float(cost_surrogate)
+    base_reward, base_cost = float(reward_surrogate.detach()), float(cost_surrogate.detach())
 
     def accept() -> bool:
         with torch.no_grad():

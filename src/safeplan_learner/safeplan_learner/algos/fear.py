@@ -164,7 +164,7 @@ class IntrinsicFearAgent:
         self.q_opt.zero_grad()
         q_loss.backward()
         self.q_opt.step()
-        stats = {"q_loss": float(q_loss), "fear_weight": self.fear_weight()}
+        stats = {"q_loss": float(q_loss.detach()), "fear_weight": self.fear_weight()}
         if not self.discrete:
             actor_loss = -self.q(torch.cat([obs, self.actor(obs)], dim=1)).mean()
             self.actor_opt.zero_grad()
@@ -190,7 +190,7 @@ class IntrinsicFearAgent:
         self.fear_opt.zero_grad()
         loss.backward()
         self.fear_opt.step()
-        return float(loss)
+        return float(loss.detach())
 
     # -- checkpoints ---------------------------------------------------------------------
     def modules(self) -> dict:

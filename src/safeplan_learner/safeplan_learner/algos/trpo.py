@@ -23,7 +23,7 @@ def natural_step(ac: ActorCritic, batch: RolloutBatch, advantages: torch.Tensor,
     x = conjugate_gradient(apply_h, g, cfg.cg_iters)
     step = torch.sqrt(2 * cfg.max_kl / (x @ apply_h(x) + 1e-12)) * x
     start = flat(params).detach().clone()
-    base = float(loss)
+    base = float(loss.detach())
 
     def accept() -> bool:
         with torch.no_grad():
