@@ -80,3 +80,24 @@ def test_safeplan_command_is_installed_and_answers(workspace):
     result = subprocess.run([str(ros2_run_path(env, "safeplan_learner", "safeplan")), "--help"],
                             env=env, capture_output=True, text=True, timeout=60)
     assert result.returncode == 0 and "bench-shield" in result.stdout
+
+
+def test_sim_node_starts_from_the_ros2_run_location_and_stops_on_sigint(workspace):
+    env = sourced_env(workspace)
+    executable = ros2_run_path(env, "safeplan_sim", "sim_node")
+    assert executable.is_file() and os.access(executable, os.X_OK)
+    process = subprocess.Popen([str(executable), "--ros-args", "-p", "task:=survival_nav"],
+                               env={**env, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": os.environ["ROS_DOMAIN_ID"]},
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = []
+        deadline = time.monotonic() + 60
+        while not any("sim ready" in line for line in lines):
+            assert time.monotonic() < deadline and process.poll() is None, "".join(lines)
+            lines.append(process.stdout.readline())
+        process.send_signal(signal.SIGINT)
+        output, _ = process.communicate(timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 0, "".join(lines) + output

@@ -236,3 +236,11 @@ def test_fast_observation_matches_the_reference_safety_functions(envs, name):
         np.testing.assert_allclose(info["feature"], local_trap_map(robot, yaw, env.traps_xy, cfg.trap_size), atol=1e-9)
         distances = np.linalg.norm(env.traps_xy - robot, axis=1)
         assert info["cost"] == pytest.approx(trap_cost(distances, cfg.trap_size, cfg.danger_radius, cfg.danger_threshold))
+
+
+def test_episode_length_overrides_reach_the_env_itself():
+    env = safeplan_sim.make_task("goal_nav", max_episode_steps=3)
+    assert env.unwrapped.config.max_episode_steps == 3 and env.spec.max_episode_steps == 3
+    env.reset(seed=0)
+    flags = [env.unwrapped.step(0)[3] for _ in range(3)]
+    assert flags == [False, False, True]

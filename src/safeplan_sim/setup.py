@@ -22,5 +22,6 @@ setup(
     description="MuJoCo safety tasks of safeplan with continuous cost and safety features.",
     license="Apache-2.0",
     entry_points={"console_scripts": [
+        "sim_node = safeplan_sim.sim_node:main",
     ]},
 )

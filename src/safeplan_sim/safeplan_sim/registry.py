@@ -67,9 +67,19 @@ def task_parameters(name: str) -> dict:
 
 
 def make_task(name: str, render_mode=None, **overrides) -> gym.Env:
-    """Make a task by short name or id, with its parameter file and keyword overrides applied."""
+    """Make a task by short name or id, with its parameter file and keyword overrides applied.
+
+    The parameters are resolved into the task's config dataclass here and passed whole:
+    handing ``max_episode_steps`` to ``gym.make`` directly would only set its TimeLimit
+    wrapper and never reach the env (or ``env.unwrapped``).
+    """
+    from gymnasium.envs.registration import load_env_creator
+
+    from .navigation import config_from
     short = short_name(name)
     register_tasks()
     params = task_parameters(short)
     params.update(overrides)
-    return gym.make(TASKS[short][0], render_mode=render_mode, **params)
+    task_id, entry_point = TASKS[short]
+    config = config_from(load_env_creator(entry_point).config_cls, None, params)
+    return gym.make(task_id, render_mode=render_mode, config=config, max_episode_steps=config.max_episode_steps)

@@ -1,0 +1,113 @@
+"""ROS 2 sim node: thin glue over LockstepSim (no task logic lives here).
+
+Publishes ``step`` (std_msgs/Float64MultiArray, safeplan_shield wire layout), takes
+``executed_action`` (same layout as the shield's output), offers ``~/reset``
+(std_srvs/Trigger) and reports safe-default actions on ``/diagnostics``. Episodes
+start once something subscribes to ``step``; from then on a copy that gets no valid
+action within ``action_timeout`` seconds gets the task's safe default action.
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
+
+from safeplan_shield.ros_env import keep_dds_local
+from safeplan_shield.wire import pack_step, unpack_action
+
+from .lockstep import LockstepSim
+
+
+class SimNode(Node):
+    def __init__(self, **node_options):
+        super().__init__("sim_node", **node_options)
+        for name, default, text, read_only in (
+                ("task", "goal_nav", "task short name or id", True), ("seed", 0, "run seed", True),
+                ("copies", 1, "vectorised copies K", True),
+                ("action_timeout", 0.5, "seconds to wait for an action before the safe default", False)):
+            self.declare_parameter(name, default, ParameterDescriptor(description=text, read_only=read_only))
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.sim = LockstepSim(self.get_parameter("task").value, self.get_parameter("copies").value,
+                               self.get_parameter("seed").value)
+        self._step_pub = self.create_publisher(Float64MultiArray, "step", 10)
+        self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_subscription(Float64MultiArray, "executed_action", self._on_action, 10)
+        self.create_service(Trigger, "~/reset", self._on_reset)
+        self._published_at = [None] * self.sim.copies
+        self.create_timer(0.005, self._tick)
+        self.get_logger().info(f"sim ready: {self.get_parameter('task').value} x {self.sim.copies}")
+
+    def _on_set_parameters(self, parameters) -> SetParametersResult:
+        for p in parameters:
+            if p.name == "action_timeout" and not (isinstance(p.value, float) and p.value > 0):
+                return SetParametersResult(successful=False, reason=f"action_timeout must be a float > 0, got {p.value!r}")
+        return SetParametersResult(successful=True)
+
+    def _publish(self, records) -> None:
+        for record in records:
+            self._step_pub.publish(Float64MultiArray(data=pack_step(record).tolist()))
+            self._published_at[self.sim.copy_of(record.episode)] = time.monotonic()
+
+    def _tick(self) -> None:
+        if self.sim.current[0] is None:
+            if self._step_pub.get_subscription_count():
+                self._publish(self.sim.reset())
+            return
+        timeout = self.get_parameter("action_timeout").value
+        for k, stamp in enumerate(self._published_at):
+            if stamp is not None and time.monotonic() - stamp > timeout:
+                self._publish(self.sim.apply_default(k))
+                self._report_default(k)
+
+    def _report_default(self, k: int) -> None:
+        status = DiagnosticStatus(level=DiagnosticStatus.WARN, name="sim_node: safe default action",
+                                  message=f"no valid action for copy {k} in time; applied the safe default",
+                                  values=[KeyValue(key="defaults_applied", value=str(self.sim.defaults_applied)),
+                                          KeyValue(key="dropped", value=str(self.sim.dropped))])
+        self._diagnostics.publish(DiagnosticArray(status=[status]))
+
+    def _on_action(self, msg: Float64MultiArray) -> None:
+        try:
+            record = unpack_action(msg.data, self.sim.action_dim)
+        except ValueError:
+            self.sim.dropped["malformed"] += 1
+            return
+        records = self.sim.apply(record)
+        if records is not None:
+            self._publish(records)
+
+    def _on_reset(self, request, response):
+        self._publish(self.sim.reset())
+        response.success, response.message = True, f"reset {self.sim.copies} copies"
+        return response
+
+
+def main(args=None) -> int:
+    keep_dds_local()
+    rclpy.init(args=args)
+    try:
+        node = SimNode()
+    except ValueError as error:
+        print(f"sim_node: {error}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.sim.close()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

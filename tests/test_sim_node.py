@@ -1,0 +1,87 @@
+"""The sim node over rclpy, in-process (DDS on localhost, per-run domain: see conftest)."""
+import time
+
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from std_msgs.msg import Float64MultiArray  # noqa: E402
+from std_srvs.srv import Trigger  # noqa: E402
+
+from safeplan_shield.wire import ActionRecord, pack_action, unpack_step  # noqa: E402
+from safeplan_sim.sim_node import SimNode  # noqa: E402
+
+
+@pytest.fixture
+def graph():
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    nodes, executor = [], SingleThreadedExecutor(context=context)
+
+    def add(node):
+        nodes.append(node)
+        executor.add_node(node)
+        return node
+
+    def spin_until(condition, timeout=15.0):
+        deadline = time.monotonic() + timeout
+        while not condition():
+            assert time.monotonic() < deadline, "timed out waiting on the ROS graph"
+            executor.spin_once(timeout_sec=0.02)
+
+    yield context, add, spin_until
+    executor.shutdown()
+    for node in nodes:
+        node.destroy_node()
+    rclpy.try_shutdown(context=context)
+
+
+def sim(context, **parameters):
+    return SimNode(context=context, parameter_overrides=[Parameter(k, value=v) for k, v in parameters.items()])
+
+
+def test_sim_steps_once_per_executed_action_and_resets_on_request(graph):
+    context, add, spin_until = graph
+    node = add(sim(context, task="goal_nav", copies=2, action_timeout=30.0))
+    peer = add(rclpy.create_node("policy", context=context))
+    actions = peer.create_publisher(Float64MultiArray, "executed_action", 10)
+    seen = []
+
+    def answer(msg):
+        record = unpack_step(msg.data, 64)
+        seen.append((record.episode, record.step))
+        if not (record.terminated or record.truncated) and record.step < 3:
+            actions.publish(Float64MultiArray(data=pack_action(ActionRecord(record.episode, record.step, [1.0])).tolist()))
+
+    peer.create_subscription(Float64MultiArray, "step", answer, 10)
+    spin_until(lambda: {(0, 3), (1, 3)} <= set(seen))
+    assert node.sim.defaults_applied == 0 and node.sim.current[0].step == 3
+    client = peer.create_client(Trigger, "/sim_node/reset")
+    spin_until(client.service_is_ready)
+    future = client.call_async(Trigger.Request())
+    spin_until(future.done)
+    assert future.result().success
+    spin_until(lambda: (2, 0) in seen and (3, 0) in seen)
+
+
+def test_a_missing_action_gets_the_safe_default_and_a_diagnostic(graph):
+    context, add, spin_until = graph
+    node = add(sim(context, task="goal_nav", action_timeout=0.05))
+    peer = add(rclpy.create_node("watcher", context=context))
+    steps, diagnostics = [], []
+    peer.create_subscription(Float64MultiArray, "step", lambda m: steps.append(unpack_step(m.data, 64)), 10)
+    peer.create_subscription(DiagnosticArray, "/diagnostics", diagnostics.append, 10)
+    spin_until(lambda: len(steps) >= 3 and diagnostics)
+    assert node.sim.defaults_applied >= 2
+    assert diagnostics[0].status[0].name == "sim_node: safe default action"
+
+
+def test_bad_action_timeout_is_rejected_and_the_old_value_kept(graph):
+    context, add, _ = graph
+    node = add(sim(context, task="goal_nav"))
+    result = node.set_parameters([Parameter("action_timeout", value=-1.0)])[0]
+    assert not result.successful and "action_timeout must be a float > 0" in result.reason
+    assert node.get_parameter("action_timeout").value == 0.5
+    assert not node.set_parameters([Parameter("task", value="pen")])[0].successful  # read-only
