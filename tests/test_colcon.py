@@ -47,6 +47,9 @@ def test_every_package_is_indexed_with_its_manifest(workspace):
     assert (workspace / "safeplan_shield/share/safeplan_shield/config/shield.yaml").is_file()
     assert len(list((workspace / "safeplan_sim/share/safeplan_sim/config/tasks").glob("*.yaml"))) == 6
     assert list(workspace.glob("safeplan_sim/lib/python3*/site-packages/safeplan_sim/assets/point_arena.xml"))
+    for package, executable in (("safeplan_sim", "recorder_node"), ("safeplan_sim", "sim_node"),
+                                ("safeplan_shield", "shield_node"), ("safeplan_learner", "safeplan")):
+        assert os.access(ros2_run_path(env, package, executable), os.X_OK), executable
 
 
 def test_shield_node_starts_from_the_ros2_run_location_and_stops_on_sigint(workspace, tmp_path):

@@ -85,3 +85,19 @@ def test_bad_action_timeout_is_rejected_and_the_old_value_kept(graph):
     assert not result.successful and "action_timeout must be a float > 0" in result.reason
     assert node.get_parameter("action_timeout").value == 0.5
     assert not node.set_parameters([Parameter("task", value="pen")])[0].successful  # read-only
+
+
+def test_recorder_node_writes_one_mcap_per_episode_from_a_live_sim(graph, tmp_path):
+    from safeplan_sim.mcap_io import read_episode
+    from safeplan_sim.recorder_node import RecorderNode
+    context, add, spin_until = graph
+    recorder = add(RecorderNode(context=context, parameter_overrides=[Parameter("folder", value=str(tmp_path)),
+                                                                       Parameter("task", value="goal_nav")]))
+    node = add(sim(context, task="goal_nav", action_timeout=0.02))  # safe defaults drive the episode
+    node.sim.envs[0].config.max_episode_steps = 4
+    spin_until(lambda: recorder.recorder.finished)
+    files = recorder.recorder.close_all()
+    metadata, messages = read_episode(files[0])
+    steps = [m for m in messages if m.topic == "/step"]
+    assert [int(m.data.data[1]) for m in steps] == [0, 1, 2, 3, 4] and steps[-1].data.data[5] == 1.0
+    assert metadata["custom_data"]["task"] == "goal_nav"

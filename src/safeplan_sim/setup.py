@@ -23,5 +23,6 @@ setup(
     license="Apache-2.0",
     entry_points={"console_scripts": [
         "sim_node = safeplan_sim.sim_node:main",
+        "recorder_node = safeplan_sim.recorder_node:main",
     ]},
 )
