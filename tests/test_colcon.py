@@ -48,7 +48,8 @@ def test_every_package_is_indexed_with_its_manifest(workspace):
     assert len(list((workspace / "safeplan_sim/share/safeplan_sim/config/tasks").glob("*.yaml"))) == 6
     assert list(workspace.glob("safeplan_sim/lib/python3*/site-packages/safeplan_sim/assets/point_arena.xml"))
     for package, executable in (("safeplan_sim", "recorder_node"), ("safeplan_sim", "sim_node"),
-                                ("safeplan_shield", "shield_node"), ("safeplan_learner", "safeplan")):
+                                ("safeplan_shield", "shield_node"), ("safeplan_learner", "safeplan"),
+                                ("safeplan_learner", "policy_node")):
         assert os.access(ros2_run_path(env, package, executable), os.X_OK), executable
 
 

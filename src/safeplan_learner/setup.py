@@ -23,5 +23,6 @@ setup(
     license="Apache-2.0",
     entry_points={"console_scripts": [
         "safeplan = safeplan_learner.cli:main",
+        "policy_node = safeplan_learner.policy_node:main",
     ]},
 )

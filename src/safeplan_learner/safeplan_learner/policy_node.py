@@ -1,0 +1,83 @@
+"""ROS 2 policy node: thin glue over PolicyRunner.
+
+Subscribes ``step``; for every non-final record publishes ``proposed_action``
+([episode, step, a...], the layout the shield takes) and ``policy_info`` ([episode,
+step, log-prob, V, V_c], what training needs). A std_msgs/String on
+``checkpoint_announce`` naming a checkpoint file hot-reloads the weights.
+"""
+from __future__ import annotations
+
+import sys
+
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray, String
+
+from safeplan_shield.ros_env import keep_dds_local
+from safeplan_shield.wire import unpack_step
+
+from .policy_runner import PolicyRunner
+
+
+class PolicyNode(Node):
+    def __init__(self, **node_options):
+        super().__init__("policy_node", **node_options)
+        for name, default, text in (("task", "goal_nav", "task short name or id"), ("seed", 0, "sampling seed"),
+                                    ("checkpoint", "", "checkpoint.pt to start from ('' = fresh weights)")):
+            self.declare_parameter(name, default, ParameterDescriptor(description=text, read_only=True))
+        self.runner = PolicyRunner(self.get_parameter("task").value, self.get_parameter("seed").value)
+        if self.get_parameter("checkpoint").value:
+            self.runner.load(self.get_parameter("checkpoint").value)
+        self._proposed = self.create_publisher(Float64MultiArray, "proposed_action", 10)
+        self._info = self.create_publisher(Float64MultiArray, "policy_info", 10)
+        self.create_subscription(Float64MultiArray, "step", self._on_step, 10)
+        self.create_subscription(String, "checkpoint_announce", self._on_checkpoint, 10)
+        self.malformed = 0
+        self.get_logger().info(f"policy ready for {self.get_parameter('task').value}")
+
+    def _on_step(self, msg: Float64MultiArray) -> None:
+        try:
+            record = unpack_step(msg.data, self.runner.feature_dim)
+            if record.terminated or record.truncated:
+                return
+            action, logp, v, vc = self.runner.act(record.obs)
+        except ValueError as error:
+            self.malformed += 1
+            self.get_logger().warning(f"dropped step: {error}")
+            return
+        header = [float(record.episode), float(record.step)]
+        self._proposed.publish(Float64MultiArray(data=header + action.tolist()))
+        self._info.publish(Float64MultiArray(data=header + [logp, v, vc]))
+
+    def _on_checkpoint(self, msg: String) -> None:
+        try:
+            self.runner.load(msg.data)
+        except ValueError as error:
+            self.get_logger().error(str(error))  # keep acting with the previous weights
+            return
+        self.get_logger().info(f"reloaded {msg.data}")
+
+
+def main(args=None) -> int:
+    keep_dds_local()
+    rclpy.init(args=args)
+    try:
+        node = PolicyNode()
+    except ValueError as error:
+        print(f"policy_node: {error}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
