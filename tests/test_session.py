@@ -30,12 +30,16 @@ def test_a_recovery_is_stored_with_the_next_steps_reward():
 def test_stale_duplicate_and_malformed_actions_are_dropped_and_counted():
     session = new_session()
     session.on_step(step(0, 0, cost=0.9))
-    assert session.on_action(act(0, 1, 1)) is None  # answers a step that has not happened
-    assert session.on_action(act(1, 0, 1)) is None  # another episode
+    assert session.on_action(act(0, 1, 1)) is None  # answers a step that has not happened: held
+    assert session.on_action(act(1, 0, 1)) is None  # a later episode: held too
     assert session.on_action(act(0, 0, 7)) is None  # outside Discrete(3)
     assert session.on_action(act(0, 0, 1)) is not None
     assert session.on_action(act(0, 0, 0)) is None  # second answer to the same step
-    assert session.dropped == {"stale": 2, "duplicate": 1, "malformed": 1}
+    assert session.dropped == {"stale": 0, "duplicate": 1, "malformed": 1} and set(session.early) == {(0, 1), (1, 0)}
+    session.on_step(step(0, 1, cost=0.9))
+    assert session.take_early_action().step == 1
+    assert session.on_action(act(0, 0, 1)) is None  # an older step: stale
+    assert session.dropped == {"stale": 1, "duplicate": 1, "malformed": 1}
 
 
 def test_episode_end_rebuilds_and_the_final_step_takes_no_action():
@@ -70,3 +74,25 @@ def test_wire_round_trip_and_malformed_layouts():
         except ValueError:
             continue
         raise AssertionError(f"{bad} was accepted")
+
+
+def test_an_action_that_overtakes_its_step_is_held_and_answered_when_the_step_arrives():
+    session = new_session()
+    assert session.on_action(act(0, 0, 2)) is None  # no step seen yet: held, not stale
+    session.on_step(step(0, 0, cost=0.1))
+    executed = session.take_early_action()
+    assert executed.action_row.tolist() == [2.0] and executed.proposed.tolist() == [2.0]
+    assert session.on_action(act(0, 1, 1)) is None  # ahead again: held
+    session.on_step(step(0, 1, cost=0.1))
+    assert session.take_early_action().step == 1 and session.dropped == {"stale": 0, "duplicate": 0, "malformed": 0}
+
+
+def test_held_actions_are_bounded_and_outdated_ones_count_as_stale():
+    session = new_session()
+    session.on_step(step(0, 0, cost=0.1))
+    for index in range(1, 1 + session.MAX_EARLY + 3):
+        session.on_action(act(0, index, 1))
+    assert len(session.early) == session.MAX_EARLY and session.dropped["stale"] == 3
+    session.on_step(step(1, 0, cost=0.1))  # a new episode: every held action of episode 0 is outdated
+    assert session.take_early_action() is None and not session.early
+    assert session.dropped["stale"] == 3 + session.MAX_EARLY

@@ -93,7 +93,8 @@ def test_malformed_and_stale_actions_never_reach_the_output(ros_context):
         harness.send_action([0, 0, 1])
         harness.spin_until(lambda: harness.executed)
         assert harness.executed == [[0.0, 0.0, 1.0]]
-        assert harness.shield.session.dropped == {"stale": 1, "duplicate": 0, "malformed": 4}
+        assert harness.shield.session.dropped == {"stale": 0, "duplicate": 0, "malformed": 4}
+        assert set(harness.shield.session.early) == {(0, 3)}  # a future step's action is held, never applied
     finally:
         harness.close()
 

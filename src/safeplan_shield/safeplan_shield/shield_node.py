@@ -124,6 +124,9 @@ class ShieldNode(Node):
         every = self._value("save_every_episodes")
         if ended and every and self.session.episodes_finished % every == 0:
             self.save_buffer()
+        early = self.session.take_early_action()
+        if early is not None:
+            self._publish(early)
 
     def _on_action(self, msg: Float64MultiArray) -> None:
         try:
@@ -132,14 +135,16 @@ class ShieldNode(Node):
             self.session.dropped["malformed"] += 1
             return
         executed = self.session.on_action(record)
-        if executed is None:
-            return
+        if executed is not None:
+            self._publish(executed)
+
+    def _publish(self, executed) -> None:
         self._executed_pub.publish(Float64MultiArray(data=pack_action(ActionRecord(executed.episode, executed.step, executed.action_row)).tolist()))
         decision = executed.decision
         self._intervention_pub.publish(String(data=json.dumps({
             "episode": executed.episode, "step": executed.step, "reason": decision.reason.value,
             "cluster": decision.cluster, "candidates": decision.candidates,
-            "proposed": record.action.tolist(), "executed": executed.action_row.tolist()})))
+            "proposed": executed.proposed.tolist(), "executed": executed.action_row.tolist()})))
 
 
 def main(args=None) -> int:
