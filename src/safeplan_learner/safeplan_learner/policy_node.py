@@ -9,13 +9,11 @@ from __future__ import annotations
 
 import sys
 
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 
-from safeplan_shield.ros_env import keep_dds_local
+from safeplan_shield.node_main import run_node
 from safeplan_shield.wire import unpack_step
 
 from .policy_runner import PolicyRunner
@@ -61,23 +59,7 @@ class PolicyNode(Node):
 
 
 def main(args=None) -> int:
-    keep_dds_local()
-    rclpy.init(args=args)
-    try:
-        node = PolicyNode()
-    except ValueError as error:
-        print(f"policy_node: {error}", file=sys.stderr)
-        rclpy.try_shutdown()
-        return 2
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
-
+    return run_node(PolicyNode, "policy_node", args)
 
 if __name__ == "__main__":
     sys.exit(main())

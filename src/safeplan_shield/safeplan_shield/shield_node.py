@@ -11,15 +11,12 @@ import sys
 from dataclasses import fields
 from pathlib import Path
 
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 
 from .actions import DiscreteActions, GridActions
-from .persistence import BufferFileError
-from .ros_env import keep_dds_local
+from .node_main import run_node
 from .session import ShieldSession
 from .shield import SafetyShield, ShieldConfig
 from .wire import ActionRecord, pack_action, unpack_action, unpack_step
@@ -148,24 +145,7 @@ class ShieldNode(Node):
 
 
 def main(args=None) -> int:
-    keep_dds_local()
-    rclpy.init(args=args)
-    try:
-        node = ShieldNode()
-    except (ValueError, BufferFileError) as error:
-        print(f"shield_node: {error}", file=sys.stderr)
-        rclpy.try_shutdown()
-        return 2
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.save_buffer()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
-
+    return run_node(ShieldNode, "shield_node", args, on_shutdown=lambda node: node.save_buffer())
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -8,13 +8,12 @@ from __future__ import annotations
 
 import sys
 
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 
-from safeplan_shield.ros_env import keep_dds_local
+
+from safeplan_shield.node_main import run_node
 
 from .recorder import TOPIC_TYPES, EpisodeRecorder
 
@@ -40,21 +39,13 @@ class RecorderNode(Node):
         return self.get_clock().now().nanoseconds
 
 
-def main(args=None) -> int:
-    keep_dds_local()
-    rclpy.init(args=args)
-    node = RecorderNode()
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        files = node.recorder.close_all()
-        print(f"recorder_node: {len(files)} episode files in {node.recorder.folder}", file=sys.stderr)
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+def _finish(node) -> None:
+    files = node.recorder.close_all()
+    print(f"recorder_node: {len(files)} episode files in {node.recorder.folder}", file=sys.stderr)
 
+
+def main(args=None) -> int:
+    return run_node(RecorderNode, "recorder_node", args, on_shutdown=_finish)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -11,15 +11,13 @@ from __future__ import annotations
 import sys
 import time
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
-from safeplan_shield.ros_env import keep_dds_local
+from safeplan_shield.node_main import run_node
 from safeplan_shield.wire import pack_step, unpack_action
 
 from .lockstep import LockstepSim
@@ -90,24 +88,7 @@ class SimNode(Node):
 
 
 def main(args=None) -> int:
-    keep_dds_local()
-    rclpy.init(args=args)
-    try:
-        node = SimNode()
-    except ValueError as error:
-        print(f"sim_node: {error}", file=sys.stderr)
-        rclpy.try_shutdown()
-        return 2
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.sim.close()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
-
+    return run_node(SimNode, "sim_node", args, on_shutdown=lambda node: node.sim.close())
 
 if __name__ == "__main__":
     sys.exit(main())
