@@ -1,5 +1,4 @@
 """Learner core: GAE, PPO's objective, the Lagrange multiplier, the CPO step, the trainer."""
-import csv
 import math
 
 import numpy as np

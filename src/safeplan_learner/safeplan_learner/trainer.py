@@ -85,7 +85,7 @@ class Trainer:
         return self.shield is not None and (self.shield_active() or self.run.train.record_during_pretrain)
 
     def run_epoch(self, progress=None) -> dict:
-        cfg, n = self.run.train, self.run.train.n_envs
+        n = self.run.train.n_envs
         started = time.perf_counter()
         obs, costs, features = [], np.zeros(n), []
         for k, env in enumerate(self.envs):

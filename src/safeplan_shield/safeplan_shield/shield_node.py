@@ -78,8 +78,6 @@ class ShieldNode(Node):
             for p in parameters:
                 if p.name == "save_every_episodes" and (p.type_ != ParameterType.PARAMETER_INTEGER or p.value < 0):
                     raise ValueError(f"save_every_episodes must be an integer >= 0, got {p.value!r}")
-                if p.name == "feature_dim" and p.value < 1:
-                    raise ValueError(f"feature_dim must be >= 1, got {p.value}")
         except (ValueError, TypeError) as error:
             return SetParametersResult(successful=False, reason=str(error))
         if hasattr(self, "session"):
