@@ -39,6 +39,25 @@ def ros2_run_path(env: dict, package: str, executable: str) -> Path:
     raise AssertionError(f"{package} is not in the ament index")
 
 
+def start_then_interrupt(command: list[str], env: dict, ready: str, timeout: float) -> tuple[int, str]:
+    """Start a node, wait for its ``ready`` log line, send SIGINT; (exit code, all output)."""
+    process = subprocess.Popen(
+        command, env={**env, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": os.environ["ROS_DOMAIN_ID"]},
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    try:
+        deadline = time.monotonic() + timeout
+        while not any(ready in line for line in lines):
+            assert time.monotonic() < deadline and process.poll() is None, "".join(lines)
+            lines.append(process.stdout.readline())
+        process.send_signal(signal.SIGINT)
+        output, _ = process.communicate(timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    return process.returncode, "".join(lines) + output
+
+
 def test_every_package_is_indexed_with_its_manifest(workspace):
     env = sourced_env(workspace)
     for package in PACKAGES:
@@ -58,24 +77,11 @@ def test_shield_node_starts_from_the_ros2_run_location_and_stops_on_sigint(works
     executable = ros2_run_path(env, "safeplan_shield", "shield_node")
     assert executable.is_file() and os.access(executable, os.X_OK)
     buffer = tmp_path / "buffer.npz"
-    process = subprocess.Popen(
+    returncode, output = start_then_interrupt(
         [str(executable), "--ros-args",
          "--params-file", str(workspace / "safeplan_shield/share/safeplan_shield/config/shield.yaml"),
-         "-p", "feature_dim:=4", "-p", f"buffer_path:={buffer}"],
-        env={**env, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": os.environ["ROS_DOMAIN_ID"]},
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        lines = []
-        deadline = time.monotonic() + 30
-        while not any("shield ready" in line for line in lines):
-            assert time.monotonic() < deadline and process.poll() is None, "".join(lines)
-            lines.append(process.stdout.readline())
-        process.send_signal(signal.SIGINT)
-        output, _ = process.communicate(timeout=20)
-    finally:
-        if process.poll() is None:
-            process.kill()
-    assert process.returncode == 0, "".join(lines) + output
+         "-p", "feature_dim:=4", "-p", f"buffer_path:={buffer}"], env, "shield ready", 30)
+    assert returncode == 0, output
     assert buffer.is_file()  # the buffer is saved on shutdown
 
 
@@ -90,18 +96,5 @@ def test_sim_node_starts_from_the_ros2_run_location_and_stops_on_sigint(workspac
     env = sourced_env(workspace)
     executable = ros2_run_path(env, "safeplan_sim", "sim_node")
     assert executable.is_file() and os.access(executable, os.X_OK)
-    process = subprocess.Popen([str(executable), "--ros-args", "-p", "task:=survival_nav"],
-                               env={**env, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": os.environ["ROS_DOMAIN_ID"]},
-                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        lines = []
-        deadline = time.monotonic() + 60
-        while not any("sim ready" in line for line in lines):
-            assert time.monotonic() < deadline and process.poll() is None, "".join(lines)
-            lines.append(process.stdout.readline())
-        process.send_signal(signal.SIGINT)
-        output, _ = process.communicate(timeout=30)
-    finally:
-        if process.poll() is None:
-            process.kill()
-    assert process.returncode == 0, "".join(lines) + output
+    returncode, output = start_then_interrupt([str(executable), "--ros-args", "-p", "task:=survival_nav"], env, "sim ready", 60)
+    assert returncode == 0, output
