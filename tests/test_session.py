@@ -96,3 +96,31 @@ def test_held_actions_are_bounded_and_outdated_ones_count_as_stale():
     session.on_step(step(1, 0, cost=0.1))  # a new episode: every held action of episode 0 is outdated
     assert session.take_early_action() is None and not session.early
     assert session.dropped["stale"] == 3 + session.MAX_EARLY
+
+
+def test_interleaved_copies_are_paired_per_stream():
+    session = ShieldSession(SafetyShield(2, DiscreteActions(3)), copies=2)
+    session.on_step(step(0, 0, cost=0.9, feature=(1.0, 0.0)))
+    session.on_step(step(1, 0, cost=0.1, feature=(0.0, 1.0)))
+    assert session.on_action(act(1, 0, 0)).episode == 1  # copy 1 answered first
+    assert session.on_action(act(0, 0, 2)).episode == 0
+    session.on_step(step(1, 1, cost=0.1))
+    assert session.last_recovery is None  # copy 1 was never in danger
+    session.on_step(step(0, 1, cost=0.0, reward=2.5))  # copy 0 recovered
+    recovery = session.last_recovery
+    assert recovery.feature.tolist() == [1.0, 0.0] and recovery.action.tolist() == [2.0] and recovery.reward == 2.5
+    session.on_step(step(3, 0, cost=0.1))  # copy 1 moved on to episode 3: episode 1 was cut off
+    assert session.episodes_finished == 1 and session.dropped == {"stale": 0, "duplicate": 0, "malformed": 0}
+
+
+def test_shared_recoveries_enter_the_buffer_and_bad_ones_are_refused():
+    session = new_session()
+    session.add_shared([0.5, 0.5], [1], 1.0)
+    assert len(session.shield.buffer) == 1
+    for feature, action, reward in (([0.5], [1], 1.0), ([0.5, 0.5], [9], 1.0), ([0.5, 0.5], [1], float("nan"))):
+        try:
+            session.add_shared(feature, action, reward)
+        except ValueError:
+            continue
+        raise AssertionError(f"{feature, action, reward} was accepted")
+    assert len(session.shield.buffer) == 1

@@ -141,3 +141,31 @@ def test_an_unreadable_buffer_file_stops_start_up_with_one_line(tmp_path, capsys
     err = capsys.readouterr().err.strip()
     assert err.startswith("shield_node: ") and str(bad) in err and "\n" not in err
     assert bad.read_bytes() == b"garbage"
+
+
+def test_two_shields_share_their_recoveries_on_the_fleet_topic(ros_context):
+    """Shield A (root namespace) learns a recovery; shield B (namespace /robot1) receives it."""
+    a = make_node(ros_context, fleet_topic="/fleet/recoveries")
+    b = ShieldNode(context=ros_context, namespace="robot1", parameter_overrides=[
+        Parameter(k, value=v) for k, v in {"feature_dim": 2, "n_actions": 3, "fleet_topic": "/fleet/recoveries"}.items()])
+    harness = Harness(ros_context, a)
+    harness.executor.add_node(b)
+    try:
+        harness.spin_until(lambda: a._fleet_pub.get_subscription_count() == 2)
+        harness.send_step(0, 0, cost=0.9)
+        harness.send_action([0, 0, 2])
+        harness.spin_until(lambda: harness.executed)
+        harness.send_step(0, 1, cost=0.1, reward=1.5)  # a recovery: stored in A, published to the fleet
+        harness.spin_until(lambda: b.fleet_received == 1)
+        stored = b.shield.buffer.view()
+        assert stored.actions.tolist() == [[2.0]] and stored.rewards.tolist() == [1.5] and len(a.shield.buffer) == 1
+        assert a.fleet_received == 0  # A skipped its own tuple
+        bad = harness.peer.create_publisher(Float64MultiArray, "/fleet/recoveries", 10)
+        harness.spin_until(lambda: bad.get_subscription_count() == 2)
+        bad.publish(Float64MultiArray(data=[1.0, 0.0, 0.0]))  # too short for feature_dim 2 + 1 action
+        harness.spin_until(lambda: b.fleet_rejected == 1)
+        assert len(b.shield.buffer) == 1
+    finally:
+        harness.executor.remove_node(b)
+        b.destroy_node()
+        harness.close()

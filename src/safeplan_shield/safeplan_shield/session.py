@@ -1,7 +1,11 @@
-"""Pairs a stream of step records with proposed actions and drives the shield (Algorithm 1).
+"""Pairs streams of step records with proposed actions and drives the shield (Algorithm 1).
 
 This is the whole behaviour of the shield node, without rclpy: the node only turns
 messages into StepRecord / ActionRecord and publishes what this returns.
+
+One shield can serve K interleaved copies of a task (the sim node's ``copies``): copy k
+runs episodes k, k + K, k + 2K, ..., so a record belongs to stream ``episode % K``. Every
+stream pairs its own steps and actions; all streams share one safety buffer D.
 """
 from __future__ import annotations
 
@@ -21,43 +25,76 @@ class Executed(NamedTuple):
     proposed: np.ndarray  # (action_dim,) the action the policy proposed
 
 
-class ShieldSession:
-    """One stream of steps. Counts every dropped input by reason in ``dropped``."""
+class Recovery(NamedTuple):
+    """A tuple just stored in D (Algorithm 1, line 13), for sharing with other shields."""
 
-    def __init__(self, shield: SafetyShield):
-        self.shield = shield
+    feature: np.ndarray  # (feature_dim,) b_t
+    action: np.ndarray  # (action_dim,) a_t
+    reward: float  # r_t
+
+
+class _Stream:
+    __slots__ = ("current", "executed")
+
+    def __init__(self):
         self.current: StepRecord | None = None  # s_t awaiting its action
         self.executed: Executed | None = None  # a_t executed for ``current``
+
+
+class ShieldSession:
+    """K streams of steps. Counts every dropped input by reason in ``dropped``."""
+
+    MAX_EARLY_PER_STREAM = 16
+
+    def __init__(self, shield: SafetyShield, copies: int = 1):
+        if copies < 1:
+            raise ValueError(f"copies must be >= 1, got {copies}")
+        self.shield, self.copies = shield, int(copies)
+        self.streams = [_Stream() for _ in range(self.copies)]
         self.episodes_finished = 0
         self.dropped = {"stale": 0, "duplicate": 0, "malformed": 0}
         self.early: dict[tuple[int, int], ActionRecord] = {}  # actions that overtook their step record
+        self.last_recovery: Recovery | None = None  # set by on_step when it stored a tuple
+        self._last_stream = 0
 
-    MAX_EARLY = 16
+    @property
+    def MAX_EARLY(self) -> int:
+        return self.MAX_EARLY_PER_STREAM * self.copies
+
+    @property
+    def current(self) -> StepRecord | None:
+        """The latest step record of the stream that stepped last."""
+        return self.streams[self._last_stream].current
 
     def on_step(self, step: StepRecord) -> bool:
         """Take s_{t+1}: store a recovery (lines 12-13), rebuild at episode end (line 17).
 
         Returns True when this step ended an episode.
         """
-        previous, executed = self.current, self.executed
+        self._last_stream = step.episode % self.copies
+        stream = self.streams[self._last_stream]
+        previous, executed = stream.current, stream.executed
+        self.last_recovery = None
         if previous is not None and executed is not None and step.episode == previous.episode and step.step == previous.step + 1:
-            self.shield.record(previous.feature, executed.action_row, step.reward, previous.cost, step.cost)
+            if self.shield.record(previous.feature, executed.action_row, step.reward, previous.cost, step.cost):
+                self.last_recovery = Recovery(np.asarray(previous.feature, float), executed.action_row, float(step.reward))
         elif previous is not None and step.episode != previous.episode and not (previous.terminated or previous.truncated):
             self._finish_episode()  # the old episode was cut off without a final step
-        self.current, self.executed = step, None
+        stream.current, stream.executed = step, None
         if step.terminated or step.truncated:
             self._finish_episode()
             return True
         return False
 
     def on_action(self, record: ActionRecord) -> Executed | None:
-        """Filter a_t for the current step (lines 8-10). Returns None when the action is dropped or held.
+        """Filter a_t for its stream's current step (lines 8-10). Returns None when dropped or held.
 
         An action for a step not seen yet (it overtook its step record on the way) is held
         and answered by ``take_early_action`` once that step arrives; at most MAX_EARLY are
         held, the oldest counting as stale when more come.
         """
-        current = self.current
+        stream = self.streams[record.episode % self.copies]
+        current = stream.current
         if current is None or (record.episode, record.step) > (current.episode, current.step):
             self.early[(record.episode, record.step)] = record
             while len(self.early) > self.MAX_EARLY:
@@ -67,7 +104,7 @@ class ShieldSession:
         if (record.episode, record.step) != (current.episode, current.step) or current.terminated or current.truncated:
             self.dropped["stale"] += 1
             return None
-        if self.executed is not None:
+        if stream.executed is not None:
             self.dropped["duplicate"] += 1
             return None
         try:
@@ -76,17 +113,22 @@ class ShieldSession:
             self.dropped["malformed"] += 1
             return None
         row = np.atleast_1d(np.asarray(decision.action, dtype=np.float64))
-        self.executed = Executed(record.episode, record.step, row, decision, np.asarray(record.action, dtype=np.float64))
-        return self.executed
+        stream.executed = Executed(record.episode, record.step, row, decision, np.asarray(record.action, dtype=np.float64))
+        return stream.executed
 
     def take_early_action(self) -> Executed | None:
-        """After ``on_step``: answer a held action for the new current step, if one came early."""
-        current = self.current
-        for key in [k for k in self.early if k < (current.episode, current.step)]:
-            del self.early[key]
+        """After ``on_step``: answer a held action for that stream's new step, if one came early."""
+        current = self.streams[self._last_stream].current
+        key = (current.episode, current.step)
+        for old in [k for k in self.early if k[0] % self.copies == self._last_stream and k < key]:
+            del self.early[old]
             self.dropped["stale"] += 1
-        record = self.early.pop((current.episode, current.step), None)
+        record = self.early.pop(key, None)
         return None if record is None else self.on_action(record)
+
+    def add_shared(self, feature, action, reward) -> None:
+        """Store a recovery another shield found (fleet memory); ValueError when malformed."""
+        self.shield.buffer.add(feature, action, reward)
 
     def _finish_episode(self) -> None:
         self.shield.end_episode()

@@ -1,12 +1,14 @@
 """ROS 2 shield node: thin glue over ShieldSession (no shield logic lives here).
 
 Subscribes ``step`` and ``proposed_action``; publishes ``executed_action`` and
-``intervention``. Topics remap with ``--ros-args -r step:=/my/step``. Layouts and
+``intervention``. With ``fleet_topic`` set, every recovery stored in D is also published
+there, and recoveries other shields publish there are stored too (fleet memory). Topics remap with ``--ros-args -r step:=/my/step``. Layouts and
 parameters: docs/interfaces.md.
 """
 from __future__ import annotations
 
 import json
+import random
 import sys
 from dataclasses import fields
 from pathlib import Path
@@ -19,7 +21,7 @@ from .actions import DiscreteActions, GridActions
 from .node_main import run_node
 from .session import ShieldSession
 from .shield import SafetyShield, ShieldConfig
-from .wire import ActionRecord, pack_action, unpack_action, unpack_step
+from .wire import ActionRecord, RecoveryRecord, pack_action, pack_recovery, unpack_action, unpack_recovery, unpack_step
 
 _DEFAULTS = ShieldConfig()
 _HELP = {f.name: f.name.replace("_", " ") for f in fields(ShieldConfig)}
@@ -27,7 +29,7 @@ _HELP.update(danger_threshold="c_hat: the state is dangerous when cost >= this (
              cluster_rule="k-means cluster count rule: sqrt, pow_1_10, cbrt, pow_8_10, brute_force")
 # Parameters fixed at start-up: they shape the buffer itself.
 _STRUCTURAL = ("feature_dim", "action_kind", "n_actions", "action_low", "action_high", "action_bins", "cluster_rule",
-               "refit_rows", "refresh_rows", "max_iter", "seed", "buffer_path")
+               "refit_rows", "refresh_rows", "max_iter", "seed", "buffer_path", "copies", "fleet_topic")
 
 
 class ShieldNode(Node):
@@ -35,12 +37,17 @@ class ShieldNode(Node):
         super().__init__("shield_node", **node_options)
         self._declare_parameters()
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.session = ShieldSession(self._build_shield())
+        self.session = ShieldSession(self._build_shield(), self._value("copies"))
         self._load_buffer()
         self._executed_pub = self.create_publisher(Float64MultiArray, "executed_action", 10)
         self._intervention_pub = self.create_publisher(String, "intervention", 10)
         self.create_subscription(Float64MultiArray, "step", self._on_step, 10)
         self.create_subscription(Float64MultiArray, "proposed_action", self._on_action, 10)
+        self.fleet_id, self.fleet_received, self.fleet_rejected = random.getrandbits(48), 0, 0
+        self._fleet_pub = None
+        if self._value("fleet_topic"):
+            self._fleet_pub = self.create_publisher(Float64MultiArray, self._value("fleet_topic"), 100)
+            self.create_subscription(Float64MultiArray, self._value("fleet_topic"), self._on_fleet, 100)
         self.get_logger().info(f"shield ready: feature_dim={self.shield.feature_dim}, actions {self.shield.action_space.describe()}, "
                                f"{len(self.shield.buffer)} stored recoveries")
 
@@ -62,6 +69,8 @@ class ShieldNode(Node):
         declare("action_high", [1.0], "continuous action upper bounds", True)
         declare("buffer_path", "", "safety buffer file, loaded at start and saved on shutdown ('' = none)", True)
         declare("save_every_episodes", 10, "also save the buffer every N episodes (0 = only on shutdown)")
+        declare("copies", 1, "interleaved task copies K on the step topic (the sim node's copies)", True)
+        declare("fleet_topic", "", "topic to share recoveries with other shields ('' = off)", True)
 
     def _value(self, name):
         return self.get_parameter(name).value
@@ -116,6 +125,10 @@ class ShieldNode(Node):
             self.session.dropped["malformed"] += 1
             self.get_logger().warning(f"dropped malformed step: {error}")
             return
+        recovery = self.session.last_recovery
+        if recovery is not None and self._fleet_pub is not None:
+            self._fleet_pub.publish(Float64MultiArray(data=pack_recovery(RecoveryRecord(
+                self.fleet_id, recovery.reward, recovery.feature, recovery.action)).tolist()))
         every = self._value("save_every_episodes")
         if ended and every and self.session.episodes_finished % every == 0:
             self.save_buffer()
@@ -132,6 +145,18 @@ class ShieldNode(Node):
         executed = self.session.on_action(record)
         if executed is not None:
             self._publish(executed)
+
+    def _on_fleet(self, msg: Float64MultiArray) -> None:
+        try:
+            record = unpack_recovery(msg.data, self.shield.feature_dim, self.shield.action_space.dim)
+            if record.source == self.fleet_id:
+                return  # our own tuple, already in D
+            self.session.add_shared(record.feature, record.action, record.reward)
+        except ValueError as error:
+            self.fleet_rejected += 1
+            self.get_logger().warning(f"dropped malformed fleet recovery: {error}")
+            return
+        self.fleet_received += 1
 
     def _publish(self, executed) -> None:
         self._executed_pub.publish(Float64MultiArray(data=pack_action(ActionRecord(executed.episode, executed.step, executed.action_row)).tolist()))

@@ -7,6 +7,8 @@ vector with a fixed header. docs/interfaces.md documents the same layouts.
   ``[episode_id, step_index, reward, cost, terminated, truncated, b_t (feature_dim), obs ...]``
   where ``reward`` is r_{t-1}, the reward of the transition into s_t (0 at step 0).
 * action (proposed or executed): ``[episode_id, step_index, a_t (action_dim)]``.
+* recovery (fleet memory): ``[source_id, r_t, b_t (feature_dim), a_t (action_dim)]``, one
+  tuple a shield just stored in D, shared with every other shield.
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ import numpy as np
 
 STEP_HEADER = 6
 ACTION_HEADER = 2
+RECOVERY_HEADER = 2
 
 
 class StepRecord(NamedTuple):
@@ -66,3 +69,23 @@ def unpack_action(data, action_dim: int) -> ActionRecord:
     if data.shape != (ACTION_HEADER + action_dim,):
         raise ValueError(f"action must have shape ({ACTION_HEADER + action_dim},), got {data.shape}")
     return ActionRecord(_index(data[0], "episode_id"), _index(data[1], "step_index"), data[ACTION_HEADER:])
+
+
+class RecoveryRecord(NamedTuple):
+    source: int  # the sending shield's id, so it can skip its own tuples
+    reward: float  # r_t
+    feature: np.ndarray  # (feature_dim,) b_t
+    action: np.ndarray  # (action_dim,) a_t
+
+
+def pack_recovery(record: RecoveryRecord) -> np.ndarray:
+    return np.concatenate([[record.source, record.reward], np.asarray(record.feature, float).ravel(),
+                           np.asarray(record.action, float).ravel()])
+
+
+def unpack_recovery(data, feature_dim: int, action_dim: int) -> RecoveryRecord:
+    """(2 + feature_dim + action_dim,) -> RecoveryRecord; ValueError when the length or source is wrong."""
+    data = np.asarray(data, dtype=np.float64)
+    if data.shape != (RECOVERY_HEADER + feature_dim + action_dim,):
+        raise ValueError(f"recovery must have shape ({RECOVERY_HEADER + feature_dim + action_dim},), got {data.shape}")
+    return RecoveryRecord(_index(data[0], "source_id"), float(data[1]), data[2:2 + feature_dim], data[2 + feature_dim:])
