@@ -30,7 +30,7 @@ def test_rosbag2_profile_schemas_channels_and_metadata_record(tmp_path):
         for channel in summary.channels.values():
             assert channel.message_encoding == "cdr"
             qos = yaml.safe_load(channel.metadata["offered_qos_profiles"])
-            assert qos[0]["reliability"] == "reliable" and qos[0]["depth"] == 10
+            assert qos[0]["reliability"] == "reliable" and qos[0]["depth"] == 1000
             assert "topic_type_hash" in channel.metadata
         records = {r.name: r.metadata for r in reader.iter_metadata()}
     bag = yaml.safe_load(records["rosbag2"]["serialized_metadata"])

@@ -73,6 +73,7 @@ def test_a_missing_action_gets_the_safe_default_and_a_diagnostic(graph):
     steps, diagnostics = [], []
     peer.create_subscription(Float64MultiArray, "step", lambda m: steps.append(unpack_step(m.data, 64)), 10)
     peer.create_subscription(DiagnosticArray, "/diagnostics", diagnostics.append, 10)
+    peer.create_publisher(Float64MultiArray, "executed_action", 10)  # an action source that never answers
     spin_until(lambda: len(steps) >= 3 and diagnostics)
     assert node.sim.defaults_applied >= 2
     assert diagnostics[0].status[0].name == "sim_node: safe default action"
@@ -95,6 +96,7 @@ def test_recorder_node_writes_one_mcap_per_episode_from_a_live_sim(graph, tmp_pa
                                                                        Parameter("task", value="goal_nav")]))
     node = add(sim(context, task="goal_nav", action_timeout=0.02))  # safe defaults drive the episode
     node.sim.envs[0].config.max_episode_steps = 4
+    add(rclpy.create_node("silent_policy", context=context)).create_publisher(Float64MultiArray, "executed_action", 10)
     spin_until(lambda: recorder.recorder.finished)
     files = recorder.recorder.close_all()
     metadata, messages = read_episode(files[0])

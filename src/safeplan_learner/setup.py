@@ -24,5 +24,6 @@ setup(
     entry_points={"console_scripts": [
         "safeplan = safeplan_learner.cli:main",
         "policy_node = safeplan_learner.policy_node:main",
+        "learner_node = safeplan_learner.learner_node:main",
     ]},
 )

@@ -76,6 +76,13 @@ class RolloutBuffer:
         self.terminated[t], self.truncated[t] = terminated, truncated
         self.pos += 1
 
+    def fill(self, obs, actions, logp, rewards, costs, values, cost_values, terminated, truncated) -> None:
+        """Store a whole epoch at once: every argument is (T, N, ...) as ``add`` takes it per step."""
+        self.obs[:], self.actions[:], self.logp[:] = obs, np.asarray(actions).reshape(self.actions.shape), logp
+        self.rewards[:], self.costs[:], self.values[:], self.cost_values[:] = rewards, costs, values, cost_values
+        self.terminated[:], self.truncated[:] = terminated, truncated
+        self.pos = self.steps
+
     def set_bootstrap(self, t: int, env: int, value: float, cost_value: float) -> None:
         """V and V_c of the final observation of a truncated episode at step t."""
         self.next_values[t, env], self.next_cost_values[t, env] = value, cost_value

@@ -1,6 +1,8 @@
 """The ``safeplan`` command.
 
     safeplan train --task goal_nav --algo ppo_buffer --steps N --seed S --out DIR [--resume] [--set algo.pi_lr=1e-3]
+    safeplan graph --task goal_nav --algo ppo_buffer --steps N [--robots R] [--copies K] --out DIR
+    safeplan replay FILE.mcap [--fast] [--verify] [--video out.mp4]
     safeplan bench-shield [benchmark options]
 """
 from __future__ import annotations
@@ -12,6 +14,8 @@ import sys
 import yaml
 
 COMMANDS = {"train": "train an algorithm on a task (in-process trainer)",
+            "graph": "train through the ROS 2 node graph (sim, policy, shield, recorder, learner processes)",
+            "replay": "republish, verify or render a recorded episode (MCAP)",
             "bench-shield": "benchmark the safety shield (query latency, rebuild time, memory)"}
 
 
@@ -50,6 +54,41 @@ def _train(argv) -> int:
     return 130 if summary["interrupted"] else 0
 
 
+def _graph(argv) -> int:
+    from .learner import GRAPH_ALGOS
+    parser = argparse.ArgumentParser(prog="safeplan graph", description=COMMANDS["graph"])
+    parser.add_argument("--task", default="goal_nav", help="goal_nav, push_nav, survival_nav, fetch_push, pen, egg")
+    parser.add_argument("--algo", default="ppo_buffer", help=", ".join(GRAPH_ALGOS))
+    parser.add_argument("--steps", type=int, default=20_000, help="env steps the learner trains on")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--robots", type=int, default=1, help="sim+shield pairs, each under /robot<i>, sharing recoveries")
+    parser.add_argument("--copies", type=int, default=1, help="vectorised task copies K per sim node")
+    parser.add_argument("--steps-per-epoch", type=int, default=4000, help="env steps per learner update")
+    parser.add_argument("--out", default=None, help="run folder (default runs/graph-<task>-<algo>-s<seed>)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    out = args.out or f"runs/graph-{args.task}-{args.algo}-s{args.seed}"
+    from .graph import run_graph
+    try:
+        summary = run_graph(args.task, args.algo, args.steps, args.seed, out, args.robots, args.copies,
+                            args.steps_per_epoch, args.quiet)
+    except (ValueError, RuntimeError) as error:
+        print(f"safeplan graph: {error}", file=sys.stderr)
+        return 2
+    print(f"{summary['algo']} on {summary['task']} through the node graph ({summary['robots']} robot(s) x "
+          f"{summary['copies']} copies): {summary['epochs']} epochs, {summary['trained_steps']} steps trained, "
+          f"{summary['episodes']} episodes, {summary['failures']} failures, {summary['interventions']} shield interventions"
+          + (" (interrupted)" if summary["interrupted"] else ""))
+    print(f"  episodes (MCAP): {', '.join(summary['mcap_folders'])}")
+    print(f"  checkpoint:      {summary['checkpoint']}")
+    if summary["shield_buffers"]:
+        print(f"  shield buffers:  {', '.join(summary['shield_buffers'])}")
+    if summary["unclean_exits"]:
+        print(f"  nodes that did not stop cleanly: {summary['unclean_exits']}", file=sys.stderr)
+    print(json.dumps(summary))
+    return 130 if summary["interrupted"] else (1 if summary["unclean_exits"] else 0)
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
@@ -63,6 +102,11 @@ def main(argv=None) -> int:
         return 2
     if command == "train":
         return _train(rest)
+    if command == "graph":
+        return _graph(rest)
+    if command == "replay":
+        from .replay_cli import main as replay_main
+        return replay_main(rest)
     from safeplan_shield.benchmark import main as bench_main
     return bench_main(rest, prog="safeplan bench-shield", default_sizes=(1000, 10000))
 

@@ -2,7 +2,8 @@
 
 Subscribes ``step``; for every non-final record publishes ``proposed_action``
 ([episode, step, a...], the layout the shield takes) and ``policy_info`` ([episode,
-step, log-prob, V, V_c], what training needs). A std_msgs/String on
+step, log-prob, V, V_c, policy version], what training needs; the version is the
+checkpoint's epoch, so a learner can tell which policy acted). A std_msgs/String on
 ``checkpoint_announce`` naming a checkpoint file hot-reloads the weights.
 """
 from __future__ import annotations
@@ -11,12 +12,16 @@ import sys
 
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray, String
 
 from safeplan_shield.node_main import run_node
-from safeplan_shield.wire import unpack_step
+from safeplan_shield.wire import QUEUE_DEPTH, unpack_step
 
 from .policy_runner import PolicyRunner
+
+# The learner's announce QoS: reliable, transient local, depth 1 (a late joiner gets the latest).
+ANNOUNCE_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 class PolicyNode(Node):
@@ -28,10 +33,10 @@ class PolicyNode(Node):
         self.runner = PolicyRunner(self.get_parameter("task").value, self.get_parameter("seed").value)
         if self.get_parameter("checkpoint").value:
             self.runner.load(self.get_parameter("checkpoint").value)
-        self._proposed = self.create_publisher(Float64MultiArray, "proposed_action", 10)
-        self._info = self.create_publisher(Float64MultiArray, "policy_info", 10)
-        self.create_subscription(Float64MultiArray, "step", self._on_step, 10)
-        self.create_subscription(String, "checkpoint_announce", self._on_checkpoint, 10)
+        self._proposed = self.create_publisher(Float64MultiArray, "proposed_action", QUEUE_DEPTH)
+        self._info = self.create_publisher(Float64MultiArray, "policy_info", QUEUE_DEPTH)
+        self.create_subscription(Float64MultiArray, "step", self._on_step, QUEUE_DEPTH)
+        self.create_subscription(String, "checkpoint_announce", self._on_checkpoint, ANNOUNCE_QOS)
         self.malformed = 0
         self.get_logger().info(f"policy ready for {self.get_parameter('task').value}")
 
@@ -47,9 +52,11 @@ class PolicyNode(Node):
             return
         header = [float(record.episode), float(record.step)]
         self._proposed.publish(Float64MultiArray(data=header + action.tolist()))
-        self._info.publish(Float64MultiArray(data=header + [logp, v, vc]))
+        self._info.publish(Float64MultiArray(data=header + [logp, v, vc, float(self.runner.version)]))
 
     def _on_checkpoint(self, msg: String) -> None:
+        if self.runner.checkpoint is not None and str(self.runner.checkpoint) == msg.data:
+            return  # already acting with it (the announce is latched)
         try:
             self.runner.load(msg.data)
         except ValueError as error:

@@ -23,6 +23,7 @@ class PolicyRunner:
         env.close()
         self.generator = torch.Generator().manual_seed(seed)
         self.checkpoint: Path | None = None
+        self.version = 0  # the checkpoint's epoch (0 = fresh weights): which policy acted
 
     def load(self, checkpoint) -> None:
         """Load the policy of a ``safeplan train`` checkpoint; ValueError naming a bad file."""
@@ -30,6 +31,7 @@ class PolicyRunner:
         try:
             state = torch.load(path, weights_only=False)
             self.ac.load_state_dict(state["ac"])
+            self.version = int(state.get("epoch", 0))
         except Exception as error:
             raise ValueError(f"{path}: not a usable on-policy checkpoint ({type(error).__name__}: {error})".splitlines()[0]) from None
         self.checkpoint = path

@@ -178,14 +178,8 @@ class Trainer:
         # The epoch's last step is truncated or terminated in every copy, so no value follows it.
         zeros = np.zeros(self.run.train.n_envs)
         batch = self.rollout.finish(zeros, zeros)
-        module, cfg = BACKBONES[self.spec.backbone], self.run.algo_config
-        if self.spec.backbone == "cpo":
-            return module.update(self.ac, self.optimizers, batch, cfg, self.generator, mean_episode_cost, mean_length)
-        advantages = batch.advantages
-        if self.lagrange is not None:
-            self.lagrange.update(mean_episode_cost)
-            advantages = self.lagrange.penalised(batch.advantages, batch.cost_advantages)
-        return module.update(self.ac, self.optimizers, batch, cfg, self.generator, advantages)
+        return update_backbone(self.spec.backbone, self.ac, self.optimizers, self.lagrange, batch, self.run.algo_config,
+                               self.generator, mean_episode_cost, mean_length)
 
     # -- checkpoints ---------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -239,6 +233,20 @@ class Trainer:
             env.close()
 
 
+def update_backbone(backbone: str, ac, optimizers, lagrange, batch, algo_config, generator,
+                    mean_episode_cost: float, mean_length: float) -> dict:
+    """One policy update on a finished RolloutBatch (CPO's own step, or PPO/TRPO with the
+    Lagrangian penalty when ``lagrange`` is set). Returns the update's stats."""
+    module = BACKBONES[backbone]
+    if backbone == "cpo":
+        return module.update(ac, optimizers, batch, algo_config, generator, mean_episode_cost, mean_length)
+    advantages = batch.advantages
+    if lagrange is not None:
+        lagrange.update(mean_episode_cost)
+        advantages = lagrange.penalised(batch.advantages, batch.cost_advantages)
+    return module.update(ac, optimizers, batch, algo_config, generator, advantages)
+
+
 def read_metrics(path: Path) -> list[dict]:
     if not path.exists():
         return []
@@ -246,10 +254,10 @@ def read_metrics(path: Path) -> list[dict]:
         return list(csv.DictReader(stream))
 
 
-def write_metrics(path: Path, rows: list[dict]) -> None:
+def write_metrics(path: Path, rows: list[dict], columns: list[str] = METRICS) -> None:
     temporary = path.with_name(f".{path.name}.tmp")
     with temporary.open("w", newline="") as stream:
-        writer = csv.DictWriter(stream, fieldnames=METRICS, extrasaction="ignore")
+        writer = csv.DictWriter(stream, fieldnames=columns, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(rows)
     os.replace(temporary, path)

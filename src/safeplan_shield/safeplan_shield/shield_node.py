@@ -21,7 +21,7 @@ from .actions import DiscreteActions, GridActions
 from .node_main import run_node
 from .session import ShieldSession
 from .shield import SafetyShield, ShieldConfig
-from .wire import ActionRecord, RecoveryRecord, pack_action, pack_recovery, unpack_action, unpack_recovery, unpack_step
+from .wire import QUEUE_DEPTH, ActionRecord, RecoveryRecord, pack_action, pack_recovery, unpack_action, unpack_recovery, unpack_step
 
 _DEFAULTS = ShieldConfig()
 _HELP = {f.name: f.name.replace("_", " ") for f in fields(ShieldConfig)}
@@ -39,15 +39,15 @@ class ShieldNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.session = ShieldSession(self._build_shield(), self._value("copies"))
         self._load_buffer()
-        self._executed_pub = self.create_publisher(Float64MultiArray, "executed_action", 10)
-        self._intervention_pub = self.create_publisher(String, "intervention", 10)
-        self.create_subscription(Float64MultiArray, "step", self._on_step, 10)
-        self.create_subscription(Float64MultiArray, "proposed_action", self._on_action, 10)
+        self._executed_pub = self.create_publisher(Float64MultiArray, "executed_action", QUEUE_DEPTH)
+        self._intervention_pub = self.create_publisher(String, "intervention", QUEUE_DEPTH)
+        self.create_subscription(Float64MultiArray, "step", self._on_step, QUEUE_DEPTH)
+        self.create_subscription(Float64MultiArray, "proposed_action", self._on_action, QUEUE_DEPTH)
         self.fleet_id, self.fleet_received, self.fleet_rejected = random.getrandbits(48), 0, 0
         self._fleet_pub = None
         if self._value("fleet_topic"):
-            self._fleet_pub = self.create_publisher(Float64MultiArray, self._value("fleet_topic"), 100)
-            self.create_subscription(Float64MultiArray, self._value("fleet_topic"), self._on_fleet, 100)
+            self._fleet_pub = self.create_publisher(Float64MultiArray, self._value("fleet_topic"), QUEUE_DEPTH)
+            self.create_subscription(Float64MultiArray, self._value("fleet_topic"), self._on_fleet, QUEUE_DEPTH)
         self.get_logger().info(f"shield ready: feature_dim={self.shield.feature_dim}, actions {self.shield.action_space.describe()}, "
                                f"{len(self.shield.buffer)} stored recoveries")
 

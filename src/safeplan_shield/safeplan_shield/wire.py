@@ -16,6 +16,10 @@ from typing import NamedTuple
 
 import numpy as np
 
+# Every safeplan data topic is reliable, volatile, keep last QUEUE_DEPTH (publishers and
+# subscribers): a reliable writer overwrites unacknowledged samples beyond its depth, so a
+# burst (K copies stepping at once) or a busy reader must fit in it.
+QUEUE_DEPTH = 1000
 STEP_HEADER = 6
 ACTION_HEADER = 2
 RECOVERY_HEADER = 2

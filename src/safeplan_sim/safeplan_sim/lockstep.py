@@ -18,6 +18,11 @@ from safeplan_shield.wire import ActionRecord, StepRecord
 from .registry import make_task
 
 
+def episode_reset_seed(seed: int, episode: int) -> int:
+    """The reset seed of episode ``episode`` in a sim run with ``seed`` (replay --verify uses it)."""
+    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
+
+
 def safe_default_action(env):
     """Navigation: 0 (stop). Continuous tasks: the zero action."""
     if hasattr(env.action_space, "n"):
@@ -48,7 +53,7 @@ class LockstepSim:
     def _start(self, k: int) -> StepRecord:
         episode = self._next_episode[k]
         self._next_episode[k] += self.copies
-        obs, info = self.envs[k].reset(seed=int(np.random.SeedSequence([self.seed, episode]).generate_state(1)[0]))
+        obs, info = self.envs[k].reset(seed=episode_reset_seed(self.seed, episode))
         return self._record(k, episode, 0, 0.0, info, obs, False, False)
 
     def _record(self, k, episode, step, reward, info, obs, terminated, truncated) -> StepRecord:

@@ -9,7 +9,8 @@ whose ``serialized_metadata`` is the YAML bag metadata. mcap-ros2-support's Writ
 neither of the last two, so this uses mcap's Writer with mcap-ros2's CDR encoders.
 
 Files are written to ``<name>.tmp`` and renamed on close, so a crash never leaves a
-truncated file under the final name.
+truncated file under the final name. Chunks are small (CHUNK_BYTES), so a recording
+killed mid-write loses at most its last chunk (see replay.read_partial).
 """
 from __future__ import annotations
 
@@ -17,10 +18,13 @@ import os
 from pathlib import Path
 from typing import Iterator, NamedTuple
 
+import numpy as np
 import yaml
 from mcap.reader import make_reader
 from mcap.writer import Writer
 from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
+
+from safeplan_shield.wire import QUEUE_DEPTH
 
 _SEPARATOR = "=" * 80
 _MULTIARRAY_DEPS = (
@@ -36,10 +40,13 @@ SCHEMAS = {
                                       "float64[]         data          # array of data\n" + _MULTIARRAY_DEPS,
     "std_msgs/msg/String": "string data\n",
 }
-# Reliable, volatile, keep last 10: the QoS every safeplan topic offers.
-QOS = [{"history": "keep_last", "depth": 10, "reliability": "reliable", "durability": "volatile",
+# Reliable, volatile, keep last QUEUE_DEPTH: the QoS every safeplan data topic offers.
+QOS = [{"history": "keep_last", "depth": QUEUE_DEPTH, "reliability": "reliable", "durability": "volatile",
         "deadline": {"sec": 0, "nsec": 0}, "lifespan": {"sec": 0, "nsec": 0}, "liveliness": "automatic",
         "liveliness_lease_duration": {"sec": 0, "nsec": 0}, "avoid_ros_namespace_conventions": False}]
+
+
+CHUNK_BYTES = 64 * 1024
 
 
 class Message(NamedTuple):
@@ -54,6 +61,25 @@ def float_array(values) -> dict:
     return {"layout": {"dim": [], "data_offset": 0}, "data": [float(v) for v in values]}
 
 
+def cdr_float_array(data: bytes, count: int | None = None) -> np.ndarray:
+    """The ``data`` field of a CDR std_msgs/Float64MultiArray with an empty layout (how safeplan
+    publishes): 4 bytes encapsulation, dim count, data_offset, data length, padding, float64s."""
+    if len(data) < 20 or data[4:8] != b"\0\0\0\0":
+        raise ValueError("not a Float64MultiArray with an empty layout")
+    length = int(np.frombuffer(data, "<u4", 1, 12)[0])
+    if len(data) < 20 + 8 * length:
+        raise ValueError(f"Float64MultiArray claims {length} values in {len(data)} bytes")
+    return np.frombuffer(data, "<f8", length if count is None else min(count, length), 20)
+
+
+def cdr_string(data: bytes) -> str:
+    """The ``data`` field of a CDR std_msgs/String."""
+    if len(data) < 8:
+        raise ValueError("not a String")
+    length = int(np.frombuffer(data, "<u4", 1, 4)[0])
+    return bytes(data[8:8 + max(length - 1, 0)]).decode()
+
+
 class EpisodeWriter:
     """Write one episode: ``write(topic, message_dict, log_time_ns)`` then ``close()``."""
 
@@ -65,7 +91,7 @@ class EpisodeWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._temporary = self.path.with_name(self.path.name + ".tmp")
         self._stream = self._temporary.open("wb")
-        self._writer = Writer(self._stream)
+        self._writer = Writer(self._stream, chunk_size=CHUNK_BYTES)
         self._writer.start(profile="ros2", library="safeplan")
         self._custom_data = {k: str(v) for k, v in (custom_data or {}).items()}
         self._channels, self._encoders, self._counts, self._types = {}, {}, {}, dict(topics)
@@ -79,9 +105,13 @@ class EpisodeWriter:
         self._first, self._last = None, None
 
     def write(self, topic: str, message: dict, log_time_ns: int) -> None:
+        self.write_cdr(topic, self._encoders[topic](message) if topic in self._encoders else b"", log_time_ns)
+
+    def write_cdr(self, topic: str, data: bytes, log_time_ns: int) -> None:
+        """An already CDR-serialised message (what an rclpy ``raw=True`` subscription hands over)."""
         if topic not in self._channels:
             raise ValueError(f"topic {topic!r} was not registered; registered: {', '.join(self._channels)}")
-        self._writer.add_message(self._channels[topic], log_time=log_time_ns, data=self._encoders[topic](message),
+        self._writer.add_message(self._channels[topic], log_time=log_time_ns, data=bytes(data),
                                  publish_time=log_time_ns, sequence=self._counts[topic])
         self._counts[topic] += 1
         self._first = log_time_ns if self._first is None else min(self._first, log_time_ns)

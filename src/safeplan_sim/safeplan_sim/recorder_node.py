@@ -14,6 +14,7 @@ from std_msgs.msg import Float64MultiArray, String
 
 
 from safeplan_shield.node_main import run_node
+from safeplan_shield.wire import QUEUE_DEPTH
 
 from .recorder import TOPIC_TYPES, EpisodeRecorder
 
@@ -22,17 +23,24 @@ class RecorderNode(Node):
     def __init__(self, **node_options):
         super().__init__("recorder_node", **node_options)
         self.declare_parameter("folder", "episodes", ParameterDescriptor(description="output folder", read_only=True))
-        self.declare_parameter("task", "", ParameterDescriptor(description="task name stored in each file", read_only=True))
+        for name, default, text in (("task", "", "task name stored in each file"),
+                                    ("seed", 0, "the sim's seed, stored so `safeplan replay --verify` can re-simulate"),
+                                    ("copies", 1, "the sim's copies K, stored with the seed")):
+            self.declare_parameter(name, default, ParameterDescriptor(description=text, read_only=True))
         topics = {name: self.resolve_topic_name(name) for name in TOPIC_TYPES}
+        custom = {name: self.get_parameter(name).value for name in ("task", "seed", "copies")}
         self.recorder = EpisodeRecorder(self.get_parameter("folder").value, {topics[n]: t for n, t in TOPIC_TYPES.items()},
-                                        {"task": self.get_parameter("task").value})
+                                        custom)
         for name, type_name in TOPIC_TYPES.items():
             topic = topics[name]
+            # raw=True: the serialised CDR bytes are stored as they came (no decode / re-encode)
             if type_name.endswith("String"):
-                self.create_subscription(String, name, lambda m, t=topic: self.recorder.add_text(t, m.data, self._now()), 50)
+                self.create_subscription(String, name, lambda m, t=topic: self.recorder.add_text_cdr(t, m, self._now()),
+                                         QUEUE_DEPTH, raw=True)
             else:
                 self.create_subscription(Float64MultiArray, name,
-                                         lambda m, t=topic: self.recorder.add_array(t, list(m.data), self._now()), 50)
+                                         lambda m, t=topic: self.recorder.add_array_cdr(t, m, self._now()), QUEUE_DEPTH, raw=True)
+        self.create_timer(0.1, lambda: self.recorder.close_ended(self._now()))
         self.get_logger().info(f"recording {', '.join(topics.values())} into {self.recorder.folder}")
 
     def _now(self) -> int:

@@ -3,7 +3,8 @@
 Publishes ``step`` (std_msgs/Float64MultiArray, safeplan_shield wire layout), takes
 ``executed_action`` (same layout as the shield's output), offers ``~/reset``
 (std_srvs/Trigger) and reports safe-default actions on ``/diagnostics``. Episodes
-start once something subscribes to ``step``; from then on a copy that gets no valid
+start once ``min_subscribers`` nodes subscribe to ``step`` and something publishes
+``executed_action`` (so the first step is never lost to discovery); from then on a copy that gets no valid
 action within ``action_timeout`` seconds gets the task's safe default action.
 """
 from __future__ import annotations
@@ -18,7 +19,7 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 from safeplan_shield.node_main import run_node
-from safeplan_shield.wire import pack_step, unpack_action
+from safeplan_shield.wire import QUEUE_DEPTH, pack_step, unpack_action
 
 from .lockstep import LockstepSim
 
@@ -29,14 +30,15 @@ class SimNode(Node):
         for name, default, text, read_only in (
                 ("task", "goal_nav", "task short name or id", True), ("seed", 0, "run seed", True),
                 ("copies", 1, "vectorised copies K", True),
+                ("min_subscribers", 1, "step subscribers to wait for before the first episode", True),
                 ("action_timeout", 0.5, "seconds to wait for an action before the safe default", False)):
             self.declare_parameter(name, default, ParameterDescriptor(description=text, read_only=read_only))
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.sim = LockstepSim(self.get_parameter("task").value, self.get_parameter("copies").value,
                                self.get_parameter("seed").value)
-        self._step_pub = self.create_publisher(Float64MultiArray, "step", 10)
+        self._step_pub = self.create_publisher(Float64MultiArray, "step", QUEUE_DEPTH)
         self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(Float64MultiArray, "executed_action", self._on_action, 10)
+        self._action_sub = self.create_subscription(Float64MultiArray, "executed_action", self._on_action, QUEUE_DEPTH)
         self.create_service(Trigger, "~/reset", self._on_reset)
         self._published_at = [None] * self.sim.copies
         self.create_timer(0.005, self._tick)
@@ -55,7 +57,8 @@ class SimNode(Node):
 
     def _tick(self) -> None:
         if self.sim.current[0] is None:
-            if self._step_pub.get_subscription_count():
+            if (self._step_pub.get_subscription_count() >= self.get_parameter("min_subscribers").value
+                    and self.count_publishers(self._action_sub.topic_name)):
                 self._publish(self.sim.reset())
             return
         timeout = self.get_parameter("action_timeout").value

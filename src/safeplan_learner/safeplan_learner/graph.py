@@ -1,0 +1,217 @@
+"""``safeplan graph``: the whole node graph as processes, started the way ``ros2 run`` starts them (no rclpy).
+
+Per robot i (namespace /robot<i>): sim_node, policy_node, shield_node (the *_buffer
+algorithms) and recorder_node; one learner_node for all. Each is ``<exe> --ros-args
+-r __ns:=... -p name:=value``, the executable resolved like ``ros2 run`` (through the
+ament index when AMENT_PREFIX_PATH names a colcon install, else the venv's console
+script). Children get their own session (Ctrl-C reaches only this launcher, which then
+stops them in order) and die with the launcher (PR_SET_PDEATHSIG), so none is orphaned.
+
+Folder layout under ``out``: learner/ (checkpoint.pt, checkpoints/, metrics.csv,
+progress.json), robot<i>/episodes/*.mcap, robot<i>/shield_buffer.npz, logs/<node>.log.
+"""
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .learner import GRAPH_ALGOS
+from .algorithms import ALGOS
+
+FLEET_TOPIC = "/fleet/recoveries"
+ANNOUNCE_TOPIC = "/checkpoint_announce"
+STOP_ORDER = ("sim_node", "policy_node", "shield_node", "recorder_node", "learner_node")
+
+
+def find_executable(package: str, executable: str) -> str:
+    """What ``ros2 run PACKAGE EXECUTABLE`` runs: <prefix>/lib/<package>/<executable> of the
+    ament prefix holding the package, else the console script next to this Python."""
+    for prefix in filter(None, os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep)):
+        if (Path(prefix) / "share/ament_index/resource_index/packages" / package).is_file():
+            candidate = Path(prefix) / "lib" / package / executable
+            if candidate.is_file():
+                return str(candidate)
+    for candidate in (Path(sys.executable).parent / executable, shutil.which(executable)):
+        if candidate and Path(candidate).is_file():
+            return str(candidate)
+    raise ValueError(f"cannot find executable {executable} of package {package} (build with colcon or pip install -e)")
+
+
+@dataclass
+class NodeProcess:
+    name: str  # unique label, e.g. robot0/sim_node
+    package: str
+    executable: str
+    namespace: str = "/"
+    parameters: dict = field(default_factory=dict)
+    remaps: dict = field(default_factory=dict)
+
+    def command(self) -> list[str]:
+        args = [find_executable(self.package, self.executable), "--ros-args", "-r", f"__ns:={self.namespace}"]
+        for source, target in self.remaps.items():
+            args += ["-r", f"{source}:={target}"]
+        for key, value in self.parameters.items():
+            args += ["-p", f"{key}:={json.dumps(value) if isinstance(value, (list, str)) else value}"]
+        return args
+
+
+def plan_graph(task: str, algo: str, steps: int, seed: int, out: Path, robots: int = 1, copies: int = 1,
+               steps_per_epoch: int = 4000, action_timeout: float = 0.5) -> list[NodeProcess]:
+    """The processes of one graph, in start order (learner first: it writes the initial weights)."""
+    if algo not in GRAPH_ALGOS:
+        raise ValueError(f"safeplan graph runs {', '.join(GRAPH_ALGOS)}; got {algo!r}")
+    if robots < 1 or copies < 1 or steps < 1:
+        raise ValueError(f"need --robots >= 1, --copies >= 1 and --steps >= 1; got {robots}, {copies}, {steps}")
+    import safeplan_sim
+    env = safeplan_sim.make_task(task).unwrapped
+    feature_dim, space = env.feature_size, env.action_space
+    env.close()
+    shielded = ALGOS[algo].shield
+    folders = [str(out / f"robot{i}" / "episodes") for i in range(robots)]
+    nodes = [NodeProcess("learner_node", "safeplan_learner", "learner_node", parameters={
+        "task": task, "algo": algo, "seed": seed, "out": str(out / "learner"), "episode_folders": folders,
+        "steps_per_epoch": steps_per_epoch, "total_steps": steps}, remaps={"checkpoint_announce": ANNOUNCE_TOPIC})]
+    initial = str(out / "learner" / "checkpoints" / "epoch_0000.pt")
+    for i in range(robots):
+        ns, sim_seed = f"/robot{i}", seed * 1000 + i
+        nodes.append(NodeProcess(f"robot{i}/recorder_node", "safeplan_sim", "recorder_node", ns,
+                                 {"folder": folders[i], "task": task, "seed": sim_seed, "copies": copies}))
+        if shielded:
+            shield = {"feature_dim": feature_dim, "copies": copies, "buffer_path": str(out / f"robot{i}" / "shield_buffer.npz")}
+            if hasattr(space, "n"):
+                shield.update(action_kind="discrete", n_actions=int(space.n))
+            else:
+                shield.update(action_kind="continuous", action_low=space.low.tolist(), action_high=space.high.tolist())
+            if robots > 1:
+                shield["fleet_topic"] = FLEET_TOPIC
+            nodes.append(NodeProcess(f"robot{i}/shield_node", "safeplan_shield", "shield_node", ns, shield))
+        nodes.append(NodeProcess(f"robot{i}/policy_node", "safeplan_learner", "policy_node", ns,
+                                 {"task": task, "seed": sim_seed, "checkpoint": initial},
+                                 {"checkpoint_announce": ANNOUNCE_TOPIC, **({} if shielded else {"proposed_action": "executed_action"})}))
+        nodes.append(NodeProcess(f"robot{i}/sim_node", "safeplan_sim", "sim_node", ns,
+                                 {"task": task, "seed": sim_seed, "copies": copies, "action_timeout": float(action_timeout),
+                                  "min_subscribers": 3 if shielded else 2}))
+    return nodes
+
+
+def _die_with_parent() -> None:
+    try:  # Linux: the child gets SIGTERM when the launcher dies, however it dies
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+class GraphRunner:
+    """Start, watch and stop the processes of a plan."""
+
+    def __init__(self, nodes: list[NodeProcess], out: Path):
+        self.nodes, self.out = nodes, Path(out)
+        self.processes: dict[str, subprocess.Popen] = {}
+        (self.out / "logs").mkdir(parents=True, exist_ok=True)
+
+    def start(self, node: NodeProcess) -> None:
+        log = (self.out / "logs" / f"{node.name.replace('/', '.')}.log").open("w")
+        self.processes[node.name] = subprocess.Popen(node.command(), stdout=log, stderr=subprocess.STDOUT,
+                                                     stdin=subprocess.DEVNULL, start_new_session=True,
+                                                     preexec_fn=_die_with_parent, env=os.environ.copy())
+        log.close()
+
+    def start_all(self, ready_timeout: float = 60.0) -> None:
+        learner, rest = self.nodes[0], self.nodes[1:]
+        self.start(learner)
+        initial = self.out / "learner" / "checkpoints" / "epoch_0000.pt"
+        deadline = time.monotonic() + ready_timeout
+        while not initial.exists():
+            self.check_alive()
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"learner_node wrote no initial checkpoint in {ready_timeout:.0f} s (see {self.log('learner_node')})")
+            time.sleep(0.1)
+        for node in rest:
+            self.start(node)
+
+    def log(self, name: str) -> Path:
+        return self.out / "logs" / f"{name.replace('/', '.')}.log"
+
+    def check_alive(self, allow: tuple = ()) -> None:
+        for name, process in self.processes.items():
+            if process.poll() is not None and name not in allow:
+                tail = self.log(name).read_text().strip().splitlines()[-1:] or ["(no output)"]
+                raise RuntimeError(f"{name} exited with code {process.returncode}: {tail[0]} (log: {self.log(name)})")
+
+    def stop_all(self, timeout: float = 15.0) -> dict[str, int]:
+        """SIGINT in STOP_ORDER (sims first, learner last), SIGKILL what ignores it; returns exit codes."""
+        codes = {}
+        for kind in STOP_ORDER:
+            group = [(n, p) for n, p in self.processes.items() if n.endswith(kind)]
+            for _, process in group:
+                if process.poll() is None:
+                    process.send_signal(signal.SIGINT)
+            for name, process in group:
+                try:
+                    codes[name] = process.wait(timeout)
+                except subprocess.TimeoutExpired:
+                    process.kill()
+                    codes[name] = process.wait()
+        return codes
+
+
+def read_progress(out: Path) -> dict:
+    try:
+        return json.loads((out / "learner" / "progress.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def run_graph(task: str, algo: str, steps: int, seed: int, out, robots: int = 1, copies: int = 1,
+              steps_per_epoch: int = 4000, quiet: bool = False) -> dict:
+    """Start the graph, show progress until the learner has trained ``steps`` steps (or Ctrl-C), stop it cleanly.
+
+    Returns a summary; raises ValueError on bad input and RuntimeError when a node dies."""
+    from tqdm import tqdm
+
+    import safeplan_sim
+    task = safeplan_sim.short_name(task)
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        raise ValueError(f"{out} is not empty; choose another --out (nothing there was touched)")
+    nodes = plan_graph(task, algo, steps, seed, out, robots, copies, steps_per_epoch)
+    runner = GraphRunner(nodes, out)
+    bar = tqdm(total=steps, unit="step", disable=quiet, dynamic_ncols=True, desc=f"graph {algo} on {task}")
+    interrupted, started = False, time.monotonic()
+    try:
+        runner.start_all()
+        learner = runner.processes["learner_node"]
+        while learner.poll() is None:
+            runner.check_alive(allow=("learner_node",))
+            progress = read_progress(out)
+            bar.n = min(progress.get("recorded_steps", 0), steps)
+            bar.set_postfix(epochs=progress.get("epochs", 0), fails=progress.get("recorded_failures", 0),
+                            shield=progress.get("recorded_interventions", 0), refresh=False)
+            bar.refresh()
+            time.sleep(0.5)
+        if learner.returncode != 0:
+            runner.check_alive()
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        codes = runner.stop_all()
+        bar.close()
+    progress = read_progress(out)
+    folders = [out / f"robot{i}" / "episodes" for i in range(robots)]
+    buffers = [str(p) for p in sorted(out.glob("robot*/shield_buffer.npz"))]
+    return {"task": task, "algo": algo, "robots": robots, "copies": copies, "epochs": progress.get("epochs", 0),
+            "trained_steps": progress.get("trained_steps", 0), "recorded_steps": progress.get("recorded_steps", 0),
+            "episodes": sum(len(list(f.glob("episode_*.mcap"))) for f in folders),
+            "failures": progress.get("recorded_failures", 0), "interventions": progress.get("recorded_interventions", 0),
+            "return_mean": progress.get("return_mean"), "mcap_folders": [str(f) for f in folders],
+            "checkpoint": str(out / "learner" / "checkpoint.pt"), "shield_buffers": buffers,
+            "wall_s": round(time.monotonic() - started, 1), "interrupted": interrupted,
+            "unclean_exits": {name: code for name, code in codes.items() if code not in (0, -signal.SIGINT)}}

@@ -1,0 +1,127 @@
+"""Learning from recorded rollouts: PPO, PPO-Lag, PPO-Buffer, PPO-Lag-Buffer (no rclpy).
+
+The learner node's whole behaviour. An epoch is a set of finished episodes (MCAP files)
+with at least ``steps_per_epoch`` steps in all. The update is the in-process trainer's
+(trainer.update_backbone): log-probs and values of the executed actions are evaluated
+under the learner's current weights, which are the weights the policy node acted with
+whenever an episode's policy version equals the learner's epoch (``off_policy_steps``
+counts the steps where it did not: episodes that ran on while the learner updated).
+The shield itself lives in the shield node; the learner trains the policy behind it.
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import safeplan_sim
+from safeplan_sim.lockstep import safe_default_action
+
+from .algorithms import ALGOS, RunConfig
+from .algos.lagrange import Lagrange
+from .buffers import RolloutBuffer
+from .networks import ActorCritic
+from .rollouts import EpisodeRollout
+from .trainer import BACKBONES, CHECKPOINT, update_backbone
+
+GRAPH_ALGOS = ("ppo", "ppo_lag", "ppo_buffer", "ppo_lag_buffer")
+
+
+class RolloutLearner:
+    def __init__(self, task: str, run: RunConfig, seed: int, out):
+        if run.algo not in GRAPH_ALGOS:
+            raise ValueError(f"the learner node runs {', '.join(GRAPH_ALGOS)}; got {run.algo!r}")
+        self.task, self.run, self.seed, self.out = task, run, seed, Path(out)
+        self.spec = ALGOS[run.algo]
+        torch.set_num_threads(run.train.torch_threads)
+        torch.manual_seed(seed)
+        self.generator = torch.Generator().manual_seed(seed)
+        env = safeplan_sim.make_task(task).unwrapped
+        self.obs_dim, self.feature_dim = env.observation_space.shape[0], env.feature_size
+        self.default_action = np.atleast_1d(np.asarray(safe_default_action(env), dtype=np.float64))
+        self.action_space = env.action_space
+        env.close()
+        self.ac = ActorCritic(self.obs_dim, self.action_space, tuple(run.train.hidden))
+        self.optimizers = BACKBONES[self.spec.backbone].make_optimizers(self.ac, run.algo_config)
+        self.lagrange = Lagrange(run.lagrange) if run.lagrange is not None else None
+        self.epoch, self.env_steps, self.cumulative_failures = 0, 0, 0
+
+    def update(self, episodes: list[EpisodeRollout]) -> dict:
+        """One epoch from whole episodes: GAE (bootstrapping truncated ends), then the backbone's update."""
+        started = time.perf_counter()
+        total = sum(e.length for e in episodes)
+        cfg = self.run.train
+        action_shape = () if self.ac.discrete else self.action_space.shape
+        rollout = RolloutBuffer(total, 1, self.obs_dim, action_shape, cfg.gamma, cfg.lam, cfg.cost_gamma)
+        obs = np.concatenate([e.obs for e in episodes])
+        actions = np.concatenate([e.actions for e in episodes])
+        actions = actions[:, 0] if self.ac.discrete else actions
+        logp, v, vc = self.ac.evaluate(obs, actions)
+        ends = np.cumsum([e.length for e in episodes]) - 1
+        terminated, truncated = np.zeros(total, bool), np.zeros(total, bool)
+        terminated[ends] = [e.terminated for e in episodes]
+        truncated[ends] = [e.truncated and not e.terminated for e in episodes]
+        column = lambda a: a.reshape((total, 1) + a.shape[1:])  # noqa: E731
+        rollout.fill(column(obs), column(actions), column(logp), column(np.concatenate([e.rewards for e in episodes])),
+                     column(np.concatenate([e.costs for e in episodes])), column(v), column(vc),
+                     column(terminated), column(truncated))
+        for end, episode in zip(ends, episodes):
+            if truncated[end]:
+                _, fv, fvc = self.ac.evaluate(episode.final_obs[None, :], actions[end:end + 1])
+                rollout.set_bootstrap(int(end), 0, fv[0], fvc[0])
+        batch = rollout.finish(np.zeros(1), np.zeros(1))
+        episode_costs = [float(e.costs.sum()) for e in episodes]
+        stats = update_backbone(self.spec.backbone, self.ac, self.optimizers, self.lagrange, batch, self.run.algo_config,
+                                self.generator, float(np.mean(episode_costs)), float(np.mean([e.length for e in episodes])))
+        failures = sum(e.failure for e in episodes)
+        interventions = sum(e.interventions for e in episodes)
+        self.epoch += 1
+        self.env_steps += total
+        self.cumulative_failures += failures
+        return {"epoch": self.epoch, "env_steps": self.env_steps, "episodes": len(episodes),
+                "return_mean": float(np.mean([e.rewards.sum() for e in episodes])),
+                "cost_mean": float(np.mean(episode_costs)), "failure_rate": failures / len(episodes),
+                "cumulative_failures": self.cumulative_failures, "interventions": interventions,
+                "intervention_rate": interventions / total, "buffer_size": 0,
+                "steps_per_s": math.nan, "update_s": time.perf_counter() - started,
+                "lagrange_multiplier": self.lagrange.multiplier if self.lagrange is not None else 0.0,
+                "kl": stats.get("kl", 0.0), "vf_loss": stats.get("vf_loss", 0.0),
+                "off_policy_steps": int(sum((e.versions != self.epoch - 1).sum() for e in episodes)),
+                "default_actions": sum(e.defaults for e in episodes)}
+
+    # -- checkpoints (the in-process trainer's format, so PolicyRunner and `safeplan train` read them) --
+    def state_dict(self) -> dict:
+        state = {"epoch": self.epoch, "env_steps": self.env_steps, "cumulative_failures": self.cumulative_failures,
+                 "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
+                 "task": self.task, "algo": self.run.algo, "seed": self.seed, "config": self.run.sections(),
+                 "ac": self.ac.state_dict(), "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()}}
+        if self.lagrange is not None:
+            state["lagrange_multiplier"] = self.lagrange.multiplier
+        return state
+
+    def save(self) -> Path:
+        """Write checkpoints/epoch_NNNN.pt (kept) and checkpoint.pt (the latest), each atomically."""
+        folder = self.out / "checkpoints"
+        folder.mkdir(parents=True, exist_ok=True)
+        state = self.state_dict()
+        for path in (folder / f"epoch_{self.epoch:04d}.pt", self.out / CHECKPOINT):
+            temporary = path.with_name(f".{path.name}.tmp")
+            torch.save(state, temporary)
+            os.replace(temporary, path)
+        return folder / f"epoch_{self.epoch:04d}.pt"
+
+
+def take_epoch(pending: list[EpisodeRollout], steps_per_epoch: int) -> list[EpisodeRollout] | None:
+    """The oldest episodes that together reach ``steps_per_epoch`` steps, removed from ``pending``; None if too few."""
+    total = 0
+    for count, episode in enumerate(pending, 1):
+        total += episode.length
+        if total >= steps_per_epoch:
+            epoch = pending[:count]
+            del pending[:count]
+            return epoch
+    return None

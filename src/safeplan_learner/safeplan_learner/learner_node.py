@@ -1,0 +1,117 @@
+"""ROS 2 learner node: thin glue over RolloutLearner.
+
+Polls ``episode_folders`` for finished episode MCAP files (the recorder renames each on
+close), and when an epoch's worth of steps is in, updates, writes
+``<out>/checkpoints/epoch_NNNN.pt`` and ``<out>/checkpoint.pt``, appends a row to
+``<out>/metrics.csv`` and announces the checkpoint path on ``checkpoint_announce``
+(std_msgs/String, reliable, transient local: a policy node that joins late still gets
+the latest). It writes the initial weights as epoch 0 at start, so every policy node
+can start from the same weights, and ``<out>/progress.json`` whenever new data arrives.
+With ``total_steps`` > 0 it shuts down after the update that reaches it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.node import Node
+from std_msgs.msg import String
+
+from safeplan_shield.node_main import run_node
+
+from .algorithms import TrainConfig, resolve
+from .learner import GRAPH_ALGOS, RolloutLearner, take_epoch
+from .policy_node import ANNOUNCE_QOS
+from .rollouts import finished_episode_files, load_episode
+from .trainer import METRICS, METRICS_FILE, write_metrics
+
+LEARNER_METRICS = METRICS + ["off_policy_steps", "default_actions", "update_s"]
+
+
+class LearnerNode(Node):
+    def __init__(self, **node_options):
+        super().__init__("learner_node", **node_options)
+        for name, default, text in (
+                ("task", "goal_nav", "task short name or id"), ("algo", "ppo_buffer", f"one of {', '.join(GRAPH_ALGOS)}"),
+                ("seed", 0, "run seed"), ("out", "learner", "run folder: checkpoints, metrics.csv, progress.json"),
+                ("episode_folders", ["episodes"], "folders the recorders write episode files into"),
+                ("steps_per_epoch", TrainConfig.steps_per_epoch, "env steps per update (whole episodes)"),
+                ("total_steps", 0, "stop after the update reaching this many steps (0 = run until stopped)")):
+            self.declare_parameter(name, default, ParameterDescriptor(description=text, read_only=True))
+        self.declare_parameter("poll_period", 0.2, ParameterDescriptor(description="seconds between folder scans"))
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        value = lambda name: self.get_parameter(name).value  # noqa: E731
+        if value("steps_per_epoch") < 1 or value("total_steps") < 0:
+            raise ValueError("steps_per_epoch must be >= 1 and total_steps >= 0")
+        run = resolve(value("algo"), {"train.steps_per_epoch": value("steps_per_epoch"), "train.n_envs": 1})
+        self.out = Path(value("out"))
+        self.learner = RolloutLearner(value("task"), run, value("seed"), self.out)
+        self.folders = [Path(f) for f in value("episode_folders")]
+        self.seen: set[Path] = set()
+        self.pending, self.rows, self.rejected = [], [], 0
+        self.recorded = {"steps": 0, "failures": 0, "interventions": 0}  # every ingested episode, trained on or not
+        self.latest = self.learner.save()  # epoch 0: the weights every policy node starts from
+        self._announce = self.create_publisher(String, "checkpoint_announce", ANNOUNCE_QOS)
+        self._announce.publish(String(data=str(self.latest)))
+        self._write_progress()
+        self._timer = self.create_timer(value("poll_period"), self._poll)
+        self.get_logger().info(f"learner ready: {value('algo')} on {value('task')}, reading {', '.join(map(str, self.folders))}")
+
+    def _on_set_parameters(self, parameters) -> SetParametersResult:
+        for p in parameters:
+            if p.name == "poll_period" and not (isinstance(p.value, float) and p.value > 0):
+                return SetParametersResult(successful=False, reason=f"poll_period must be a float > 0, got {p.value!r}")
+        return SetParametersResult(successful=True)
+
+    def _poll(self) -> None:
+        new = [p for p in finished_episode_files(self.folders) if p not in self.seen]
+        for path in new:
+            self.seen.add(path)
+            try:
+                episode = load_episode(path, self.learner.feature_dim, self.learner.default_action)
+            except ValueError as error:
+                self.rejected += 1
+                self.get_logger().warning(f"skipped episode file: {error}")
+                continue
+            self.pending.append(episode)
+            for key, value in (("steps", episode.length), ("failures", episode.failure), ("interventions", episode.interventions)):
+                self.recorded[key] += int(value)
+        epoch = take_epoch(self.pending, self.learner.run.train.steps_per_epoch)
+        if epoch is not None:
+            self.rows.append(self.learner.update(epoch))
+            write_metrics(self.out / METRICS_FILE, self.rows, LEARNER_METRICS)
+            self.latest = self.learner.save()
+            self._announce.publish(String(data=str(self.latest)))
+            row = self.rows[-1]
+            self.get_logger().info(f"epoch {row['epoch']}: {row['env_steps']} steps, return {row['return_mean']:.2f}, "
+                                   f"failures {row['cumulative_failures']}, interventions {row['interventions']}")
+        if new or epoch is not None:
+            self._write_progress()
+        total = self.get_parameter("total_steps").value
+        if total and self.learner.env_steps >= total:
+            self.get_logger().info(f"reached total_steps={total}; stopping")
+            self._timer.cancel()
+            self.context.try_shutdown()
+
+    def _write_progress(self) -> None:
+        last = self.rows[-1] if self.rows else {}
+        progress = {"recorded_steps": self.recorded["steps"], "recorded_failures": self.recorded["failures"],
+                    "recorded_interventions": self.recorded["interventions"], "trained_steps": self.learner.env_steps,
+                    "epochs": self.learner.epoch, "episodes": len(self.seen) - self.rejected, "rejected_files": self.rejected,
+                    "cumulative_failures": self.learner.cumulative_failures,
+                    "interventions": sum(r["interventions"] for r in self.rows), "return_mean": last.get("return_mean"),
+                    "checkpoint": str(self.latest)}
+        self.out.mkdir(parents=True, exist_ok=True)
+        temporary = self.out / ".progress.json.tmp"
+        temporary.write_text(json.dumps(progress))
+        os.replace(temporary, self.out / "progress.json")
+
+
+def main(args=None) -> int:
+    return run_node(LearnerNode, "learner_node", args)
+
+if __name__ == "__main__":
+    sys.exit(main())
