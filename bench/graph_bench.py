@@ -78,7 +78,9 @@ def graph_run(copies: int, seconds: float, warmup: float, task: str, soak_steps:
     out = Path(tempfile.mkdtemp(prefix=f"graph-bench-k{copies}-"))
     learner = RolloutLearner(task, resolve("ppo_buffer"), 0, out / "learner")
     learner.save()  # epoch_0000.pt: the policy node's weights
-    runner = GraphRunner(plan_graph(task, "ppo_buffer", 10**9, 0, out, 1, copies)[1:], out)
+    plan = plan_graph(task, "ppo_buffer", 10**9, 0, out, 1, copies)[1:]
+    plan[-1].parameters["min_subscribers"] += 1  # the sim also waits for this probe, so it sees every step 0
+    runner = GraphRunner(plan, out)
     node = rclpy.create_node(f"graph_probe_{copies}")
     probe = StepProbe(node)
     try:
@@ -106,15 +108,22 @@ def graph_run(copies: int, seconds: float, warmup: float, task: str, soak_steps:
         codes = runner.stop_all()
         node.destroy_node()
     files, bad = finished_episode_files([out / "robot0" / "episodes"]), []
-    defaults = 0
-    if soak_steps:
+    defaults, cut_at_shutdown = 0, 0
+    if files:  # every file complete and contiguous; the episode running at shutdown may lack its final step
+        ids = sorted(int(p.stem.split("_")[1]) for p in files)
+        if ids != list(range(ids[-1] + 1)):
+            bad.append(f"episode ids are not contiguous: {len(ids)} files up to {ids[-1]}")
+        running_at_stop = set(sorted(files, key=lambda p: int(p.stem.split("_")[1]))[-copies:])  # each copy's last
         for path in files:
             try:
                 defaults += load_episode(path, learner.feature_dim, learner.default_action).defaults
             except ValueError as error:
-                bad.append(str(error))
+                if path in running_at_stop and "no final step" in str(error):
+                    cut_at_shutdown += 1
+                else:
+                    bad.append(str(error))
     return {"copies": copies, "steps": steps, "seconds": round(elapsed, 2), "steps_per_s": round(steps / elapsed, 1),
-            "gaps": probe.gaps, "repeats": probe.repeats, "episode_files": len(files), "bad_files": bad,
+            "gaps": probe.gaps, "repeats": probe.repeats, "episode_files": len(files), "bad_files": bad, "cut_at_shutdown": cut_at_shutdown,
             "default_actions": defaults, "exit_codes": codes}
 
 

@@ -22,6 +22,23 @@ def test_runner_loads_a_trained_checkpoint_and_acts_like_it(tmp_path):
         runner.act(np.zeros(3))
 
 
+@pytest.mark.parametrize("task", ["goal_nav", "fetch_push"])
+def test_numpy_acting_matches_the_torch_networks(task):
+    runner = PolicyRunner(task, seed=4)
+    obs = np.random.default_rng(0).normal(size=(20, runner.obs_dim))
+    rows = [runner.act(o) for o in obs]
+    actions = np.array([r[0] for r in rows])
+    logp, v, vc = runner.ac.evaluate(obs, actions[:, 0] if runner.discrete else actions)
+    assert np.allclose([r[1] for r in rows], logp, atol=1e-4) and np.allclose([r[2] for r in rows], v, atol=1e-5)
+    assert np.allclose([r[3] for r in rows], vc, atol=1e-5)
+    if runner.discrete:
+        assert len({int(a) for a in actions[:, 0]}) > 1  # it samples, not argmax
+    again = PolicyRunner(task, seed=4)
+    again.ac.load_state_dict(runner.ac.state_dict())
+    again.fast = type(runner.fast)(again.ac)
+    assert all(np.array_equal(again.act(o)[0], r[0]) for o, r in zip(obs, rows))  # same seed, same actions
+
+
 def test_runner_refuses_bad_checkpoints_and_keeps_its_weights(tmp_path):
     runner = PolicyRunner("goal_nav")
     before = {k: v.clone() for k, v in runner.ac.state_dict().items()}

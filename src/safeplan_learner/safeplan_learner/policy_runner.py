@@ -1,4 +1,9 @@
-"""The policy as a service: load an actor-critic from a trainer checkpoint and act (no rclpy)."""
+"""The policy as a service: load an actor-critic from a trainer checkpoint and act (no rclpy).
+
+Acting runs a NumPy copy of the networks: one observation at a time, torch's per-call
+overhead (~350 us here) dwarfs the arithmetic (~20 us). The copy is refreshed on every
+load and matches ``ActorCritic.evaluate`` to float32 precision (tested).
+"""
 from __future__ import annotations
 
 from pathlib import Path
@@ -11,6 +16,40 @@ import safeplan_sim
 from .networks import ActorCritic
 
 
+class NumpyActorCritic:
+    """Inference-only mirror of an ActorCritic: weights copied out of torch."""
+
+    def __init__(self, ac: ActorCritic):
+        self.discrete = ac.discrete
+        layers = lambda net: [(m.weight.detach().numpy().astype(np.float64).T.copy(),  # noqa: E731
+                               m.bias.detach().numpy().astype(np.float64)) for m in net if isinstance(m, torch.nn.Linear)]
+        self.pi, self.v, self.vc = layers(ac.pi), layers(ac.v), layers(ac.vc)
+        self.log_std = None if self.discrete else ac.log_std.detach().numpy().astype(np.float64)
+
+    @staticmethod
+    def _forward(layers, x: np.ndarray) -> np.ndarray:
+        for i, (weight, bias) in enumerate(layers):
+            x = x @ weight + bias
+            if i < len(layers) - 1:
+                x = np.tanh(x)
+        return x
+
+    def act(self, obs: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, float, float, float]:
+        """(action row, log-prob, V, V_c) for one (obs_dim,) observation."""
+        out = self._forward(self.pi, obs)
+        if self.discrete:
+            shifted = out - out.max()
+            log_probs = shifted - np.log(np.exp(shifted).sum())
+            cumulative = np.cumsum(np.exp(log_probs))  # inverse-CDF sampling (rng.choice costs ~30 us)
+            action = min(int(np.searchsorted(cumulative, rng.random() * cumulative[-1], side="right")), out.shape[0] - 1)
+            row, logp = np.array([float(action)]), float(log_probs[action])
+        else:
+            noise = rng.standard_normal(out.shape[0])
+            row = out + np.exp(self.log_std) * noise
+            logp = float((-0.5 * noise ** 2 - self.log_std - 0.5 * np.log(2 * np.pi)).sum())
+        return row, logp, float(self._forward(self.v, obs)[0]), float(self._forward(self.vc, obs)[0])
+
+
 class PolicyRunner:
     """Acts for one task; ``load(checkpoint)`` swaps the weights in place (hot reload)."""
 
@@ -21,7 +60,8 @@ class PolicyRunner:
         self.action_dim = 1 if self.discrete else int(np.prod(env.action_space.shape))
         self.ac = ActorCritic(self.obs_dim, env.action_space, hidden)
         env.close()
-        self.generator = torch.Generator().manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+        self.fast = NumpyActorCritic(self.ac)
         self.checkpoint: Path | None = None
         self.version = 0  # the checkpoint's epoch (0 = fresh weights): which policy acted
 
@@ -34,12 +74,14 @@ class PolicyRunner:
             self.version = int(state.get("epoch", 0))
         except Exception as error:
             raise ValueError(f"{path}: not a usable on-policy checkpoint ({type(error).__name__}: {error})".splitlines()[0]) from None
+        self.fast = NumpyActorCritic(self.ac)
         self.checkpoint = path
 
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, float, float, float]:
         """(action row (action_dim,), log-prob, V, V_c) for one (obs_dim,) observation."""
-        obs = np.asarray(obs, dtype=np.float32)
+        obs = np.asarray(obs, dtype=np.float64)
         if obs.shape != (self.obs_dim,):
             raise ValueError(f"obs must have shape ({self.obs_dim},), got {obs.shape}")
-        actions, logp, v, vc = self.ac.act_and_evaluate(obs[None, :], self.generator)
-        return np.atleast_1d(actions[0]).astype(np.float64), float(logp[0]), float(v[0]), float(vc[0])
+        if not np.all(np.isfinite(obs)):
+            raise ValueError("obs contains NaN or Inf")
+        return self.fast.act(obs, self.rng)

@@ -94,6 +94,8 @@ class EpisodeWriter:
         self._writer = Writer(self._stream, chunk_size=CHUNK_BYTES)
         self._writer.start(profile="ros2", library="safeplan")
         self._custom_data = {k: str(v) for k, v in (custom_data or {}).items()}
+        if self._custom_data:  # also up front, so a file killed before close still names its task and seed
+            self._writer.add_metadata("safeplan", self._custom_data)
         self._channels, self._encoders, self._counts, self._types = {}, {}, {}, dict(topics)
         qos_text = yaml.safe_dump(QOS, sort_keys=False)
         for topic, type_name in topics.items():

@@ -3,8 +3,10 @@
 Publishes ``step`` (std_msgs/Float64MultiArray, safeplan_shield wire layout), takes
 ``executed_action`` (same layout as the shield's output), offers ``~/reset``
 (std_srvs/Trigger) and reports safe-default actions on ``/diagnostics``. Episodes
-start once ``min_subscribers`` nodes subscribe to ``step`` and something publishes
-``executed_action`` (so the first step is never lost to discovery); from then on a copy that gets no valid
+start once ``min_subscribers`` nodes subscribe to ``step``, something publishes
+``executed_action``, every ``start_topics`` entry ``name=N`` has N subscribers (so a
+recorder is listening to every topic before the first step), and ``start_delay`` more
+seconds have passed for the endpoints to match; from then on a copy that gets no valid
 action within ``action_timeout`` seconds gets the task's safe default action.
 """
 from __future__ import annotations
@@ -31,6 +33,8 @@ class SimNode(Node):
                 ("task", "goal_nav", "task short name or id", True), ("seed", 0, "run seed", True),
                 ("copies", 1, "vectorised copies K", True),
                 ("min_subscribers", 1, "step subscribers to wait for before the first episode", True),
+                ("start_topics", [""], "also wait for these subscriber counts, 'topic=N' each ('' = none)", True),
+                ("start_delay", 0.0, "seconds to wait once everything is discovered", True),
                 ("action_timeout", 0.5, "seconds to wait for an action before the safe default", False)):
             self.declare_parameter(name, default, ParameterDescriptor(description=text, read_only=read_only))
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -41,6 +45,7 @@ class SimNode(Node):
         self._action_sub = self.create_subscription(Float64MultiArray, "executed_action", self._on_action, QUEUE_DEPTH)
         self.create_service(Trigger, "~/reset", self._on_reset)
         self._published_at = [None] * self.sim.copies
+        self._ready_since = None
         self.create_timer(0.005, self._tick)
         self.get_logger().info(f"sim ready: {self.get_parameter('task').value} x {self.sim.copies}")
 
@@ -50,6 +55,17 @@ class SimNode(Node):
                 return SetParametersResult(successful=False, reason=f"action_timeout must be a float > 0, got {p.value!r}")
         return SetParametersResult(successful=True)
 
+    def _graph_ready(self) -> bool:
+        if self._step_pub.get_subscription_count() < self.get_parameter("min_subscribers").value:
+            return False
+        if not self.count_publishers(self._action_sub.topic_name):
+            return False
+        for entry in filter(None, self.get_parameter("start_topics").value):
+            name, _, count = entry.partition("=")
+            if self.count_subscribers(self.resolve_topic_name(name)) < int(count or 1):
+                return False
+        return True
+
     def _publish(self, records) -> None:
         for record in records:
             self._step_pub.publish(Float64MultiArray(data=pack_step(record).tolist()))
@@ -57,8 +73,9 @@ class SimNode(Node):
 
     def _tick(self) -> None:
         if self.sim.current[0] is None:
-            if (self._step_pub.get_subscription_count() >= self.get_parameter("min_subscribers").value
-                    and self.count_publishers(self._action_sub.topic_name)):
+            if self._ready_since is None and self._graph_ready():
+                self._ready_since = time.monotonic()
+            if self._ready_since is not None and time.monotonic() - self._ready_since >= self.get_parameter("start_delay").value:
                 self._publish(self.sim.reset())
             return
         timeout = self.get_parameter("action_timeout").value

@@ -1,0 +1,96 @@
+"""``safeplan replay FILE.mcap``: republish a recorded episode, verify it against a re-simulation, render it.
+
+    safeplan replay FILE.mcap [--fast] [--verify] [--video out.mp4] [--publish] [--ros-args ...]
+
+Without --verify or --video the episode is republished on its recorded topics (the
+recorded CDR bytes, unchanged) at the recorded rate, or as fast as possible with --fast;
+--publish republishes as well when --verify / --video is given. Remap topics with
+``--ros-args -r /robot0/step:=/step``. A truncated file (a recorder killed mid-write)
+replays up to its last complete chunk, with a one-line warning naming where it breaks.
+Exit codes: 0 done, 1 --verify found a divergence, 2 bad input.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+VERIFY_TOLERANCE = 1e-9
+
+
+def publish(recording, fast: bool, ros_args: list[str], start_delay: float = 1.0) -> tuple[int, float]:
+    """Republish every message on its topic; returns (messages, seconds)."""
+    import rclpy
+    from std_msgs.msg import Float64MultiArray, String
+
+    from safeplan_shield.ros_env import keep_dds_local
+    from safeplan_shield.wire import QUEUE_DEPTH
+    types = {"std_msgs/msg/Float64MultiArray": Float64MultiArray, "std_msgs/msg/String": String}
+    keep_dds_local()
+    rclpy.init(args=["safeplan_replay", *ros_args])
+    node = rclpy.create_node("safeplan_replay")
+    try:
+        publishers = {}
+        for message in recording.messages:
+            if message.topic not in publishers:
+                if message.type not in types:
+                    raise ValueError(f"{recording.path}: cannot republish type {message.type} on {message.topic}")
+                publishers[message.topic] = node.create_publisher(types[message.type], message.topic, QUEUE_DEPTH)
+        time.sleep(start_delay)  # let subscribers discover the publishers
+        started = time.monotonic()
+        first = recording.messages[0].log_time_ns if recording.messages else 0
+        for message in recording.messages:
+            if not fast:
+                wait = (message.log_time_ns - first) / 1e9 - (time.monotonic() - started)
+                if wait > 0:
+                    time.sleep(wait)
+            publishers[message.topic].publish(message.cdr)
+        return len(recording.messages), time.monotonic() - started
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ros_args = argv[argv.index("--ros-args"):] if "--ros-args" in argv else []
+    argv = argv[:len(argv) - len(ros_args)]
+    parser = argparse.ArgumentParser(prog="safeplan replay", description=__doc__.splitlines()[0])
+    parser.add_argument("file", help="an episode .mcap written by recorder_node (or its .tmp if the recorder was killed)")
+    parser.add_argument("--fast", action="store_true", help="publish as fast as possible instead of at the recorded rate")
+    parser.add_argument("--verify", action="store_true", help="re-simulate the recorded actions; report the largest divergence")
+    parser.add_argument("--video", metavar="OUT.mp4", help="render the episode offscreen to an mp4 (MUJOCO_GL=egl)")
+    parser.add_argument("--publish", action="store_true", help="also republish when --verify or --video is given")
+    args = parser.parse_args(argv)
+    from safeplan_sim.replay import read_recording, verify
+    try:
+        if args.video and Path(args.video).exists():
+            raise ValueError(f"{args.video} already exists; choose another --video path (nothing was overwritten)")
+        recording = read_recording(args.file)
+    except ValueError as error:
+        print(f"safeplan replay: {error}", file=sys.stderr)
+        return 2
+    if recording.problem:
+        print(f"safeplan replay: warning: {recording.problem}", file=sys.stderr)
+    code = 0
+    try:
+        if args.verify or args.video:
+            if args.video:
+                os.environ.setdefault("MUJOCO_GL", "egl")
+            result = verify(recording, render_to=args.video)
+            print(f"verify: {result.steps} steps re-simulated from the recorded seed; largest state divergence "
+                  f"{result.max_obs:.3g} (reward {result.max_reward:.3g}, cost {result.max_cost:.3g}); "
+                  f"{result.defaults} safe-default steps")
+            if args.video:
+                print(f"video: {args.video} ({result.steps + 1} frames)")
+            if args.verify and max(result.max_obs, result.max_reward, result.max_cost) > VERIFY_TOLERANCE:
+                code = 1
+        if args.publish or not (args.verify or args.video):
+            count, seconds = publish(recording, args.fast, ros_args)
+            print(f"replayed {count} messages on {len({m.topic for m in recording.messages})} topics in {seconds:.2f} s")
+    except (ValueError, RuntimeError) as error:
+        print(f"safeplan replay: {str(error).splitlines()[0]}", file=sys.stderr)
+        return 2
+    return code

@@ -1,0 +1,187 @@
+"""Reading, verifying and rendering recorded episodes (no rclpy; ``safeplan replay`` wraps it).
+
+``read_recording`` reads a finished file through its summary; when the file is truncated
+(a recorder killed mid-write leaves ``episode_*.mcap.tmp``) or corrupt, it streams the
+records from the start and keeps every message of each complete chunk before the break,
+reporting in one line the file and the byte offset where it breaks.
+"""
+from __future__ import annotations
+
+import io
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import yaml
+from mcap.reader import make_reader
+from mcap.records import Channel, Chunk, Message as McapMessage, Metadata, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap_ros2._dynamic import generate_dynamic
+
+from safeplan_shield.wire import unpack_step
+
+from .lockstep import episode_reset_seed, safe_default_action
+from .mcap_io import cdr_float_array
+
+
+class RecordedMessage(NamedTuple):
+    topic: str
+    type: str
+    log_time_ns: int
+    cdr: bytes  # the serialised message, as recorded
+
+
+class Recording(NamedTuple):
+    path: Path
+    metadata: dict  # the rosbag2 metadata (custom_data holds task, seed, copies, episode)
+    messages: list[RecordedMessage]  # in log-time order
+    problem: str | None  # one line when the file is truncated or corrupt (the messages are those before it)
+
+
+def read_recording(path) -> Recording:
+    """Every readable message of one episode file; ValueError naming the file when none is."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as error:
+        raise ValueError(f"{path}: cannot read ({error.strerror})") from None
+    try:
+        reader = make_reader(io.BytesIO(data))
+        if reader.get_summary() is None:
+            raise ValueError("no summary")
+        metadata = {}
+        for record in reader.iter_metadata():
+            if record.name == "rosbag2":
+                metadata = yaml.safe_load(record.metadata.get("serialized_metadata", "")) or {}
+        messages = [RecordedMessage(c.topic, s.name, m.log_time, bytes(m.data))
+                    for s, c, m in reader.iter_messages(log_time_order=True)]
+        return Recording(path, metadata, messages, None)
+    except Exception:
+        return _read_streaming(path, data)
+
+
+def _read_streaming(path: Path, data: bytes) -> Recording:
+    stream = io.BufferedReader(io.BytesIO(data))  # StreamReader reads it directly, so tell() is the record boundary
+    schemas, channels, messages, metadata = {}, {}, [], {}
+    problem, offset = None, 0
+    try:
+        for record in StreamReader(stream, emit_chunks=True).records:
+            if isinstance(record, Chunk):
+                for inner in breakup_chunk(record, validate_crc=True):
+                    _take(inner, schemas, channels, messages)
+            else:
+                _take(record, schemas, channels, messages)
+                if isinstance(record, Metadata) and record.name == "rosbag2":
+                    metadata = yaml.safe_load(record.metadata.get("serialized_metadata", "")) or {}
+                elif isinstance(record, Metadata) and record.name == "safeplan" and not metadata:
+                    metadata = {"custom_data": dict(record.metadata)}  # written at open, so a killed file has it
+            offset = stream.tell()
+    except Exception as error:  # the first incomplete or corrupt record
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        problem = f"{path}: breaks at byte {offset} of {len(data)} ({reason}); {len(messages)} messages before it are complete"
+    if not messages:
+        raise ValueError(problem or f"{path}: no messages")
+    if problem is None and offset < len(data):
+        problem = f"{path}: breaks at byte {offset} of {len(data)}; {len(messages)} messages before it are complete"
+    if problem is None:
+        problem = f"{path}: has no summary (unfinished recording); {len(messages)} messages read"
+    messages.sort(key=lambda m: m.log_time_ns)
+    return Recording(path, metadata, messages, problem)
+
+
+def _take(record, schemas, channels, messages) -> None:
+    if isinstance(record, Schema):
+        schemas[record.id] = record
+    elif isinstance(record, Channel):
+        channels[record.id] = record
+    elif isinstance(record, McapMessage):
+        channel = channels[record.channel_id]
+        messages.append(RecordedMessage(channel.topic, schemas[channel.schema_id].name, record.log_time, bytes(record.data)))
+
+
+def decoder(type_name: str, schema_text: str):
+    return generate_dynamic(type_name, schema_text)[type_name]
+
+
+class Divergence(NamedTuple):
+    steps: int  # env steps re-simulated
+    max_obs: float  # largest |obs_recorded - obs_resimulated| over every step
+    max_reward: float
+    max_cost: float
+    defaults: int  # steps with no recorded executed action (the sim's safe default ran)
+
+
+def _custom(recording: Recording, key: str) -> str:
+    value = (recording.metadata.get("custom_data") or {}).get(key)
+    if value in (None, ""):
+        raise ValueError(f"{recording.path}: recorded without {key!r} in its metadata, so it cannot be re-simulated")
+    return value
+
+
+def episode_steps(recording: Recording, feature_dim: int):
+    """(step records by index, first executed action row by step index) of the episode."""
+    steps, executed = {}, {}
+    for message in recording.messages:
+        topic = message.topic.rsplit("/", 1)[-1]
+        if topic == "step":
+            record = unpack_step(cdr_float_array(message.cdr), feature_dim)
+            steps.setdefault(record.step, record)
+        elif topic == "executed_action":
+            values = cdr_float_array(message.cdr)
+            executed.setdefault(int(values[1]), np.array(values[2:]))
+    return steps, executed
+
+
+def verify(recording: Recording, render_to=None, fps: int | None = None) -> Divergence:
+    """Re-simulate the recorded actions from the recorded reset seed; compare every step.
+
+    With ``render_to`` (a .mp4 path) the re-simulated episode is also rendered offscreen."""
+    from .registry import make_task
+    task, seed = _custom(recording, "task"), int(_custom(recording, "seed"))
+    episode = int(_custom(recording, "episode"))
+    env = make_task(task, render_mode="rgb_array" if render_to else None).unwrapped
+    steps, executed = episode_steps(recording, env.feature_size)
+    if 0 not in steps:
+        raise ValueError(f"{recording.path}: no step 0 recorded")
+    frames = []
+    try:
+        obs, info = env.reset(seed=episode_reset_seed(seed, episode))
+        max_obs = float(np.max(np.abs(obs - steps[0].obs)))
+        max_reward = max_cost = 0.0
+        defaults, t = 0, 0
+        if render_to:
+            frames.append(env.render())
+        while t + 1 in steps:
+            action = executed.get(t)
+            if action is None:
+                defaults += 1
+                action = safe_default_action(env)
+            elif hasattr(env.action_space, "n"):
+                action = int(action[0])
+            obs, reward, terminated, truncated, info = env.step(action)
+            record = steps[t + 1]
+            max_obs = max(max_obs, float(np.max(np.abs(obs - record.obs))))
+            max_reward = max(max_reward, abs(reward - record.reward))
+            max_cost = max(max_cost, abs(info["cost"] - record.cost))
+            if render_to:
+                frames.append(env.render())
+            t += 1
+            if terminated or truncated:
+                break
+        if render_to:
+            write_video(render_to, frames, fps or int(round(1.0 / env.dt)))
+    finally:
+        env.close()
+    return Divergence(t, max_obs, max_reward, max_cost, defaults)
+
+
+def write_video(path, frames: list[np.ndarray], fps: int) -> Path:
+    """Frames (H, W, 3) uint8 -> an H.264 .mp4 (imageio-ffmpeg), written to a temporary name and renamed."""
+    import imageio.v2 as imageio
+    path = Path(path)
+    temporary = path.with_name(f".{path.name}.tmp.mp4")
+    with imageio.get_writer(temporary, fps=fps, codec="libx264", macro_block_size=1) as writer:
+        for frame in frames:
+            writer.append_data(frame)
+    temporary.replace(path)
+    return path

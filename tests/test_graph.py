@@ -1,0 +1,95 @@
+"""`safeplan graph` end to end: real node processes, the way `ros2 run` starts them."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from safeplan_learner.graph import plan_graph, run_graph
+from safeplan_learner.rollouts import load_episode
+from safeplan_shield import DiscreteActions
+from safeplan_shield.persistence import read_buffer_file
+from safeplan_sim.replay import read_recording, verify
+
+
+def processes_mentioning(text: str) -> list[str]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        try:
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except (OSError, ValueError):
+            continue
+        if text in cmdline and str(os.getpid()) != entry.name:
+            found.append(cmdline)
+    return found
+
+
+def test_one_episode_through_the_whole_graph(tmp_path):
+    out = tmp_path / "run"
+    summary = run_graph("goal_nav", "ppo_buffer", 500, 0, out, steps_per_epoch=500, quiet=True)
+    assert summary["epochs"] == 1 and summary["trained_steps"] == 500 and summary["unclean_exits"] == {}
+    assert not summary["interrupted"] and summary["episodes"] >= 1
+    assert processes_mentioning(str(out)) == []  # no orphans
+    assert (out / "learner/checkpoints/epoch_0001.pt").is_file() and (out / "robot0/shield_buffer.npz").is_file()
+    first = out / "robot0/episodes/episode_000000.mcap"
+    episode = load_episode(first, 64, np.zeros(1))
+    assert episode.length == 500 and episode.truncated and episode.defaults == 0
+    assert (episode.versions == 0).all()  # acted on by the initial weights the learner wrote
+    topics = {m.topic for m in read_recording(first).messages}
+    assert topics == {"/robot0/step", "/robot0/proposed_action", "/robot0/executed_action", "/robot0/intervention",
+                      "/robot0/policy_info"}
+    assert verify(read_recording(first)).max_obs == 0.0
+    metrics = (out / "learner/metrics.csv").read_text().splitlines()
+    assert len(metrics) == 2 and metrics[0].startswith("epoch,env_steps,episodes")
+
+
+def test_two_robots_feed_one_learner_and_share_recoveries(tmp_path):
+    out = tmp_path / "fleet"
+    summary = run_graph("survival_nav", "ppo_buffer", 1000, 1, out, robots=2, steps_per_epoch=1000, quiet=True)
+    assert summary["unclean_exits"] == {} and summary["trained_steps"] >= 1000
+    for i in (0, 1):
+        assert list((out / f"robot{i}/episodes").glob("episode_*.mcap"))
+    buffers = [read_buffer_file(out / f"robot{i}/shield_buffer.npz", 64, DiscreteActions(5)) for i in (0, 1)]
+    sizes = [len(b["rewards"]) for b in buffers]
+    assert sizes[0] == sizes[1] > 0  # each shield holds its own recoveries and every one the other shared
+    assert sorted(buffers[0]["rewards"].tolist()) == sorted(buffers[1]["rewards"].tolist())
+    assert processes_mentioning(str(out)) == []
+
+
+def test_ctrl_c_stops_every_node_and_finalises_files(tmp_path):
+    out = tmp_path / "interrupted"
+    process = subprocess.Popen([sys.executable, "-m", "safeplan_learner.cli", "graph", "--steps", "1000000", "--out", str(out),
+                                "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not list((out / "robot0/episodes").glob("episode_*.mcap")):
+            assert time.monotonic() < deadline and process.poll() is None, process.stderr.read() if process.poll() else ""
+            time.sleep(0.5)
+        process.send_signal(signal.SIGINT)
+        stdout, stderr = process.communicate(timeout=90)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 130, stderr
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    assert summary["interrupted"] and summary["unclean_exits"] == {}
+    assert processes_mentioning(str(out)) == []
+    assert not list(out.rglob("*.tmp"))  # every MCAP file was finished and renamed
+    for path in (out / "robot0/episodes").glob("episode_*.mcap"):
+        assert read_recording(path).problem is None
+    assert (out / "robot0/shield_buffer.npz").is_file() and (out / "learner/checkpoint.pt").is_file()
+
+
+def test_bad_graph_requests_are_refused_before_anything_starts(tmp_path):
+    with pytest.raises(ValueError, match="safeplan graph runs ppo, ppo_lag, ppo_buffer, ppo_lag_buffer"):
+        plan_graph("goal_nav", "cpo", 100, 0, tmp_path)
+    (tmp_path / "busy").mkdir()
+    (tmp_path / "busy" / "keep.txt").write_text("mine")
+    with pytest.raises(ValueError, match="is not empty"):
+        run_graph("goal_nav", "ppo", 100, 0, tmp_path / "busy", quiet=True)
+    assert (tmp_path / "busy" / "keep.txt").read_text() == "mine"

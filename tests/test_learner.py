@@ -1,0 +1,97 @@
+"""Learning from recorded episode files: parsing, epochs, the update and its checkpoints."""
+import numpy as np
+import pytest
+import torch
+
+from episode_helpers import record_episodes
+from safeplan_learner.algorithms import resolve
+from safeplan_learner.learner import RolloutLearner, take_epoch
+from safeplan_learner.policy_runner import PolicyRunner
+from safeplan_learner.rollouts import load_episode
+from safeplan_sim.replay import read_recording
+from safeplan_sim.mcap_io import EpisodeWriter, float_array
+
+
+def test_an_episode_file_becomes_aligned_training_arrays(tmp_path):
+    [path] = record_episodes(tmp_path, max_episode_steps=12, skip_action_at=(5,))
+    episode = load_episode(path, 64, np.zeros(1))
+    assert episode.length == 12 and episode.truncated and not episode.terminated and not episode.failure
+    expected = [t % 5 for t in range(12)]
+    expected[5] = 0  # no executed action recorded: the sim's safe default (stop) ran
+    assert episode.actions[:, 0].tolist() == expected and episode.defaults == 1
+    assert episode.interventions == 2  # steps 3 and 10
+    assert episode.versions.tolist() == [0] * 12
+    steps = [m for m in read_recording(path).messages if m.topic.endswith("step")]
+    assert len(steps) == 13  # s_0 .. s_12: rewards and costs come from the record after each action
+    from safeplan_shield.wire import unpack_step
+    from safeplan_sim.mcap_io import cdr_float_array
+    records = [unpack_step(cdr_float_array(m.cdr), 64) for m in steps]
+    assert episode.rewards.tolist() == [r.reward for r in records[1:]]
+    assert episode.costs.tolist() == [r.cost for r in records[1:]]
+    assert np.array_equal(episode.obs[3], records[3].obs) and np.array_equal(episode.final_obs, records[12].obs)
+
+
+def test_incomplete_or_gapped_episode_files_are_refused_by_name(tmp_path):
+    topics = {"/step": "std_msgs/msg/Float64MultiArray"}
+    with EpisodeWriter(tmp_path / "episode_000000.mcap", topics) as writer:
+        for t in (0, 1, 3):
+            writer.write("/step", float_array([0, t, 0, 0, float(t == 3), 0] + [0.0] * 65), t)
+    with EpisodeWriter(tmp_path / "episode_000001.mcap", topics) as writer:
+        writer.write("/step", float_array([1, 0, 0, 0, 0, 0] + [0.0] * 65), 0)
+    with pytest.raises(ValueError, match=r"episode_000000.mcap: step records are not contiguous.*\[2\]"):
+        load_episode(tmp_path / "episode_000000.mcap", 64, np.zeros(1))
+    with pytest.raises(ValueError, match="episode_000001.mcap: the episode has no final step"):
+        load_episode(tmp_path / "episode_000001.mcap", 64, np.zeros(1))
+
+
+def test_take_epoch_takes_the_oldest_whole_episodes_reaching_the_budget():
+    class E:
+        def __init__(self, n):
+            self.length = n
+    pending = [E(3), E(4), E(5)]
+    assert take_epoch(pending, 13) is None and len(pending) == 3
+    epoch = take_epoch(pending, 6)
+    assert [e.length for e in epoch] == [3, 4] and [e.length for e in pending] == [5]
+
+
+def test_an_update_from_files_changes_the_policy_and_writes_a_loadable_checkpoint(tmp_path):
+    paths = record_episodes(tmp_path / "episodes", episodes=2, max_episode_steps=60)
+    run = resolve("ppo_lag_buffer", {"train.steps_per_epoch": 100, "train.n_envs": 1})
+    learner = RolloutLearner("goal_nav", run, 0, tmp_path / "learner")
+    initial = learner.save()
+    before = [p.detach().clone() for p in learner.ac.parameters()]
+    episodes = [load_episode(p, learner.feature_dim, learner.default_action) for p in paths]
+    row = learner.update(episodes)
+    assert row["epoch"] == 1 and row["env_steps"] == 120 and row["episodes"] == 2 and row["interventions"] == 18
+    assert row["off_policy_steps"] == 0  # every step was proposed by version 0, the weights before this update
+    assert any(not torch.equal(a, b) for a, b in zip(before, learner.ac.parameters()))
+    latest = learner.save()
+    assert latest.name == "epoch_0001.pt" and initial.name == "epoch_0000.pt" and (tmp_path / "learner/checkpoint.pt").is_file()
+    runner = PolicyRunner("goal_nav")
+    runner.load(latest)
+    assert runner.version == 1
+    assert all(torch.equal(a, b) for a, b in zip(runner.ac.parameters(), learner.ac.parameters()))
+
+
+def test_the_learner_runs_only_the_ppo_family():
+    with pytest.raises(ValueError, match="learner node runs ppo, ppo_lag, ppo_buffer, ppo_lag_buffer"):
+        RolloutLearner("goal_nav", resolve("trpo"), 0, "unused")
+
+
+def test_learner_node_rejects_bad_parameters_and_keeps_the_old_value(tmp_path):
+    rclpy = pytest.importorskip("rclpy")
+    from rclpy.parameter import Parameter
+    from safeplan_learner.learner_node import LearnerNode
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        node = LearnerNode(context=context, parameter_overrides=[Parameter("out", value=str(tmp_path / "learner")),
+                                                                 Parameter("episode_folders", value=[str(tmp_path)])])
+        for name, value, reason in (("poll_period", -1.0, "poll_period must be a float > 0"), ("algo", "ppo", "read-only")):
+            result = node.set_parameters([Parameter(name, value=value)])[0]
+            assert not result.successful and reason in result.reason
+        assert node.get_parameter("poll_period").value == 0.2
+        assert (tmp_path / "learner/checkpoints/epoch_0000.pt").is_file()  # the initial weights, for the policy nodes
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
