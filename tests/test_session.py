@@ -124,3 +124,15 @@ def test_shared_recoveries_enter_the_buffer_and_bad_ones_are_refused():
             continue
         raise AssertionError(f"{feature, action, reward} was accepted")
     assert len(session.shield.buffer) == 1
+
+
+def test_deferred_rebuilds_coalesce_episodes_that_end_together():
+    session = ShieldSession(SafetyShield(2, DiscreteActions(3)), copies=2, defer_rebuild=True)
+    for episode in (0, 1):
+        session.on_step(step(episode, 0, cost=0.9, feature=(float(episode), 0.0)))
+        session.on_action(act(episode, 0, 2))
+    for episode in (0, 1):
+        assert session.on_step(step(episode, 1, cost=0.1, reward=1.0, terminated=True))
+    assert session.episodes_finished == 2 and session.shield.n_clusters == 0  # not rebuilt yet
+    assert session.rebuild_if_pending() and not session.rebuild_if_pending()
+    assert session.rebuilds == 1 and session.shield.n_clusters == 1 and len(session.shield.buffer) == 2

@@ -46,7 +46,7 @@ class ShieldSession:
 
     MAX_EARLY_PER_STREAM = 16
 
-    def __init__(self, shield: SafetyShield, copies: int = 1):
+    def __init__(self, shield: SafetyShield, copies: int = 1, defer_rebuild: bool = False):
         if copies < 1:
             raise ValueError(f"copies must be >= 1, got {copies}")
         self.shield, self.copies = shield, int(copies)
@@ -56,6 +56,9 @@ class ShieldSession:
         self.early: dict[tuple[int, int], ActionRecord] = {}  # actions that overtook their step record
         self.last_recovery: Recovery | None = None  # set by on_step when it stored a tuple
         self._last_stream = 0
+        # With K copies, episodes tend to end together; deferring lets the node rebuild once for
+        # all of them (``rebuild_if_pending``) instead of K times back to back while actions wait.
+        self.defer_rebuild, self.rebuild_pending, self.rebuilds = bool(defer_rebuild), False, 0
 
     @property
     def MAX_EARLY(self) -> int:
@@ -130,6 +133,17 @@ class ShieldSession:
         """Store a recovery another shield found (fleet memory); ValueError when malformed."""
         self.shield.buffer.add(feature, action, reward)
 
-    def _finish_episode(self) -> None:
+    def rebuild_if_pending(self) -> bool:
+        """Line 17 for every episode that ended since the last call, in one rebuild."""
+        if not self.rebuild_pending:
+            return False
+        self.rebuild_pending = False
         self.shield.end_episode()
+        self.rebuilds += 1
+        return True
+
+    def _finish_episode(self) -> None:
         self.episodes_finished += 1
+        self.rebuild_pending = True
+        if not self.defer_rebuild:
+            self.rebuild_if_pending()

@@ -37,7 +37,10 @@ class ShieldNode(Node):
         super().__init__("shield_node", **node_options)
         self._declare_parameters()
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.session = ShieldSession(self._build_shield(), self._value("copies"))
+        copies = self._value("copies")
+        self.session = ShieldSession(self._build_shield(), copies, defer_rebuild=copies > 1)
+        if copies > 1:  # episodes of K copies end together: one rebuild for all of them, between messages
+            self.create_timer(0.005, self.session.rebuild_if_pending)
         self._load_buffer()
         self._executed_pub = self.create_publisher(Float64MultiArray, "executed_action", QUEUE_DEPTH)
         self._intervention_pub = self.create_publisher(String, "intervention", QUEUE_DEPTH)
@@ -167,8 +170,13 @@ class ShieldNode(Node):
             "proposed": executed.proposed.tolist(), "executed": executed.action_row.tolist()})))
 
 
+def _shutdown(node: ShieldNode) -> None:
+    node.session.rebuild_if_pending()
+    node.save_buffer()
+
+
 def main(args=None) -> int:
-    return run_node(ShieldNode, "shield_node", args, on_shutdown=lambda node: node.save_buffer())
+    return run_node(ShieldNode, "shield_node", args, on_shutdown=_shutdown)
 
 if __name__ == "__main__":
     sys.exit(main())
