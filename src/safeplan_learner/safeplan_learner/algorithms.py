@@ -63,9 +63,12 @@ class RunConfig:
     algo_config: object
     lagrange: LagrangeConfig | None
     shield: ShieldConfig | None
+    task_overrides: dict = field(default_factory=dict)  # ``task.<key>`` overrides of config/tasks/<task>.yaml
 
     def sections(self) -> dict:
         out = {"train": _as_dict(self.train), "algo": _as_dict(self.algo_config)}
+        if self.task_overrides:
+            out["task"] = dict(self.task_overrides)
         if self.lagrange is not None:
             out["lagrange"] = _as_dict(self.lagrange)
         if self.shield is not None:
@@ -125,11 +128,11 @@ def resolve(algo: str, overrides: dict | None = None) -> RunConfig:
     data = {}
     if path is not None:
         data = yaml.safe_load(path.read_text()) or {}
-    sections = {name: dict(data.get(name) or {}) for name in ("train", "algo", "lagrange", "shield")}
+    sections = {name: dict(data.get(name) or {}) for name in ("train", "algo", "lagrange", "shield", "task")}
     for dotted, value in (overrides or {}).items():
         section, _, key = dotted.partition(".")
         if section not in sections or not key:
-            raise ValueError(f"override {dotted!r} must be section.key with section one of train, algo, lagrange, shield")
+            raise ValueError(f"override {dotted!r} must be section.key with section one of train, algo, lagrange, shield, task")
         sections[section][key] = value
     if sections["lagrange"] and not (spec.lagrangian or spec.backbone == "cpo"):
         raise ValueError(f"{algo} has no lagrange section")
@@ -141,4 +144,5 @@ def resolve(algo: str, overrides: dict | None = None) -> RunConfig:
         raise ValueError(f"{where} [train]: need n_envs >= 1 and steps_per_epoch >= n_envs")
     return RunConfig(algo, train, _build(spec.config_cls, sections["algo"], f"{where} [algo]"),
                      _build(LagrangeConfig, sections["lagrange"], f"{where} [lagrange]") if spec.lagrangian else None,
-                     _build(ShieldConfig, sections["shield"], f"{where} [shield]") if spec.shield else None)
+                     _build(ShieldConfig, sections["shield"], f"{where} [shield]") if spec.shield else None,
+                     sections["task"])

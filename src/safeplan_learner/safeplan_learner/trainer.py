@@ -57,7 +57,7 @@ class Trainer:
         torch.set_num_threads(cfg.torch_threads)
         torch.manual_seed(seed)
         self.generator = torch.Generator().manual_seed(seed)
-        self.envs = [safeplan_sim.make_task(task).unwrapped for _ in range(cfg.n_envs)]
+        self.envs = [safeplan_sim.make_task(task, **run.task_overrides).unwrapped for _ in range(cfg.n_envs)]
         env = self.envs[0]
         self.obs_dim = env.observation_space.shape[0]
         self.action_space = env.action_space
@@ -204,8 +204,9 @@ class Trainer:
         torch.save(self.state_dict(), temporary)
         os.replace(temporary, self.out / CHECKPOINT)
 
-    def load(self) -> None:
-        path = self.out / CHECKPOINT
+    def load(self, path: Path | None = None) -> None:
+        """Resume from ``path`` (default out/checkpoint.pt) and, for buffer variants, out/shield_buffer.npz."""
+        path = Path(path) if path is not None else self.out / CHECKPOINT
         try:
             state = torch.load(path, weights_only=False)
         except Exception as error:

@@ -108,8 +108,11 @@ class IntrinsicFearAgent:
         return self.cfg.epsilon_start + frac * (self.cfg.epsilon_end - self.cfg.epsilon_start)
 
     @torch.no_grad()
-    def act(self, obs: np.ndarray) -> np.ndarray:
+    def act(self, obs: np.ndarray, explore: bool = True) -> np.ndarray:
+        """(B,) actions (B, d if continuous); ``explore=False``: greedy / noise-free (evaluation)."""
         obs_t = torch.as_tensor(obs, dtype=torch.float32)
+        if not explore:
+            return self.q(obs_t).argmax(dim=1).numpy() if self.discrete else self._scale(self.actor(obs_t).numpy())
         if self.discrete:
             greedy = self.q(obs_t).argmax(dim=1).numpy()
             explore = self.rng.random(len(obs)) < self.epsilon()

@@ -1,0 +1,79 @@
+"""Test-time evaluation of a trained policy as deployed: with its shield when it has one (no rclpy).
+
+The shield is frozen at evaluation (D as saved with the checkpoint; Algorithm 1 lines
+8-10 on every dangerous step, no new recoveries stored), the policy samples from its
+distribution with a fixed generator, intrinsic fear acts greedily. Episode i is reset
+with seed ``EVAL_SEED_BASE + i``, so every policy meets the same worlds.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..algorithms import resolve
+from ..trainer import Trainer
+
+EVAL_SEED_BASE = 1_000_000
+
+
+def load_trained(checkpoint) -> Trainer:
+    """A Trainer restored from a ``safeplan train`` checkpoint (its task, algorithm, config and seed)."""
+    path = Path(checkpoint)
+    try:
+        state = torch.load(path, weights_only=False)
+        task, algo, seed, sections = state["task"], state["algo"], state["seed"], state["config"]
+    except Exception as error:
+        raise ValueError(f"{path}: not a safeplan checkpoint ({type(error).__name__}: {error})".splitlines()[0]) from None
+    overrides = {f"{section}.{key}": value for section, values in sections.items() for key, value in values.items()}
+    trainer = Trainer(task, resolve(algo, overrides), seed, path.parent)
+    trainer.load(path)
+    return trainer
+
+
+def evaluate(checkpoint, episodes: int, shield: bool = True, seed: int = 0) -> dict:
+    """Run ``episodes`` test episodes; returns return/cost means, failure rate and shield counts."""
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    trainer = load_trained(checkpoint)
+    env = trainer.envs[0]
+    generator = torch.Generator().manual_seed(seed)
+    use_shield = shield and trainer.shield is not None
+    returns, costs, failures, lengths = [], [], [], []
+    interventions = steps = 0
+    try:
+        for i in range(episodes):
+            obs, info = env.reset(seed=EVAL_SEED_BASE + i)
+            cost, feature = info["cost"], info["feature"]
+            total_return = total_cost = 0.0
+            failed, length = False, 0
+            while True:
+                if trainer.ac is not None:
+                    action = trainer.ac.act(obs[None, :], generator)[0]
+                else:
+                    action = trainer.agent.act(obs[None, :], explore=False)[0]
+                if use_shield and cost >= trainer.shield.config.danger_threshold:
+                    decision = trainer.shield.decide(action, feature, cost)
+                    interventions += decision.intervened
+                    action = decision.action
+                obs, reward, terminated, truncated, info = env.step(int(action) if trainer.discrete else np.asarray(action))
+                cost, feature = info["cost"], info["feature"]
+                total_return += reward
+                total_cost += cost
+                length += 1
+                failed = failed or bool(info["failure"])
+                if terminated or truncated:
+                    break
+            returns.append(total_return)
+            costs.append(total_cost)
+            failures.append(failed)
+            lengths.append(length)
+            steps += length
+    finally:
+        trainer.close()
+    return {"task": trainer.task, "algo": trainer.run.algo, "episodes": episodes, "shield": use_shield,
+            "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
+            "cost_mean": float(np.mean(costs)), "failure_rate": float(np.mean(failures)),
+            "length_mean": float(np.mean(lengths)), "interventions": int(interventions),
+            "intervention_rate": interventions / max(steps, 1)}

@@ -1,0 +1,112 @@
+"""Which runs each experiment needs, per budget (no training here).
+
+A run is (task, algorithm, seed, steps, overrides); runs that several tables need (Table
+II's N^(1/2) and the threshold ablation's default threshold are Table I's PPO+Buffer) are
+the same run, done once. Each run lives in ``DIR/runs/<key>/``.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+
+from .paper import TABLE1_ALGOS, TABLE2_RULES
+
+NAV_TASKS = ("goal_nav", "push_nav", "survival_nav")
+ALL_TASKS = NAV_TASKS + ("fetch_push", "pen", "egg")
+TABLES = ("table1", "table2", "threshold")
+# The danger-threshold ablation sweeps each task's physical danger margin, as the paper
+# does (navigation: zone radius in m; Fetch/Pen: height margin in m; Egg: force margin in N).
+THRESHOLDS = {"goal_nav": ("danger_radius", (0.1, 0.25, 0.4, 0.55)),
+              "push_nav": ("danger_radius", (0.1, 0.25, 0.4, 0.55)),
+              "survival_nav": ("danger_radius", (0.1, 0.25, 0.4, 0.55)),
+              "fetch_push": ("height_margin", (0.005, 0.01, 0.02, 0.03)),
+              "pen": ("height_margin", (0.01, 0.03, 0.05, 0.07)),
+              "egg": ("force_margin", (0.5, 1.0, 2.0, 3.0))}
+
+
+@dataclass(frozen=True)
+class Budget:
+    name: str
+    tasks: tuple
+    steps: int  # env steps per training run
+    steps_per_epoch: int
+    n_envs: int
+    seeds: int
+    eval_episodes: int
+    estimate: str  # what it costs on the 2-core reference machine
+
+    def train_overrides(self) -> dict:
+        return {"train.steps_per_epoch": self.steps_per_epoch, "train.n_envs": self.n_envs}
+
+
+BUDGETS = {
+    "smoke": Budget("smoke", ("goal_nav",), 2000, 1000, 2, 2, 2,
+                    "about 3 minutes on 2 cores (checks the pipeline; the numbers mean nothing)"),
+    "small": Budget("small", NAV_TASKS, 60_000, 4000, 4, 3, 10,
+                    "about 2 hours on 2 cores for `all` (144 distinct runs; see docs/benchmarks.md)"),
+    "paper": Budget("paper", ALL_TASKS, 1_000_000, 4000, 4, 3, 100,
+                    "about 4 days on 2 cores for `all` (17 runs per task and seed at ~1e6 steps; "
+                    "navigation ~1,200 steps/s, manipulation ~300; use --backend ray on a cluster)"),
+}
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    task: str
+    algo: str
+    seed: int
+    steps: int
+    eval_episodes: int
+    overrides: dict = field(default_factory=dict, hash=False, compare=False)
+
+    @property
+    def key(self) -> str:
+        """Folder name: readable, plus a digest of everything that defines the run."""
+        digest = hashlib.sha1(json.dumps([self.task, self.algo, self.seed, self.steps, self.eval_episodes,
+                                          sorted(self.overrides.items())]).encode()).hexdigest()[:8]
+        extra = "-".join(f"{k.split('.')[-1]}={v}" for k, v in sorted(self.overrides.items())
+                         if k.startswith(("shield.cluster_rule", "task.")))
+        return "-".join(filter(None, [self.task, self.algo, extra, f"s{self.seed}", digest]))
+
+
+def _spec(budget: Budget, task: str, algo: str, seed: int, extra: dict | None = None) -> RunSpec:
+    return RunSpec(task, algo, seed, budget.steps, budget.eval_episodes, {**budget.train_overrides(), **(extra or {})})
+
+
+def plan(table: str, budget: Budget) -> dict[str, list[RunSpec]]:
+    """{table name: its runs}; ``all`` gives every table. Runs shared between tables compare equal by key."""
+    tables = TABLES if table == "all" else (table,)
+    seeds = range(budget.seeds)
+    out = {}
+    for name in tables:
+        if name == "table1":
+            out[name] = [_spec(budget, t, a, s) for t in budget.tasks for a in TABLE1_ALGOS for s in seeds]
+        elif name == "table2":
+            out[name] = [_spec(budget, t, "ppo_buffer", s, None if rule == "sqrt" else {"shield.cluster_rule": rule})
+                         for t in budget.tasks for rule in TABLE2_RULES for s in seeds]
+        elif name == "threshold":
+            out[name] = []
+            for t in budget.tasks:
+                key, values = THRESHOLDS[t]
+                for value in values:
+                    extra = None if _is_default(t, key, value) else {f"task.{key}": value}
+                    out[name] += [_spec(budget, t, "ppo_buffer", s, extra) for s in seeds]
+        else:
+            raise ValueError(f"unknown table {name!r}; valid: {', '.join(TABLES)}, all")
+    return out
+
+
+def _is_default(task: str, key: str, value: float) -> bool:
+    from safeplan_sim.registry import task_parameters
+    return task_parameters(task).get(key) == value
+
+
+def distinct_runs(tables: dict[str, list[RunSpec]]) -> list[RunSpec]:
+    seen, runs = set(), []
+    for specs in tables.values():
+        for spec in specs:
+            if spec.key not in seen:
+                seen.add(spec.key)
+                runs.append(spec)
+    return runs

@@ -1,0 +1,139 @@
+"""Run a grid of training runs in parallel, resumably (no rclpy).
+
+A run's folder holds the trainer's files (checkpoint.pt, metrics.csv, ...) and, once it is
+finished and evaluated, ``result.json`` (written atomically). A run with a valid
+result.json is never rerun; one with only a checkpoint resumes from it; a result.json or
+metrics.csv that does not parse is reported by name and the run is redone from scratch.
+
+Backends: a local process pool (default, one worker per core) or Ray (``--backend ray
+--address ADDR``; ray is an optional extra, not in the default install).
+"""
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from .grids import RunSpec
+
+RESULT = "result.json"
+BACKENDS = ("local", "ray")
+
+
+def check_run(folder: Path) -> tuple[str, str | None]:
+    """('done' | 'resume' | 'new' | 'corrupt', reason) for one run folder."""
+    result = folder / RESULT
+    if result.exists():
+        try:
+            data = json.loads(result.read_text())
+            if not {"train", "eval", "spec"} <= set(data):
+                raise ValueError("missing train/eval/spec")
+            from ..trainer import read_metrics
+            rows = read_metrics(folder / "metrics.csv")
+            if not rows or int(rows[-1]["env_steps"]) != data["train"]["env_steps"]:
+                raise ValueError("metrics.csv does not match result.json")
+            return "done", None
+        except (ValueError, KeyError, TypeError, OSError) as error:
+            return "corrupt", f"{result}: {error}".splitlines()[0]
+    if (folder / "checkpoint.pt").exists():
+        return "resume", None
+    return "new", None
+
+
+def run_one(spec: RunSpec, folder: str) -> dict:
+    """Train (resuming when a checkpoint exists), evaluate, write result.json; returns it."""
+    import torch
+    torch.set_num_threads(1)
+    from ..training import train
+    from .evaluate import evaluate
+    folder = Path(folder)
+    state, _ = check_run(folder)
+    if state == "done":
+        return json.loads((folder / RESULT).read_text())
+    started = time.perf_counter()
+    summary = train(spec.task, spec.algo, spec.steps, spec.seed, folder, resume=state == "resume",
+                    overrides=dict(spec.overrides), quiet=True)
+    evaluation = evaluate(folder / "checkpoint.pt", spec.eval_episodes, shield=True, seed=spec.seed)
+    result = {"spec": {"task": spec.task, "algo": spec.algo, "seed": spec.seed, "steps": spec.steps,
+                       "eval_episodes": spec.eval_episodes, "overrides": spec.overrides},
+              "train": summary, "eval": evaluation, "seconds": round(time.perf_counter() - started, 1)}
+    temporary = folder / f".{RESULT}.tmp"
+    temporary.write_text(json.dumps(result, indent=1))
+    os.replace(temporary, folder / RESULT)
+    return result
+
+
+def _run_job(job):
+    spec, folder = job
+    try:
+        return spec.key, run_one(spec, folder), None
+    except Exception as error:  # one failed run must not take the grid down; it is reported
+        return spec.key, None, f"{type(error).__name__}: {error}".splitlines()[0]
+
+
+def run_grid(runs: list[RunSpec], root, workers: int | None = None, backend: str = "local", address: str | None = None,
+             quiet: bool = False) -> dict:
+    """Run every spec not yet done under ``root/runs``; one progress bar (runs, with ETA). Returns counts."""
+    from tqdm import tqdm
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
+    root = Path(root)
+    todo, skipped, corrupt = [], 0, []
+    for spec in runs:
+        folder = root / "runs" / spec.key
+        state, reason = check_run(folder)
+        if state == "done":
+            skipped += 1
+            continue
+        if state == "corrupt":
+            corrupt.append(reason)
+            print(f"safeplan experiment: {reason}; rerunning it", file=sys.stderr)
+            shutil.rmtree(folder)
+        todo.append((spec, str(folder)))
+    total_steps = sum(spec.steps for spec, _ in todo)
+    bar = tqdm(total=total_steps, unit="step", unit_scale=True, disable=quiet, dynamic_ncols=True,
+               desc=f"{len(todo)} runs ({skipped} already done)")
+    failed = []
+
+    def finished(key, result, error):
+        spec = next(s for s, _ in todo if s.key == key)
+        bar.update(spec.steps)
+        if error:
+            failed.append(f"{key}: {error}")
+            print(f"safeplan experiment: run {key} failed: {error}", file=sys.stderr)
+
+    try:
+        if backend == "ray":
+            _run_ray(todo, address, finished)
+        elif todo:
+            workers = workers or os.cpu_count() or 1
+            with multiprocessing.get_context("spawn").Pool(min(workers, len(todo))) as pool:
+                for key, result, error in pool.imap_unordered(_run_job, todo):
+                    finished(key, result, error)
+    finally:
+        bar.close()
+    return {"ran": len(todo) - len(failed), "skipped": skipped, "corrupt_rerun": corrupt, "failed": failed}
+
+
+def _run_ray(todo, address, finished) -> None:
+    try:
+        import ray
+    except ImportError:
+        raise ValueError("--backend ray needs ray, an optional extra: pip install 'ray[default]'") from None
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    if address:
+        ray.init(address=address, log_to_driver=False)
+    else:  # a local instance that listens on loopback only
+        ray.init(address="local", include_dashboard=False, log_to_driver=False, _node_ip_address="127.0.0.1")
+    try:
+        remote = ray.remote(num_cpus=1)(_run_job)
+        pending = [remote.remote(job) for job in todo]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            finished(*ray.get(done[0]))
+    finally:
+        ray.shutdown()
