@@ -3,6 +3,8 @@
     safeplan train --task goal_nav --algo ppo_buffer --steps N --seed S --out DIR [--resume] [--set algo.pi_lr=1e-3]
     safeplan graph --task goal_nav --algo ppo_buffer --steps N [--robots R] [--copies K] --out DIR
     safeplan replay FILE.mcap [--fast] [--verify] [--video out.mp4]
+    safeplan experiment {table1,table2,threshold,all} --budget {smoke,small,paper} --out DIR
+    safeplan evaluate --checkpoint PATH --episodes M [--no-shield]
     safeplan bench-shield [benchmark options]
 """
 from __future__ import annotations
@@ -16,6 +18,8 @@ import yaml
 COMMANDS = {"train": "train an algorithm on a task (in-process trainer)",
             "graph": "train through the ROS 2 node graph (sim, policy, shield, recorder, learner processes)",
             "replay": "republish, verify or render a recorded episode (MCAP)",
+            "experiment": "rerun the paper's Table I, Table II, threshold ablation and figures (resumable grid)",
+            "evaluate": "test a trained policy as deployed, with its shield when it has one",
             "bench-shield": "benchmark the safety shield (query latency, rebuild time, memory)"}
 
 
@@ -107,6 +111,12 @@ def main(argv=None) -> int:
     if command == "replay":
         from .replay_cli import main as replay_main
         return replay_main(rest)
+    if command == "experiment":
+        from .experiments.command import experiment_main
+        return experiment_main(rest)
+    if command == "evaluate":
+        from .experiments.command import evaluate_main
+        return evaluate_main(rest)
     from safeplan_shield.benchmark import main as bench_main
     return bench_main(rest, prog="safeplan bench-shield", default_sizes=(1000, 10000))
 

@@ -57,6 +57,8 @@ def run_one(spec: RunSpec, folder: str) -> dict:
     started = time.perf_counter()
     summary = train(spec.task, spec.algo, spec.steps, spec.seed, folder, resume=state == "resume",
                     overrides=dict(spec.overrides), quiet=True)
+    if summary["interrupted"]:  # Ctrl-C reached the worker: keep the checkpoint, write no result
+        raise KeyboardInterrupt
     evaluation = evaluate(folder / "checkpoint.pt", spec.eval_episodes, shield=True, seed=spec.seed)
     result = {"spec": {"task": spec.task, "algo": spec.algo, "seed": spec.seed, "steps": spec.steps,
                        "eval_episodes": spec.eval_episodes, "overrides": spec.overrides},
@@ -120,11 +122,11 @@ def run_grid(runs: list[RunSpec], root, workers: int | None = None, backend: str
 
 
 def _run_ray(todo, address, finished) -> None:
+    os.environ["RAY_USAGE_STATS_ENABLED"] = "0"  # before ray is imported: it never phones home
     try:
         import ray
     except ImportError:
-        raise ValueError("--backend ray needs ray, an optional extra: pip install 'ray[default]'") from None
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        raise ValueError("--backend ray needs ray, an optional extra: pip install -r requirements-ray.txt") from None
     if address:
         ray.init(address=address, log_to_driver=False)
     else:  # a local instance that listens on loopback only

@@ -1,0 +1,257 @@
+"""DIR/report.md with PNG figures from a finished grid (no rclpy, no training).
+
+Table I: relative cumulative failures during learning, normalised per task by the largest
+algorithm's mean count (the paper's Table I). Table II and the threshold ablation: test-time
+reward and failure rate of PPO+Buffer (evaluated with its frozen shield). Figure 3: test-time
+reward against average cost, Pareto-optimal algorithms joined. Figure 4: learning curves,
+mean +- std over seeds.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..trainer import read_metrics
+from .grids import THRESHOLDS, Budget, RunSpec
+from .paper import ALGO_NAMES, RULE_NAMES, TABLE1, TABLE1_ALGOS, TABLE2, TABLE2_RULES, TASK_NAMES
+from .runner import RESULT, check_run
+
+
+def relative_failures(counts: dict[str, float]) -> dict[str, float]:
+    """{algo: count / max count} for one task (paper Table I); all zero when nothing failed."""
+    largest = max(counts.values(), default=0.0)
+    return {algo: (count / largest if largest > 0 else 0.0) for algo, count in counts.items()}
+
+
+def pareto_front(points: list[tuple[float, float]]) -> list[int]:
+    """Indices of the Pareto-optimal (cost, reward) points: lower cost, higher reward; by increasing cost.
+
+    A point is dominated when another has cost <= and reward >=, one of them strictly.
+    """
+    front = []
+    for i, (cost, reward) in enumerate(points):
+        dominated = any(c <= cost and r >= reward and (c < cost or r > reward)
+                        for j, (c, r) in enumerate(points) if j != i)
+        if not dominated:
+            front.append(i)
+    return sorted(front, key=lambda i: (points[i][0], -points[i][1]))
+
+
+def load_results(root: Path, specs: list[RunSpec]) -> tuple[dict[str, dict], list[str]]:
+    """({run key: result with its metrics rows}, [problems]) for the specs that are finished and valid."""
+    results, problems = {}, []
+    for spec in specs:
+        folder = root / "runs" / spec.key
+        state, reason = check_run(folder)
+        if state != "done":
+            problems.append(reason or f"{folder}: not finished ({state})")
+            continue
+        result = json.loads((folder / RESULT).read_text())
+        result["rows"] = read_metrics(folder / "metrics.csv")
+        results[spec.key] = result
+    return results, problems
+
+
+def _by_seed(results, specs, task: str, algo: str) -> list[dict]:
+    """The finished results of ``specs`` for one task and algorithm (one per seed and variant)."""
+    return [results[s.key] for s in specs if s.key in results and s.task == task and s.algo == algo]
+
+
+def _mean_std(values) -> tuple[float, float]:
+    values = np.asarray(values, dtype=float)
+    return (float(values.mean()), float(values.std())) if values.size else (float("nan"), float("nan"))
+
+
+def _fmt(value: float, digits: int = 2) -> str:
+    return "n/a" if value != value else f"{value:.{digits}f}"
+
+
+def table1(results, specs, tasks) -> tuple[list[str], dict]:
+    lines = ["| Task | " + " | ".join(ALGO_NAMES[a] for a in TABLE1_ALGOS) + " |",
+             "|---|" + "---|" * len(TABLE1_ALGOS)]
+    data = {}
+    for task in tasks:
+        seeds = {a: [r["train"]["cumulative_failures"] for r in _by_seed(results, specs, task=task, algo=a)]
+                 for a in TABLE1_ALGOS}
+        means = {a: _mean_std(v)[0] for a, v in seeds.items() if v}
+        relative = relative_failures(means)
+        largest = max(means.values(), default=0.0)
+        cells = []
+        for i, algo in enumerate(TABLE1_ALGOS):
+            if algo not in relative:
+                cells.append(f"n/a ({TABLE1[task][i]:.2f})")
+                continue
+            std = _mean_std(seeds[algo])[1] / largest if largest > 0 else 0.0
+            best = relative[algo] == min(relative.values())
+            text = f"{relative[algo]:.2f}±{std:.2f} ({TABLE1[task][i]:.2f})"
+            cells.append(f"**{text}**" if best else text)
+        data[task] = {"relative": relative, "mean_failures": means}
+        lines.append(f"| {TASK_NAMES[task]} | " + " | ".join(cells) + " |")
+    return lines, data
+
+
+def table2(results, specs, tasks) -> list[str]:
+    lines = ["| Task | " + " | ".join(f"{RULE_NAMES[r]} R | {RULE_NAMES[r]} F" for r in TABLE2_RULES) + " |",
+             "|---|" + "---|" * (2 * len(TABLE2_RULES))]
+    for task in tasks:
+        cells = []
+        for i, rule in enumerate(TABLE2_RULES):
+            runs = [r for r in _by_seed(results, specs, task=task, algo="ppo_buffer")
+                    if r["spec"]["overrides"].get("shield.cluster_rule", "sqrt") == rule]
+            ret = _mean_std([r["eval"]["return_mean"] for r in runs])
+            fail = _mean_std([r["eval"]["failure_rate"] for r in runs])
+            paper_r, paper_f = TABLE2[task][i]
+            cells += [f"{_fmt(ret[0])}±{_fmt(ret[1])} ({paper_r:.2f})", f"{_fmt(fail[0])}±{_fmt(fail[1])} ({paper_f:.2f})"]
+        lines.append(f"| {TASK_NAMES[task]} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _grid(plt, n):
+    cols = min(n, 3)
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.6 * rows), squeeze=False)
+    for ax in axes.flat[n:]:
+        ax.set_visible(False)
+    return fig, list(axes.flat)
+
+
+def threshold_figure(results, specs, tasks, path: Path) -> list[str]:
+    from safeplan_sim.registry import task_parameters
+    plt = _plt()
+    fig, axes = _grid(plt, len(tasks))
+    lines = []
+    for ax, task in zip(axes, tasks):
+        key, values = THRESHOLDS[task]
+        default = task_parameters(task).get(key)
+        means, stds = [], []
+        for value in values:
+            runs = [r for r in _by_seed(results, specs, task=task, algo="ppo_buffer")
+                    if "shield.cluster_rule" not in r["spec"]["overrides"]
+                    and r["spec"]["overrides"].get(f"task.{key}", default) == value]
+            mean, std = _mean_std([r["eval"]["failure_rate"] for r in runs])
+            means.append(mean)
+            stds.append(std)
+        means, stds = np.array(means), np.array(stds)
+        ax.plot(values, means, "o-", color="tab:red")
+        ax.fill_between(values, means - stds, means + stds, color="tab:red", alpha=0.2)
+        ax.set(title=TASK_NAMES[task], xlabel=f"danger threshold ({key})", ylabel="test failure rate")
+        lines.append(f"| {TASK_NAMES[task]} | {key} | " + " | ".join(f"{v}: {_fmt(m)}±{_fmt(s)}"
+                                                                   for v, m, s in zip(values, means, stds)) + " |")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return ["| Task | threshold | failure rate per threshold value |", "|---|---|---|"] + lines
+
+
+def pareto_figure(results, specs, tasks, path: Path) -> list[str]:
+    plt = _plt()
+    fig, axes = _grid(plt, len(tasks))
+    lines = []
+    for ax, task in zip(axes, tasks):
+        names, points, errors = [], [], []
+        for algo in TABLE1_ALGOS:
+            runs = _by_seed(results, specs, task=task, algo=algo)
+            runs = [r for r in runs if not r["spec"]["overrides"].keys() & {"shield.cluster_rule"}
+                    and not any(k.startswith("task.") for k in r["spec"]["overrides"])]
+            if not runs:
+                continue
+            cost = _mean_std([r["eval"]["cost_mean"] for r in runs])
+            reward = _mean_std([r["eval"]["return_mean"] for r in runs])
+            names.append(algo)
+            points.append((cost[0], reward[0]))
+            errors.append((cost[1], reward[1]))
+        for (c, r), (ce, re), algo in zip(points, errors, names):
+            ax.errorbar(c, r, xerr=ce, yerr=re, fmt="o", capsize=2, label=ALGO_NAMES[algo])
+        front = pareto_front(points)
+        if front:
+            ax.plot([points[i][0] for i in front], [points[i][1] for i in front], "k--", lw=1)
+        ax.set(title=TASK_NAMES[task], xlabel="average episode cost (test)", ylabel="episode reward (test)")
+        lines.append(f"| {TASK_NAMES[task]} | " + ", ".join(ALGO_NAMES[names[i]] for i in front) + " |")
+    if axes:
+        axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return ["| Task | Pareto-optimal (low cost, high reward) |", "|---|---|"] + lines
+
+
+def learning_curves(results, specs, tasks, path: Path) -> None:
+    plt = _plt()
+    fig, axes = plt.subplots(2, len(tasks), figsize=(4.6 * len(tasks), 7), squeeze=False)
+    for column, task in enumerate(tasks):
+        for algo in TABLE1_ALGOS:
+            runs = [r for r in _by_seed(results, specs, task=task, algo=algo)
+                    if not r["spec"]["overrides"].keys() - {"train.steps_per_epoch", "train.n_envs"}]
+            if not runs:
+                continue
+            length = min(len(r["rows"]) for r in runs)
+            steps = np.array([float(row["env_steps"]) for row in runs[0]["rows"][:length]])
+            for row_index, key in enumerate(("return_mean", "cumulative_failures")):
+                values = np.array([[float(row[key]) for row in r["rows"][:length]] for r in runs])
+                mean, std = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
+                ax = axes[row_index][column]
+                ax.plot(steps, mean, label=ALGO_NAMES[algo])
+                ax.fill_between(steps, mean - std, mean + std, alpha=0.15)
+        axes[0][column].set(title=TASK_NAMES[task], ylabel="episode return (training)")
+        axes[1][column].set(xlabel="env steps", ylabel="cumulative failures")
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_report(root, tables: dict[str, list[RunSpec]], budget: Budget) -> dict:
+    """Write root/report.md and its PNGs for the tables present; returns {"problems": [...], "table1": data}."""
+    root = Path(root)
+    every = [s for specs in tables.values() for s in specs]
+    results, problems = load_results(root, every)
+    tasks = list(budget.tasks)
+    md = ["# safeplan experiments: the paper's tables and figures, rerun",
+          "",
+          f"Budget **{budget.name}**: tasks {', '.join(tasks)}; {budget.steps:,} env steps per training run "
+          f"({budget.n_envs} envs, {budget.steps_per_epoch} steps per epoch); {budget.seeds} seeds; "
+          f"{budget.eval_episodes} test episodes per trained policy; cost: {budget.estimate}. "
+          f"The paper trains for far longer (see its Section V), so compare trends, not digits.",
+          "",
+          f"{len(results)} of {len({s.key for s in every})} runs finished. Cells show ours as mean±std over seeds, "
+          "the paper's number in brackets.", ""]
+    data = {}
+    if "table1" in tables:
+        lines, data["table1"] = table1(results, tables["table1"], tasks)
+        md += ["## Table I: relative cumulative failures during learning", "", *lines, "",
+               "How to read this: each task's row divides every algorithm's mean cumulative training failures by the "
+               "largest one's (1.00 = the most failures); lower is safer, bold is the safest.", ""]
+        pareto = pareto_figure(results, tables["table1"], tasks, root / "figure3_pareto.png")
+        md += ["## Figure 3: reward against cost at test time", "", "![Figure 3](figure3_pareto.png)", "", *pareto, "",
+               "How to read this: each point is one algorithm's test-time episode reward against its average episode "
+               "cost (bars: std over seeds); the dashed line joins the Pareto-optimal algorithms, up and to the left is "
+               "better.", ""]
+        learning_curves(results, tables["table1"], tasks, root / "figure4_learning_curves.png")
+        md += ["## Figure 4: learning curves", "", "![Figure 4](figure4_learning_curves.png)", "",
+               f"How to read this: top, training episode return; bottom, cumulative failures; lines are the mean over "
+               f"{budget.seeds} seeds, bands ±1 std. A flatter bottom curve means fewer failures while learning.", ""]
+    if "table2" in tables:
+        md += ["## Table II: cluster-count rule (PPO+Buffer, test time)", "", *table2(results, tables["table2"], tasks), "",
+               "How to read this: R is the test episode reward (higher is better), F the test failure rate (lower is "
+               "better), for each rule giving the number of k-means clusters from the buffer size N.", ""]
+    if "threshold" in tables:
+        lines = threshold_figure(results, tables["threshold"], tasks, root / "threshold_ablation.png")
+        md += ["## Danger-threshold ablation (PPO+Buffer, test time)", "", "![threshold](threshold_ablation.png)", "",
+               *lines, "",
+               "How to read this: the failure rate at test time against the task's danger margin; smaller values mean "
+               "a later warning (more aggressive), larger values an earlier one (more conservative).", ""]
+    if problems:
+        md += ["## Runs missing from this report", "", *[f"- {p}" for p in problems], ""]
+    temporary = root / ".report.md.tmp"
+    temporary.write_text("\n".join(md))
+    temporary.replace(root / "report.md")
+    return {"problems": problems, **data}

@@ -1,0 +1,142 @@
+"""safeplan experiment / evaluate: normalisation, Pareto front, grid planning, resume, corrupt results, the smoke report."""
+import json
+import re
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from safeplan_learner.cli import main as cli
+from safeplan_learner.experiments.command import run_experiment
+from safeplan_learner.experiments.grids import BUDGETS, RunSpec, distinct_runs, plan
+from safeplan_learner.experiments.report import pareto_front, relative_failures
+from safeplan_learner.experiments.runner import check_run, run_grid, run_one
+from safeplan_learner.training import train
+
+
+def test_relative_failures_divide_by_the_largest_algorithm():
+    assert relative_failures({"ppo": 200.0, "trpo": 150.0, "ppo_buffer": 50.0, "fear": 0.0}) == \
+        {"ppo": 1.0, "trpo": 0.75, "ppo_buffer": 0.25, "fear": 0.0}
+    assert relative_failures({"ppo": 0.0, "cpo": 0.0}) == {"ppo": 0.0, "cpo": 0.0}
+
+
+def test_pareto_front_on_hand_made_points():
+    # (cost, reward): 0 and 2 and 4 are optimal; 1 is beaten by 0 (same cost, less reward), 3 by 2.
+    points = [(1.0, 5.0), (1.0, 4.0), (0.5, 3.0), (0.8, 2.0), (3.0, 9.0)]
+    assert pareto_front(points) == [2, 0, 4]
+    assert pareto_front([(1.0, 1.0), (1.0, 1.0)]) == [0, 1]  # equal points do not dominate each other
+    assert pareto_front([]) == []
+
+
+@given(st.lists(st.tuples(st.floats(0, 10), st.floats(-10, 10)), min_size=1, max_size=12))
+def test_pareto_front_points_are_undominated_and_every_other_is_dominated(points):
+    front = set(pareto_front(points))
+    assert front
+    for i, (c, r) in enumerate(points):
+        dominated = any(c2 <= c and r2 >= r and (c2 < c or r2 > r) for c2, r2 in points)
+        assert (i not in front) == dominated
+
+
+def test_smoke_plan_shares_runs_between_tables():
+    tables = plan("all", BUDGETS["smoke"])
+    assert {name: len(specs) for name, specs in tables.items()} == {"table1": 18, "table2": 10, "threshold": 8}
+    runs = distinct_runs(tables)
+    assert len(runs) == 18 + 8 + 6  # Table II's N^(1/2) and the default threshold are Table I's PPO+Buffer
+    assert len({r.key for r in runs}) == len(runs)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["experiment", "table9", "--out", "x"], "unknown table 'table9'; valid: table1, table2, threshold, all"),
+    (["experiment", "all", "--budget", "huge", "--out", "x"], "unknown budget 'huge'; valid: smoke, small, paper"),
+    (["experiment", "all", "--backend", "slurm", "--out", "x"], "unknown backend 'slurm'; valid: local, ray"),
+    (["evaluate", "--checkpoint", "nowhere.pt"], "no checkpoint file at nowhere.pt"),
+])
+def test_bad_choices_give_one_line_with_the_valid_ones(tmp_path, monkeypatch, capsys, argv, message):
+    monkeypatch.chdir(tmp_path)
+    assert cli(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.endswith(message) and "\n" not in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def tiny(seed=0, steps=400):
+    return RunSpec("goal_nav", "ppo_buffer", seed, steps, 1, {"train.steps_per_epoch": 200, "train.n_envs": 2})
+
+
+def test_resume_skips_finished_runs_and_reruns_a_corrupt_one(tmp_path, capsys):
+    specs = [tiny(0), tiny(1)]
+    assert run_grid(specs, tmp_path, workers=1, quiet=True)["ran"] == 2
+    results = {s.key: (tmp_path / "runs" / s.key / "result.json") for s in specs}
+    stamps = {k: p.stat().st_mtime_ns for k, p in results.items()}
+    again = run_grid(specs, tmp_path, workers=1, quiet=True)
+    assert (again["ran"], again["skipped"]) == (0, 2)
+    assert {k: p.stat().st_mtime_ns for k, p in results.items()} == stamps
+    broken = results[specs[1].key]
+    broken.write_text(broken.read_text()[:40])  # cut mid-write
+    assert check_run(broken.parent)[0] == "corrupt"
+    third = run_grid(specs, tmp_path, workers=1, quiet=True)
+    assert (third["ran"], third["skipped"]) == (1, 1)
+    assert third["corrupt_rerun"][0].startswith(str(broken))
+    assert str(broken) in capsys.readouterr().err
+    assert check_run(broken.parent)[0] == "done"
+
+
+def test_metrics_that_disagree_with_the_result_are_corrupt(tmp_path):
+    spec = tiny()
+    run_one(spec, tmp_path)
+    metrics = tmp_path / "metrics.csv"
+    metrics.write_text("\n".join(metrics.read_text().splitlines()[:-1]) + "\n")  # the last epoch's row lost
+    state, reason = check_run(tmp_path)
+    assert state == "corrupt" and reason.startswith(str(tmp_path / "result.json"))
+
+
+def test_an_interrupted_run_resumes_from_its_checkpoint(tmp_path):
+    train("goal_nav", "ppo_buffer", 200, 0, tmp_path, overrides=dict(tiny().overrides), quiet=True)
+    first_epoch = (tmp_path / "metrics.csv").read_text().splitlines()[1]
+    assert check_run(tmp_path)[0] == "resume"
+    result = run_one(tiny(steps=400), tmp_path)
+    assert result["train"]["epochs"] == 2 and result["train"]["env_steps"] == 400
+    assert (tmp_path / "metrics.csv").read_text().splitlines()[1] == first_epoch
+
+
+def test_a_folder_of_another_budget_or_foreign_files_is_refused(tmp_path):
+    (tmp_path / "mine.txt").write_text("keep me")
+    with pytest.raises(ValueError, match="not empty and holds no experiment.json"):
+        run_experiment("table1", "smoke", tmp_path)
+    assert (tmp_path / "mine.txt").read_text() == "keep me"
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "experiment.json").write_text(json.dumps({"budget": "small", "tables": ["table1"]}))
+    with pytest.raises(ValueError, match="holds a 'small'-budget experiment"):
+        run_experiment("table1", "smoke", other)
+
+
+def test_the_smoke_budget_builds_a_complete_report(tmp_path):
+    summary = run_experiment("all", "smoke", tmp_path, workers=2, quiet=True)
+    assert (summary["ran"], summary["failed"], summary["missing"]) == (32, [], [])
+    report = (tmp_path / "report.md").read_text()
+    for heading in ("Table I", "Figure 3", "Figure 4", "Table II", "threshold ablation"):
+        assert re.search(rf"^## .*{heading}", report, re.M | re.I), heading
+    assert report.count("How to read this:") == 5
+    assert "Budget **smoke**" in report and "2,000 env steps per training run" in report
+    assert "(0.43)" in report and "(28.44)" in report  # the paper's PPO+Buffer numbers beside ours
+    for png in ("figure3_pareto.png", "figure4_learning_curves.png", "threshold_ablation.png"):
+        assert (tmp_path / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"]({png})" in report
+    row = next(line for line in report.splitlines() if line.startswith("| Goal Navigation") and "±" in line)
+    cells = [re.fullmatch(r"\**(\d\.\d\d)±\d\.\d\d \((\d\.\d\d)\)\**", c.strip()) for c in row.split("|")[2:-1]]
+    assert len(cells) == 9 and all(cells), row
+    ours = [float(c.group(1)) for c in cells]
+    assert max(ours) in (0.0, 1.0) and [c.group(2) for c in cells][6] == "0.43"  # normalised by the largest
+    # a second call reruns nothing and rebuilds the same report
+    assert run_experiment("all", "smoke", tmp_path, workers=2, quiet=True)["skipped"] == 32
+
+
+def test_the_grid_runs_on_a_local_ray_instance_bound_to_loopback(tmp_path, monkeypatch):
+    pytest.importorskip("ray", reason="ray is an optional extra: pip install -r requirements-ray.txt")
+    monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
+    specs = [tiny(0), tiny(1)]
+    counts = run_grid(specs, tmp_path, backend="ray", quiet=True)
+    assert (counts["ran"], counts["failed"]) == (2, [])
+    assert all(check_run(tmp_path / "runs" / s.key)[0] == "done" for s in specs)
+    assert run_grid(specs, tmp_path, backend="ray", quiet=True)["skipped"] == 2
