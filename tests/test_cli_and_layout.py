@@ -33,7 +33,7 @@ def test_bench_shield_prints_a_table_then_one_json_line(capsys):
 def test_unknown_command_gives_one_line_with_the_choices(capsys):
     assert main(["trian"]) == 2
     err = capsys.readouterr().err.strip()
-    assert err == "safeplan: unknown command 'trian'; valid commands: train, graph, replay, bench-shield"
+    assert err == "safeplan: unknown command 'trian'; valid commands: train, graph, replay, experiment, evaluate, bench-shield"
 
 
 def test_dds_defaults_to_localhost_but_an_explicit_range_is_kept():
