@@ -128,6 +128,14 @@ def test_the_smoke_budget_builds_a_complete_report(tmp_path):
     assert len(cells) == 9 and all(cells), row
     ours = [float(c.group(1)) for c in cells]
     assert max(ours) in (0.0, 1.0) and [c.group(2) for c in cells][6] == "0.43"  # normalised by the largest
+    header = None  # every table row has as many cells as its header
+    for line in report.splitlines():
+        if not line.startswith("|"):
+            header = None
+        elif header is None:
+            header = line.count("|")
+        else:
+            assert line.count("|") == header, line
     # a second call reruns nothing and rebuilds the same report
     assert run_experiment("all", "smoke", tmp_path, workers=2, quiet=True)["skipped"] == 32
 

@@ -93,17 +93,19 @@ def table1(results, specs, tasks) -> tuple[list[str], dict]:
 
 
 def table2(results, specs, tasks) -> list[str]:
-    lines = ["| Task | " + " | ".join(f"{RULE_NAMES[r]} R | {RULE_NAMES[r]} F" for r in TABLE2_RULES) + " |",
-             "|---|" + "---|" * (2 * len(TABLE2_RULES))]
+    lines = ["| Task | " + " | ".join(f"{RULE_NAMES[r]} R | {RULE_NAMES[r]} F" for r in TABLE2_RULES) + " | buffer N |",
+             "|---|" + "---|" * (2 * len(TABLE2_RULES) + 1)]
     for task in tasks:
-        cells = []
+        cells, sizes = [], []
         for i, rule in enumerate(TABLE2_RULES):
             runs = [r for r in _by_seed(results, specs, task=task, algo="ppo_buffer")
                     if r["spec"]["overrides"].get("shield.cluster_rule", "sqrt") == rule]
             ret = _mean_std([r["eval"]["return_mean"] for r in runs])
             fail = _mean_std([r["eval"]["failure_rate"] for r in runs])
+            sizes += [int(r["train"]["buffer_size"] or 0) for r in runs]
             paper_r, paper_f = TABLE2[task][i]
             cells += [f"{_fmt(ret[0])}±{_fmt(ret[1])} ({paper_r:.2f})", f"{_fmt(fail[0])}±{_fmt(fail[1])} ({paper_f:.2f})"]
+        cells.append(f"{min(sizes, default=0)}-{max(sizes, default=0)}")
         lines.append(f"| {TASK_NAMES[task]} | " + " | ".join(cells) + " |")
     return lines
 
@@ -144,7 +146,7 @@ def threshold_figure(results, specs, tasks, path: Path) -> list[str]:
         ax.plot(values, means, "o-", color="tab:red")
         ax.fill_between(values, means - stds, means + stds, color="tab:red", alpha=0.2)
         ax.set(title=TASK_NAMES[task], xlabel=f"danger threshold ({key})", ylabel="test failure rate")
-        lines.append(f"| {TASK_NAMES[task]} | {key} | " + " | ".join(f"{v}: {_fmt(m)}±{_fmt(s)}"
+        lines.append(f"| {TASK_NAMES[task]} | {key} | " + "; ".join(f"{v}: {_fmt(m)}±{_fmt(s)}"
                                                                    for v, m, s in zip(values, means, stds)) + " |")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -242,7 +244,8 @@ def write_report(root, tables: dict[str, list[RunSpec]], budget: Budget) -> dict
     if "table2" in tables:
         md += ["## Table II: cluster-count rule (PPO+Buffer, test time)", "", *table2(results, tables["table2"], tasks), "",
                "How to read this: R is the test episode reward (higher is better), F the test failure rate (lower is "
-               "better), for each rule giving the number of k-means clusters from the buffer size N.", ""]
+               "better), for each rule giving the number of k-means clusters from the buffer size N; the last column is the "
+               "range of N over the runs (rules only differ once N is large enough to give them different k).", ""]
     if "threshold" in tables:
         lines = threshold_figure(results, tables["threshold"], tasks, root / "threshold_ablation.png")
         md += ["## Danger-threshold ablation (PPO+Buffer, test time)", "", "![threshold](threshold_ablation.png)", "",
