@@ -44,7 +44,8 @@ BUDGETS = {
     "smoke": Budget("smoke", ("goal_nav",), 2000, 1000, 2, 2, 2,
                     "about 30 seconds on 2 cores (checks the pipeline; the numbers mean nothing)"),
     "small": Budget("small", NAV_TASKS, 60_000, 4000, 4, 3, 10,
-                    "about 2 hours on 2 cores for `all` (144 distinct runs; see docs/benchmarks.md)"),
+                    "32 minutes measured on 2 cores for `all`, up to about 2 hours on a slow day "
+                    "(144 distinct runs; see docs/benchmarks.md)"),
     "paper": Budget("paper", ALL_TASKS, 1_000_000, 4000, 4, 3, 100,
                     "about 4 days on 2 cores for `all` (16 distinct runs per task and seed, 1e6 steps each; "
                     "navigation ~1,200 steps/s, manipulation ~300; use --backend ray on a cluster)"),
