@@ -86,8 +86,10 @@ def test_metrics_that_disagree_with_the_result_are_corrupt(tmp_path):
     run_one(spec, tmp_path)
     metrics = tmp_path / "metrics.csv"
     metrics.write_text("\n".join(metrics.read_text().splitlines()[:-1]) + "\n")  # the last epoch's row lost
+    assert check_run(tmp_path) == ("corrupt", f"{metrics}: partial (last row at 200 env steps, result.json says 400)")
+    metrics.write_text("epoch,env_steps\n1,not-a-number\n")
     state, reason = check_run(tmp_path)
-    assert state == "corrupt" and reason.startswith(str(tmp_path / "result.json"))
+    assert state == "corrupt" and reason.startswith(f"{metrics}: unreadable (ValueError")
 
 
 def test_an_interrupted_run_resumes_from_its_checkpoint(tmp_path):

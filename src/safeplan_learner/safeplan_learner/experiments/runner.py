@@ -10,6 +10,7 @@ Backends: a local process pool (default, one worker per core) or Ray (``--backen
 """
 from __future__ import annotations
 
+import csv
 import json
 import multiprocessing
 import os
@@ -26,19 +27,24 @@ BACKENDS = ("local", "ray")
 
 def check_run(folder: Path) -> tuple[str, str | None]:
     """('done' | 'resume' | 'new' | 'corrupt', reason) for one run folder."""
-    result = folder / RESULT
+    result, metrics = folder / RESULT, folder / "metrics.csv"
     if result.exists():
         try:
             data = json.loads(result.read_text())
             if not {"train", "eval", "spec"} <= set(data):
                 raise ValueError("missing train/eval/spec")
-            from ..trainer import read_metrics
-            rows = read_metrics(folder / "metrics.csv")
-            if not rows or int(rows[-1]["env_steps"]) != data["train"]["env_steps"]:
-                raise ValueError("metrics.csv does not match result.json")
-            return "done", None
+            steps = int(data["train"]["env_steps"])
         except (ValueError, KeyError, TypeError, OSError) as error:
             return "corrupt", f"{result}: {error}".splitlines()[0]
+        from ..trainer import read_metrics
+        try:
+            rows = read_metrics(metrics)
+            last = int(rows[-1]["env_steps"]) if rows else None
+        except (ValueError, KeyError, TypeError, OSError, csv.Error) as error:
+            return "corrupt", f"{metrics}: unreadable ({type(error).__name__}: {error})".splitlines()[0]
+        if last != steps:
+            return "corrupt", f"{metrics}: partial (last row at {last} env steps, result.json says {steps})"
+        return "done", None
     if (folder / "checkpoint.pt").exists():
         return "resume", None
     return "new", None
