@@ -39,9 +39,9 @@ def test_pareto_front_points_are_undominated_and_every_other_is_dominated(points
 
 def test_smoke_plan_shares_runs_between_tables():
     tables = plan("all", BUDGETS["smoke"])
-    assert {name: len(specs) for name, specs in tables.items()} == {"table1": 18, "table2": 10, "threshold": 8}
+    assert {name: len(specs) for name, specs in tables.items()} == {"table1": 27, "table2": 15, "threshold": 12}
     runs = distinct_runs(tables)
-    assert len(runs) == 18 + 8 + 6  # Table II's N^(1/2) and the default threshold are Table I's PPO+Buffer
+    assert len(runs) == 27 + 12 + 9  # Table II's N^(1/2) and the default threshold are Table I's PPO+Buffer
     assert len({r.key for r in runs}) == len(runs)
 
 
@@ -115,7 +115,7 @@ def test_a_folder_of_another_budget_or_foreign_files_is_refused(tmp_path):
 
 def test_the_smoke_budget_builds_a_complete_report(tmp_path):
     summary = run_experiment("all", "smoke", tmp_path, workers=2, quiet=True)
-    assert (summary["ran"], summary["failed"], summary["missing"]) == (32, [], [])
+    assert (summary["ran"], summary["failed"], summary["missing"]) == (48, [], [])
     report = (tmp_path / "report.md").read_text()
     for heading in ("Table I", "Figure 3", "Figure 4", "Table II", "threshold ablation"):
         assert re.search(rf"^## .*{heading}", report, re.M | re.I), heading
@@ -139,7 +139,12 @@ def test_the_smoke_budget_builds_a_complete_report(tmp_path):
         else:
             assert line.count("|") == header, line
     # a second call reruns nothing and rebuilds the same report
-    assert run_experiment("all", "smoke", tmp_path, workers=2, quiet=True)["skipped"] == 32
+    assert run_experiment("all", "smoke", tmp_path, workers=2, quiet=True)["skipped"] == 48
+    # more seeds reuse the finished ones; the report then averages over 4
+    more = run_experiment("table2", "smoke", tmp_path, workers=2, quiet=True, seeds=4)
+    assert (more["ran"], more["skipped"]) == (5, 15)
+    assert json.loads((tmp_path / "experiment.json").read_text())["seeds"] == 4
+    assert "Table I" in (tmp_path / "report.md").read_text()  # the tables run before stay in the report
 
 
 def test_the_grid_runs_on_a_local_ray_instance_bound_to_loopback(tmp_path, monkeypatch):

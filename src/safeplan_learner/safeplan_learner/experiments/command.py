@@ -1,6 +1,6 @@
 """``safeplan experiment`` and ``safeplan evaluate`` (argument handling; the work is in the sibling modules).
 
-    safeplan experiment {table1,table2,threshold,all} --budget {smoke,small,paper} --out DIR
+    safeplan experiment {table1,table2,threshold,all} --budget {smoke,small,paper} --out DIR [--seeds N]
                         [--backend local|ray] [--address ADDR] [--workers W]
     safeplan evaluate --checkpoint PATH --episodes M [--no-shield] [--seed S]
 """
@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from .grids import BUDGETS, TABLES, distinct_runs, plan
@@ -23,13 +24,18 @@ def _choice(kind: str, value: str, valid) -> None:
 
 
 def run_experiment(table: str, budget_name: str, out, backend: str = "local", address: str | None = None,
-                   workers: int | None = None, quiet: bool = False) -> dict:
-    """Run (or resume) the grid for ``table`` into ``out`` and rebuild out/report.md; returns a summary."""
+                   workers: int | None = None, quiet: bool = False, seeds: int | None = None) -> dict:
+    """Run (or resume) the grid for ``table`` into ``out`` and rebuild out/report.md; returns a summary.
+
+    ``seeds`` overrides the budget's seed count (runs are per seed, so more seeds reuse the finished ones).
+    """
     _choice("table", table, TABLES + ("all",))
     _choice("budget", budget_name, tuple(BUDGETS))
     _choice("backend", backend, BACKENDS)
     if workers is not None and workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
+    if seeds is not None and seeds < 1:
+        raise ValueError(f"--seeds must be >= 1, got {seeds}")
     budget = BUDGETS[budget_name]
     root = Path(out)
     state_path = root / STATE
@@ -38,16 +44,19 @@ def run_experiment(table: str, budget_name: str, out, backend: str = "local", ad
         try:
             state = json.loads(state_path.read_text())
             held_budget, held_tables = state["budget"], list(state["tables"])
+            held_seeds = int(state.get("seeds", budget.seeds))
         except (ValueError, KeyError, TypeError) as error:
             raise ValueError(f"{state_path}: not an experiment state file ({error})") from None
         if held_budget != budget_name:
             raise ValueError(f"{root} holds a {held_budget!r}-budget experiment; use --budget {held_budget} "
                              f"or another --out")
         tables = [t for t in TABLES if t in set(tables) | set(held_tables)]
+        seeds = held_seeds if seeds is None else seeds
     elif root.exists() and any(root.iterdir()):
         raise ValueError(f"{root} is not empty and holds no {STATE}; choose another --out")
+    budget = replace(budget, seeds=seeds or budget.seeds)
     root.mkdir(parents=True, exist_ok=True)
-    state_path.write_text(json.dumps({"budget": budget_name, "tables": tables}))
+    state_path.write_text(json.dumps({"budget": budget_name, "tables": tables, "seeds": budget.seeds}))
     requested = plan(table, budget)
     counts = run_grid(distinct_runs(requested), root, workers, backend, address, quiet)
     from .report import write_report
@@ -61,6 +70,7 @@ def experiment_main(argv) -> int:
     parser.add_argument("table", help=f"{', '.join(TABLES)} or all")
     parser.add_argument("--budget", default="smoke", help=", ".join(BUDGETS))
     parser.add_argument("--out", required=True, help="results folder (rerun the same command to resume)")
+    parser.add_argument("--seeds", type=int, default=None, help="seeds per (task, algorithm); default: the budget's (3)")
     parser.add_argument("--backend", default="local", help=", ".join(BACKENDS))
     parser.add_argument("--address", default=None, help="Ray cluster address (--backend ray); default: a local "
                                                          "instance on 127.0.0.1")
@@ -68,7 +78,8 @@ def experiment_main(argv) -> int:
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     try:
-        summary = run_experiment(args.table, args.budget, args.out, args.backend, args.address, args.workers, args.quiet)
+        summary = run_experiment(args.table, args.budget, args.out, args.backend, args.address, args.workers, args.quiet,
+                                 args.seeds)
     except ValueError as error:
         print(f"safeplan experiment: {error}", file=sys.stderr)
         return 2

@@ -41,8 +41,8 @@ class Budget:
 
 
 BUDGETS = {
-    "smoke": Budget("smoke", ("goal_nav",), 2000, 1000, 2, 2, 2,
-                    "about 30 seconds on 2 cores (checks the pipeline; the numbers mean nothing)"),
+    "smoke": Budget("smoke", ("goal_nav",), 2000, 1000, 2, 3, 2,
+                    "about 40 seconds on 2 cores (checks the pipeline; the numbers mean nothing)"),
     "small": Budget("small", NAV_TASKS, 60_000, 4000, 4, 3, 10,
                     "32 minutes measured on 2 cores for `all`, up to about 2 hours on a slow day "
                     "(144 distinct runs; see docs/benchmarks.md)"),
