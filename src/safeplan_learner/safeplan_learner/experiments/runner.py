@@ -119,9 +119,16 @@ def run_grid(runs: list[RunSpec], root, workers: int | None = None, backend: str
             _run_ray(todo, address, finished)
         elif todo:
             workers = workers or os.cpu_count() or 1
-            with multiprocessing.get_context("spawn").Pool(min(workers, len(todo))) as pool:
+            pool = multiprocessing.get_context("spawn").Pool(min(workers, len(todo)))
+            try:
                 for key, result, error in pool.imap_unordered(_run_job, todo):
                     finished(key, result, error)
+                pool.close()  # let workers exit on their own, so their semaphores are released
+            except BaseException:
+                pool.terminate()
+                raise
+            finally:
+                pool.join()
     finally:
         bar.close()
     return {"ran": len(todo) - len(failed), "skipped": skipped, "corrupt_rerun": corrupt, "failed": failed}
