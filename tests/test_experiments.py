@@ -148,10 +148,19 @@ def test_the_smoke_budget_builds_a_complete_report(tmp_path):
 
 
 def test_the_grid_runs_on_a_local_ray_instance_bound_to_loopback(tmp_path, monkeypatch):
-    pytest.importorskip("ray", reason="ray is an optional extra: pip install -r requirements-ray.txt")
+    ray = pytest.importorskip("ray", reason="ray is an optional extra: pip install -r requirements-ray.txt")
     monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
+    monkeypatch.delenv("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", raising=False)  # restored after the test
+    seen, shutdown = [], ray.shutdown
+
+    def record_node_address_then_shutdown():
+        seen.append((ray.util.get_node_ip_address(), ray.get_runtime_context().gcs_address))
+        shutdown()
+
+    monkeypatch.setattr(ray, "shutdown", record_node_address_then_shutdown)
     specs = [tiny(0), tiny(1)]
     counts = run_grid(specs, tmp_path, backend="ray", quiet=True)
+    assert seen[0][0] == "127.0.0.1" and seen[0][1].startswith("127.0.0.1:")
     assert (counts["ran"], counts["failed"]) == (2, [])
     assert all(check_run(tmp_path / "runs" / s.key)[0] == "done" for s in specs)
     assert run_grid(specs, tmp_path, backend="ray", quiet=True)["skipped"] == 2

@@ -134,14 +134,25 @@ def run_grid(runs: list[RunSpec], root, workers: int | None = None, backend: str
     return {"ran": len(todo) - len(failed), "skipped": skipped, "corrupt_rerun": corrupt, "failed": failed}
 
 
+LOOPBACK = ("127.", "localhost", "[::1]", "::1")
+
+
 def _run_ray(todo, address, finished) -> None:
     os.environ["RAY_USAGE_STATS_ENABLED"] = "0"  # before ray is imported: it never phones home
+    if not address or address.startswith(LOOPBACK):
+        # Ray rewrites 127.0.0.1 to this host's outward IP, found by a socket towards a public DNS
+        # server; with "clusters" off it keeps loopback. Only an explicit remote --address leaves it on.
+        os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
     try:
         import ray
     except ImportError:
         raise ValueError("--backend ray needs ray, an optional extra: pip install -r requirements-ray.txt") from None
     if address:
-        ray.init(address=address, log_to_driver=False)
+        try:
+            ray.init(address=address, log_to_driver=False)
+        except Exception as error:  # ConnectionError, ValueError, ... from ray: one line, no traceback
+            raise ValueError(f"--address {address}: cannot join that Ray cluster ({type(error).__name__}: {error})"
+                             .splitlines()[0]) from None
     else:  # a local instance that listens on loopback only
         ray.init(address="local", include_dashboard=False, log_to_driver=False, _node_ip_address="127.0.0.1")
     try:
