@@ -22,6 +22,8 @@ def run_node(make_node, name: str, args=None, on_shutdown=None) -> int:
     keep_dds_local()
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGINT, _interrupt)
+    _STOP.clear()
     node = executor = None
     code = 0
     stop_signals = {signal.SIGINT, signal.SIGTERM}
@@ -40,6 +42,11 @@ def run_node(make_node, name: str, args=None, on_shutdown=None) -> int:
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RuntimeError:
+        # A stop signal landing while the EventsExecutor converts a message for a callback surfaces as
+        # pybind11's "Unable to convert call argument" RuntimeError instead of KeyboardInterrupt.
+        if not _STOP:
+            raise
     finally:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, stop_signals)
         if node is not None:
@@ -50,23 +57,13 @@ def run_node(make_node, name: str, args=None, on_shutdown=None) -> int:
             node.destroy_node()
         rclpy.try_shutdown()
     return code
-    executor = make_executor()
-    executor.add_node(node)
-    try:
-        while node.context.ok():  # a bounded wait, so Python's signal handlers get to run
-            executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if on_shutdown is not None:
-            on_shutdown(node)
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+
+
+_STOP = set()  # holds the stop signal once one arrived
 
 
 def _interrupt(signum, frame):
+    _STOP.add(signum)
     raise KeyboardInterrupt
 
 

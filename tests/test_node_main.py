@@ -1,0 +1,53 @@
+"""run_node: a stop signal ends a node with exit 0 even when it lands inside the executor's C++ dispatch."""
+import os
+import signal
+import time
+
+import pytest
+import rclpy.node
+
+from safeplan_shield import node_main
+
+
+class ConversionFailingExecutor:
+    """Stands in for EventsExecutor: a stop signal during spin_once comes out as pybind11's RuntimeError."""
+
+    def __init__(self, send_signal: bool):
+        self.send_signal = send_signal
+
+    def add_node(self, node):
+        pass
+
+    def spin_once(self, timeout_sec=None):
+        try:
+            if self.send_signal:
+                os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)  # the handler runs here
+        except KeyboardInterrupt:
+            raise RuntimeError("Unable to convert call argument '0' to Python object") from None
+        raise RuntimeError("Unable to convert call argument '0' to Python object")
+
+    def shutdown(self):
+        pass
+
+
+@pytest.fixture
+def restored_signal_handlers():
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    for s, handler in saved.items():
+        signal.signal(s, handler)
+
+
+def test_a_stop_signal_inside_dispatch_is_a_clean_exit(monkeypatch, restored_signal_handlers):
+    monkeypatch.setattr(node_main, "make_executor", lambda: ConversionFailingExecutor(send_signal=True))
+    closed = []
+    code = node_main.run_node(lambda: rclpy.node.Node("stop_inside_dispatch"), "test_node",
+                              on_shutdown=lambda node: closed.append(node.get_name()))
+    assert code == 0 and closed == ["stop_inside_dispatch"]
+
+
+def test_the_same_error_without_a_stop_signal_is_raised(monkeypatch, restored_signal_handlers):
+    monkeypatch.setattr(node_main, "make_executor", lambda: ConversionFailingExecutor(send_signal=False))
+    with pytest.raises(RuntimeError, match="Unable to convert call argument"):
+        node_main.run_node(lambda: rclpy.node.Node("error_without_stop"), "test_node")
