@@ -161,9 +161,7 @@ def pareto_figure(results, specs, tasks, path: Path) -> list[str]:
     for ax, task in zip(axes, tasks):
         names, points, errors = [], [], []
         for algo in TABLE1_ALGOS:
-            runs = _by_seed(results, specs, task=task, algo=algo)
-            runs = [r for r in runs if not r["spec"]["overrides"].keys() & {"shield.cluster_rule"}
-                    and not any(k.startswith("task.") for k in r["spec"]["overrides"])]
+            runs = _by_seed(results, specs, task=task, algo=algo)  # Table I's runs: one per seed
             if not runs:
                 continue
             cost = _mean_std([r["eval"]["cost_mean"] for r in runs])
@@ -191,8 +189,7 @@ def learning_curves(results, specs, tasks, path: Path) -> None:
     fig, axes = plt.subplots(2, len(tasks), figsize=(4.6 * len(tasks), 7), squeeze=False)
     for column, task in enumerate(tasks):
         for algo in TABLE1_ALGOS:
-            runs = [r for r in _by_seed(results, specs, task=task, algo=algo)
-                    if not r["spec"]["overrides"].keys() - {"train.steps_per_epoch", "train.n_envs"}]
+            runs = _by_seed(results, specs, task=task, algo=algo)
             if not runs:
                 continue
             length = min(len(r["rows"]) for r in runs)
