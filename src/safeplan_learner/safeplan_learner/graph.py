@@ -28,6 +28,9 @@ from .algorithms import ALGOS
 
 FLEET_TOPIC = "/fleet/recoveries"
 ANNOUNCE_TOPIC = "/checkpoint_announce"
+# Seconds the sim waits, once every endpoint shows in the graph, for the links it cannot see
+# (policy -> shield) to match: with 0.5 s a cold start once lost a shield's first 4 actions.
+START_DELAY = 2.0
 STOP_ORDER = ("sim_node", "policy_node", "shield_node", "recorder_node", "learner_node")
 
 
@@ -98,7 +101,7 @@ def plan_graph(task: str, algo: str, steps: int, seed: int, out: Path, robots: i
                                  {"checkpoint_announce": ANNOUNCE_TOPIC, **({} if shielded else {"proposed_action": "executed_action"})}))
         nodes.append(NodeProcess(f"robot{i}/sim_node", "safeplan_sim", "sim_node", ns,
                                  {"task": task, "seed": sim_seed, "copies": copies, "action_timeout": float(action_timeout),
-                                  "min_subscribers": 3 if shielded else 2, "start_delay": 0.5,
+                                  "min_subscribers": 3 if shielded else 2, "start_delay": START_DELAY,
                                   # the recorder (and the shield) listen to every topic before the first step
                                   "start_topics": ["executed_action=2", "policy_info=1"] + (
                                       ["proposed_action=2", "intervention=1"] if shielded else [])}))

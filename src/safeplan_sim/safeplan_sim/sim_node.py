@@ -58,7 +58,7 @@ class SimNode(Node):
     def _graph_ready(self) -> bool:
         if self._step_pub.get_subscription_count() < self.get_parameter("min_subscribers").value:
             return False
-        if not self.count_publishers(self._action_sub.topic_name):
+        if not self._action_sub.get_publisher_count():  # matched on the data path, not only seen in the graph
             return False
         for entry in filter(None, self.get_parameter("start_topics").value):
             name, _, count = entry.partition("=")
