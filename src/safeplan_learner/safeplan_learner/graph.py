@@ -29,8 +29,10 @@ from .algorithms import ALGOS
 FLEET_TOPIC = "/fleet/recoveries"
 ANNOUNCE_TOPIC = "/checkpoint_announce"
 # Seconds the sim waits, once every endpoint shows in the graph, for the links it cannot see
-# (policy -> shield) to match: with 0.5 s a cold start once lost a shield's first 4 actions.
-START_DELAY = 2.0
+# (policy -> shield) to match. Cold starts lost the shield's first 4 actions with 0.5 s and
+# 2 with 2 s: a participant that misses another's first announcements waits for the next
+# periodic one (Fast DDS: every 3 s), so this covers one period.
+START_DELAY = 4.0
 STOP_ORDER = ("sim_node", "policy_node", "shield_node", "recorder_node", "learner_node")
 
 
