@@ -1,4 +1,4 @@
-"""run_node: a stop signal ends a node with exit 0 even when it lands inside the executor's C++ dispatch."""
+"""run_node: a stop signal ends a node cleanly (exit 0, on_shutdown called) wherever it lands, C++ dispatch included."""
 import os
 import signal
 import time
@@ -10,7 +10,7 @@ from safeplan_shield import node_main
 
 
 class ConversionFailingExecutor:
-    """Stands in for EventsExecutor: a stop signal during spin_once comes out as pybind11's RuntimeError."""
+    """Stands in for EventsExecutor: an exception raised into its dispatch comes out as pybind11's RuntimeError."""
 
     def __init__(self, send_signal: bool):
         self.send_signal = send_signal
@@ -19,13 +19,13 @@ class ConversionFailingExecutor:
         pass
 
     def spin_once(self, timeout_sec=None):
-        try:
-            if self.send_signal:
-                os.kill(os.getpid(), signal.SIGINT)
+        if not self.send_signal:  # a genuine failure inside dispatch
+            raise RuntimeError("Unable to convert call argument '0' to Python object")
+        try:  # a stop signal while "C++" runs a callback: a handler that raises breaks it
+            os.kill(os.getpid(), signal.SIGINT)
             time.sleep(0.05)  # the handler runs here
         except KeyboardInterrupt:
             raise RuntimeError("Unable to convert call argument '0' to Python object") from None
-        raise RuntimeError("Unable to convert call argument '0' to Python object")
 
     def shutdown(self):
         pass
@@ -51,3 +51,10 @@ def test_the_same_error_without_a_stop_signal_is_raised(monkeypatch, restored_si
     monkeypatch.setattr(node_main, "make_executor", lambda: ConversionFailingExecutor(send_signal=False))
     with pytest.raises(RuntimeError, match="Unable to convert call argument"):
         node_main.run_node(lambda: rclpy.node.Node("error_without_stop"), "test_node")
+
+
+def test_the_stop_handler_records_and_never_raises_into_running_code():
+    node_main._STOP.clear()
+    assert node_main._interrupt(signal.SIGTERM, None) is None
+    assert node_main._STOP == {signal.SIGTERM}
+    node_main._STOP.clear()

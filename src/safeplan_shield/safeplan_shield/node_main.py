@@ -18,7 +18,8 @@ def run_node(make_node, name: str, args=None, on_shutdown=None) -> int:
     Ctrl-C, SIGTERM or shutdown, then call ``on_shutdown(node)`` and clean up. Returns the exit code.
 
     rclpy's own signal handlers are off, so the context is still valid in ``on_shutdown``
-    (its log lines still reach /rosout); SIGINT and SIGTERM both end the spin."""
+    (its log lines still reach /rosout); SIGINT and SIGTERM both end the spin, after the
+    callback that is running (if any) returns."""
     keep_dds_local()
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     signal.signal(signal.SIGTERM, _interrupt)
@@ -32,8 +33,8 @@ def run_node(make_node, name: str, args=None, on_shutdown=None) -> int:
         node = make_node()
         executor = make_executor()
         executor.add_node(node)
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, stop_signals)  # a pending stop is raised here
-        while node.context.ok():  # a bounded wait, so Python's signal handlers get to run
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, stop_signals)  # a pending stop is recorded here
+        while node.context.ok() and not _STOP:  # a bounded wait, so a stop is seen within 0.1 s
             executor.spin_once(timeout_sec=0.1)
     except (ValueError, BufferFileError) as error:
         if node is not None:
@@ -42,11 +43,6 @@ def run_node(make_node, name: str, args=None, on_shutdown=None) -> int:
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except RuntimeError:
-        # A stop signal landing while the EventsExecutor converts a message for a callback surfaces as
-        # pybind11's "Unable to convert call argument" RuntimeError instead of KeyboardInterrupt.
-        if not _STOP:
-            raise
     finally:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, stop_signals)
         if node is not None:
@@ -63,8 +59,11 @@ _STOP = set()  # holds the stop signal once one arrived
 
 
 def _interrupt(signum, frame):
+    """Only record the stop. Raising here would throw out of whatever C++ the executor is in: a
+    KeyboardInterrupt inside EventsExecutor's entity update leaves callbacks registered (abort at
+    teardown: "Destroying callback manager with callbacks remaining"), and one inside its message
+    conversion surfaces as pybind11's "Unable to convert call argument" RuntimeError."""
     _STOP.add(signum)
-    raise KeyboardInterrupt
 
 
 def make_executor():
