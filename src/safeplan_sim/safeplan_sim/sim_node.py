@@ -3,9 +3,10 @@
 Publishes ``step`` (std_msgs/Float64MultiArray, safeplan_shield wire layout), takes
 ``executed_action`` (same layout as the shield's output), offers ``~/reset``
 (std_srvs/Trigger) and reports safe-default actions on ``/diagnostics``. Episodes
-start once ``min_subscribers`` nodes subscribe to ``step``, something publishes
-``executed_action``, every ``start_topics`` entry ``name=N`` has N subscribers (so a
-recorder is listening to every topic before the first step), and ``start_delay`` more
+start once ``min_subscribers`` nodes subscribe to ``step``, a publisher of
+``executed_action`` is matched to this node's subscription, every ``start_topics`` entry
+``name=N`` has N subscribers (so a recorder is listening to every topic before the first
+step), and ``start_delay`` more
 seconds have passed for the endpoints to match; from then on a copy that gets no valid
 action within ``action_timeout`` seconds gets the task's safe default action.
 """

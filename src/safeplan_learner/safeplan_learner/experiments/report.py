@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..trainer import read_metrics
+from ..trainer import METRICS_FILE, read_metrics
 from .grids import THRESHOLDS, Budget, RunSpec
 from .paper import ALGO_NAMES, RULE_NAMES, TABLE1, TABLE1_ALGOS, TABLE2, TABLE2_RULES, TASK_NAMES
 from .runner import RESULT, check_run
@@ -49,7 +49,7 @@ def load_results(root: Path, specs: list[RunSpec]) -> tuple[dict[str, dict], lis
             problems.append(reason or f"{folder}: not finished ({state})")
             continue
         result = json.loads((folder / RESULT).read_text())
-        result["rows"] = read_metrics(folder / "metrics.csv")
+        result["rows"] = read_metrics(folder / METRICS_FILE)
         results[spec.key] = result
     return results, problems
 

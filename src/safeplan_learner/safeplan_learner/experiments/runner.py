@@ -27,7 +27,8 @@ BACKENDS = ("local", "ray")
 
 def check_run(folder: Path) -> tuple[str, str | None]:
     """('done' | 'resume' | 'new' | 'corrupt', reason) for one run folder."""
-    result, metrics = folder / RESULT, folder / "metrics.csv"
+    from ..trainer import CHECKPOINT, METRICS_FILE, read_metrics  # here: torch only loads in workers
+    result, metrics = folder / RESULT, folder / METRICS_FILE
     if result.exists():
         try:
             data = json.loads(result.read_text())
@@ -36,7 +37,6 @@ def check_run(folder: Path) -> tuple[str, str | None]:
             steps = int(data["train"]["env_steps"])
         except (ValueError, KeyError, TypeError, OSError) as error:
             return "corrupt", f"{result}: {error}".splitlines()[0]
-        from ..trainer import read_metrics
         try:
             rows = read_metrics(metrics)
             last = int(rows[-1]["env_steps"]) if rows else None
@@ -45,7 +45,7 @@ def check_run(folder: Path) -> tuple[str, str | None]:
         if last != steps:
             return "corrupt", f"{metrics}: partial (last row at {last} env steps, result.json says {steps})"
         return "done", None
-    if (folder / "checkpoint.pt").exists():
+    if (folder / CHECKPOINT).exists():
         return "resume", None
     return "new", None
 
@@ -54,6 +54,7 @@ def run_one(spec: RunSpec, folder: str) -> dict:
     """Train (resuming when a checkpoint exists), evaluate, write result.json; returns it."""
     import torch
     torch.set_num_threads(1)
+    from ..trainer import CHECKPOINT
     from ..training import train
     from .evaluate import evaluate
     folder = Path(folder)
@@ -65,7 +66,7 @@ def run_one(spec: RunSpec, folder: str) -> dict:
                     overrides=dict(spec.overrides), quiet=True)
     if summary["interrupted"]:  # Ctrl-C reached the worker: keep the checkpoint, write no result
         raise KeyboardInterrupt
-    evaluation = evaluate(folder / "checkpoint.pt", spec.eval_episodes, shield=True, seed=spec.seed)
+    evaluation = evaluate(folder / CHECKPOINT, spec.eval_episodes, shield=True, seed=spec.seed)
     result = {"spec": {"task": spec.task, "algo": spec.algo, "seed": spec.seed, "steps": spec.steps,
                        "eval_episodes": spec.eval_episodes, "overrides": spec.overrides},
               "train": summary, "eval": evaluation, "seconds": round(time.perf_counter() - started, 1)}
