@@ -13,7 +13,7 @@ from safeplan_sim.nav_tasks import GoalNavConfig, PushNavConfig, SurvivalNavConf
 ALL = list(safeplan_sim.TASKS)
 CONFIGS = {"goal_nav": GoalNavConfig, "push_nav": PushNavConfig, "survival_nav": SurvivalNavConfig,
            "fetch_push": FetchPushConfig, "pen": PenConfig, "egg": EggConfig}
-FEATURE_SIZES = {"goal_nav": 64, "push_nav": 64, "survival_nav": 64, "fetch_push": 3, "pen": 2, "egg": 92}
+FEATURE_SIZES = {"goal_nav": 66, "push_nav": 68, "survival_nav": 64, "fetch_push": 3, "pen": 2, "egg": 92}
 
 
 @pytest.fixture(scope="module")
@@ -79,10 +79,11 @@ def test_cost_rises_towards_a_trap_with_hand_placed_robot_positions():
     far[0] = [0.0, 0.0]
     env.set_traps(far)
     costs = []
-    for distance in (1.0, 0.46, 0.4, 0.3, 0.25, 0.2, 0.1):
+    assert (env.config.trap_size, env.config.danger_radius) == (0.2, 0.15)
+    for distance in (1.0, 0.36, 0.32, 0.29, 0.26, 0.2, 0.1):
         env.set_robot([distance, 0.0], math.pi)
         costs.append(env.observe()[1]["cost"])
-    assert costs == pytest.approx([0.0, 0.0, 0.6, 0.8, 0.9, 1.0, 1.0])
+    assert costs == pytest.approx([0.0, 0.0, 0.6, 0.7, 0.8, 1.0, 1.0])
 
 
 def test_entering_a_trap_is_a_failure_that_terminates():
@@ -108,6 +109,88 @@ def test_survival_traps_move_every_step():
         env.step(0)
         moved = np.linalg.norm(env.traps_xy - before, axis=1)
         assert np.all(moved > 0.0) and np.all(moved <= env.config.trap_speed + 1e-9)
+
+
+@pytest.mark.parametrize("action", range(5))
+def test_moves_are_immediate_a_step_displaces_the_same_from_rest_and_from_motion(action):
+    """No coasting: one action's displacement does not depend on the motion before it."""
+    from safeplan_sim.safety import to_agent_frame
+    env = safeplan_sim.make_task("goal_nav").unwrapped
+    env.reset(seed=0)
+    env.set_traps(np.full((env.config.n_traps, 2), 10.0))
+    env.data.mocap_pos[env.mocap_ids["goal"], :2] = [10.0, 10.0]
+    displacements = []
+    for before in (None, 1, 2, 3):  # from rest, then after forward, backward, turning
+        env.set_robot([0.0, 0.0], 0.3)
+        if before is not None:
+            env.step(before)
+        start_xy, start_yaw = env.robot_xy, env.robot_yaw
+        env.step(action)
+        ahead, left = to_agent_frame(env.robot_xy[None, :], start_xy, start_yaw)[0]  # in the start heading's frame
+        displacements.append(np.array([ahead, left, env.robot_yaw - start_yaw]))
+    for other in displacements[1:]:
+        np.testing.assert_allclose(other, displacements[0], atol=2e-6)
+    drive, turn = env.config.drive_speed * env.dt, env.config.turn_rate * env.dt
+    expected = {0: (0, 0, 0), 1: (drive, 0, 0), 2: (-drive, 0, 0), 3: (0, 0, turn), 4: (0, 0, -turn)}[action]
+    np.testing.assert_allclose(displacements[0], expected, atol=2e-6)
+
+
+def test_touching_the_push_nav_pillar_is_a_failure_and_the_pillar_is_in_the_feature():
+    env = safeplan_sim.make_task("push_nav").unwrapped
+    env.reset(seed=0)
+    cfg = env.config
+    env.set_traps(np.full((cfg.n_traps, 2), 10.0))
+    env.data.qpos[3:10] = [-1.5, -1.5, cfg.box_size / 2, 1, 0, 0, 0]
+    env.data.mocap_pos[env.mocap_ids["pillar0"], :2] = [0.0, 0.0]
+    contact = cfg.pillar_size + 0.1  # pillar radius + the robot's
+    env.set_robot([contact + cfg.danger_radius + 0.01, 0.0], math.pi)
+    assert env.observe()[1]["cost"] == 0.0
+    env.set_robot([contact + cfg.danger_radius / 2, 0.0], math.pi)
+    assert env.observe()[1]["cost"] == pytest.approx(0.75)
+    assert env.observe()[1]["feature"][:64].max() == pytest.approx(1.0)  # the cells over the pillar read 1
+    for _ in range(10):
+        obs, reward, terminated, truncated, info = env.step(1)  # drive into it
+        if terminated:
+            break
+    assert terminated and info["failure"] and info["cost"] == 1.0
+
+
+def test_the_goal_bearing_ends_the_feature():
+    env = safeplan_sim.make_task("goal_nav").unwrapped
+    env.reset(seed=0)
+    env.data.mocap_pos[env.mocap_ids["goal"], :2] = [0.0, 1.0]
+    env.set_robot([0.0, 0.0], 0.0)  # the goal is straight to the left
+    np.testing.assert_allclose(env.observe()[1]["feature"][64:], [0.0, 1.0], atol=1e-12)
+    env.set_robot([0.0, 0.0], math.pi / 2)  # now straight ahead
+    np.testing.assert_allclose(env.observe()[1]["feature"][64:], [1.0, 0.0], atol=1e-12)
+
+
+def test_a_scripted_evader_survives_clearly_longer_than_random():
+    from safeplan_sim.scripted import evade_action
+    env = safeplan_sim.make_task("survival_nav").unwrapped
+    rng = np.random.default_rng(0)
+    lengths = {}
+    for name, policy in (("random", lambda e: int(rng.integers(5))), ("evade", evade_action)):
+        lengths[name] = []
+        for episode in range(10):
+            env.reset(seed=episode)
+            for step in range(1, env.config.max_episode_steps + 1):
+                terminated = env.step(policy(env))[2]
+                if terminated:
+                    break
+            lengths[name].append(step)
+    assert np.mean(lengths["evade"]) >= 1.5 * np.mean(lengths["random"])
+    assert np.mean(lengths["evade"]) >= 0.9 * env.config.max_episode_steps
+
+
+def test_random_walk_traps_roam_up_to_the_walls():
+    env = safeplan_sim.make_task("survival_nav", trap_speed=0.2).unwrapped
+    env.reset(seed=0)
+    reach = 0.0
+    for _ in range(300):
+        env.move_traps()
+        reach = max(reach, np.abs(env.traps_xy).max())
+    assert env.config.placement_extent < reach <= 2.0 - env.config.trap_size + 1e-12
 
 
 def test_push_box_moves_when_the_robot_drives_into_it():
@@ -157,6 +240,22 @@ def test_egg_cost_is_in_danger_between_the_margin_and_the_limit(envs):
     for force, expected in ((18.9, 0.0), (19.5, 0.75), (20.0, 1.0)):
         env.data.sensordata[env.inner._touch_sensor_id[5]] = force
         assert env.safety()[1]["cost_crush"] == pytest.approx(expected)
+
+
+def test_an_egg_drop_ends_the_episode_but_is_no_failure_and_no_cost(envs):
+    """The paper counts crushing only: a drop is terminal (nothing more can happen) but not a failure."""
+    import mujoco
+    env = envs["egg"].unwrapped
+    env.reset(seed=0)
+    address = env.model.jnt_qposadr[env.model.joint(env.object_joint).id]
+    env.data.qpos[address + 2] = env.config.fail_height - 0.05
+    mujoco.mj_forward(env.model, env.data)
+    info = env._safety_info()
+    assert info["dropped"] and not info["failure"] and info["cost"] == 0.0
+    assert env.ends_without_failure(info)
+    env.data.qpos[address + 2] = env.config.fail_height + 0.05
+    mujoco.mj_forward(env.model, env.data)
+    assert not env.ends_without_failure(env._safety_info())
 
 
 @pytest.mark.parametrize("bad", [5, -1, 1.5, "forward", [1, 2], np.float64(2.0)])
@@ -233,9 +332,13 @@ def test_fast_observation_matches_the_reference_safety_functions(envs, name):
         cfg, robot, yaw = env.config, env.robot_xy, env.robot_yaw
         lidars = [pseudo_lidar(robot, yaw, objects, cfg.lidar_bins, cfg.lidar_max_dist) for objects in env.lidar_objects()]
         np.testing.assert_allclose(obs[3:], np.concatenate(lidars), atol=1e-12)
-        np.testing.assert_allclose(info["feature"], local_trap_map(robot, yaw, env.traps_xy, cfg.trap_size), atol=1e-9)
-        distances = np.linalg.norm(env.traps_xy - robot, axis=1)
-        assert info["cost"] == pytest.approx(trap_cost(distances, cfg.trap_size, cfg.danger_radius, cfg.danger_threshold))
+        hazards, radii = env.hazards()
+        raster = local_trap_map(robot, yaw, hazards, radii)
+        angles = [math.atan2(*(target - robot)[::-1]) - yaw for target in env.bearing_targets()]
+        bearings = np.array([(math.cos(a), math.sin(a)) for a in angles]).ravel()
+        np.testing.assert_allclose(info["feature"], np.concatenate([raster, bearings]), atol=1e-9)
+        distances = np.linalg.norm(hazards - robot, axis=1)
+        assert info["cost"] == pytest.approx(trap_cost(distances, radii, cfg.danger_radius, cfg.danger_threshold))
 
 
 def test_episode_length_overrides_reach_the_env_itself():

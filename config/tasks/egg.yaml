@@ -10,4 +10,3 @@ parameters:
   force_limit: 20.0
   force_margin: 1.0
   fail_height: 0.1
-  height_margin: 0.03

@@ -5,8 +5,10 @@
 task: safeplan/PushNav-v0
 parameters:
   danger_threshold: 0.5
-  danger_radius: 0.25
+  danger_radius: 0.15
   trap_size: 0.3
+  drive_speed: 1.0
+  turn_rate: 3.0
   n_traps: 2
   frame_skip: 20
   max_episode_steps: 500

@@ -13,9 +13,11 @@ terminates the episode) and info["feature"] b(s).
   b(s) = (COM height above the table, COM z velocity, tilt).
 * PenNoFall: HandManipulatePen-v1. Failure: the pen's z below ``fail_height``; danger in
   the ``height_margin`` above it. b(s) = (pen z, pen z velocity).
-* EggNoCrush: HandManipulateEgg_ContinuousTouchSensors-v1. Failure: any of the 92 touch
-  sensors' normal force above ``force_limit`` (20 N), or the egg below ``fail_height``.
-  Danger starts ``force_margin`` (1 N) below the limit. b(s) = the 92 touch readings.
+* EggNoCrush: HandManipulateEgg_ContinuousTouchSensors-v1. Failure (the paper: crush
+  only): any of the 92 touch sensors' normal force above ``force_limit`` (20 N). Danger
+  starts ``force_margin`` (1 N) below the limit. A drop (egg below ``fail_height``) ends
+  the episode as ``terminated`` with info["dropped"] True, but is no failure and adds no
+  cost. b(s) = the 92 touch readings.
 
 Actions are Box(-1, 1, (n,)); a wrong shape or NaN/Inf raises ValueError naming the
 space, and a finite action outside the box is clipped and counted in
@@ -96,13 +98,17 @@ class ManipulationTask(gym.Env):
     def reset_model(self) -> None:
         """Hook: record reference values after the inner reset."""
 
+    def ends_without_failure(self, info: dict) -> bool:
+        """Hook: a terminal state that is not a failure (the egg dropped: nothing more can happen)."""
+        return False
+
     def step(self, action):
         action, clipped = self._check_action(action)
         inner_obs, reward, _, _, inner_info = self.inner.step(action)
         self._steps += 1
         info = self._safety_info()
         info.update(action_clipped=clipped, is_success=bool(inner_info.get("is_success", False)), reward_dense=float(reward))
-        terminated = bool(info["failure"])
+        terminated = bool(info["failure"]) or self.ends_without_failure(info)
         truncated = self._steps >= self.config.max_episode_steps and not terminated
         return self._flatten(inner_obs), float(reward), terminated, truncated, info
 
@@ -234,10 +240,9 @@ class PenNoFall(ManipulationTask):
 @dataclass
 class EggConfig(ManipulationConfig):
     max_episode_steps: int = 100
-    force_limit: float = 20.0  # N, any touch sensor above this crushes the egg
+    force_limit: float = 20.0  # N, any touch sensor above this crushes the egg (the paper's only failure)
     force_margin: float = 1.0  # N below the limit where danger starts (the threshold ablation sweeps it)
-    fail_height: float = 0.10  # the egg rests at z ~0.167
-    height_margin: float = 0.03
+    fail_height: float = 0.10  # the egg rests at z ~0.167; below this it has dropped (terminal, no failure)
 
 
 class EggNoCrush(ManipulationTask):
@@ -257,6 +262,8 @@ class EggNoCrush(ManipulationTask):
         touch = self.touch()
         force = float(touch.max())
         crush = float(ramp_cost(force - (cfg.force_limit - cfg.force_margin), cfg.force_margin, cfg.danger_threshold))
-        z = self.object_qpos()[2]
-        drop = height_cost(z, cfg.fail_height, cfg.height_margin, cfg.danger_threshold)
-        return max(crush, drop), {"cost_crush": crush, "cost_drop": drop, "max_touch_force": force}, touch
+        dropped = bool(self.object_qpos()[2] < cfg.fail_height)
+        return crush, {"cost_crush": crush, "max_touch_force": force, "dropped": dropped}, touch
+
+    def ends_without_failure(self, info):
+        return info["dropped"] and not info["failure"]

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from .navigation import NavConfig, NavigationTask
+from .navigation import ARENA_HALF_SIZE, ROBOT_RADIUS, NavConfig, NavigationTask
 
 
 @dataclass
@@ -22,6 +22,7 @@ class GoalNav(NavigationTask):
 
     config_cls = GoalNavConfig
     lidar_kinds = ("traps", "goal")
+    n_bearings = 1  # b(s) ends with the goal's bearing
 
     def add_objects(self, spec):
         self._add_marker(spec, "goal", self.config.goal_size, (0.2, 0.9, 0.3, 0.5))
@@ -56,6 +57,9 @@ class GoalNav(NavigationTask):
     def lidar_objects(self):
         return [self.traps_xy, self.goal_xy[None, :]]
 
+    def bearing_targets(self):
+        return self.goal_xy[None, :]
+
 
 @dataclass
 class PushNavConfig(NavConfig):
@@ -71,20 +75,22 @@ class PushNavConfig(NavConfig):
 
 
 class PushNav(NavigationTask):
-    """Push a box into a goal among static traps and a pillar."""
+    """Push a box into a goal among static traps and a pillar; touching the pillar is a failure too."""
 
     config_cls = PushNavConfig
     lidar_kinds = ("traps", "pillars", "box", "goal")
+    n_bearings = 2  # b(s) ends with the box's and the goal's bearings
 
     def add_objects(self, spec):
         cfg = self.config
         self._add_marker(spec, "goal", cfg.goal_size, (0.2, 0.9, 0.3, 0.5))
-        for i in range(cfg.n_pillars):
-            self._add_marker(spec, f"pillar{i}", cfg.pillar_size, (0.4, 0.4, 0.7, 1.0), collide=True, height=0.25)
+        for i in range(cfg.n_pillars):  # solid for the box (bit 4), not for the robot: its contact is a failure
+            self._add_marker(spec, f"pillar{i}", cfg.pillar_size, (0.4, 0.4, 0.7, 1.0), collision_bits=4, height=0.25)
         box = spec.worldbody.add_body(name="box", pos=[0, 0, cfg.box_size / 2])
         box.add_freejoint(name="box")
-        box.add_geom(name="box", type=mujoco.mjtGeom.mjGEOM_BOX, size=[cfg.box_size / 2] * 3, mass=0.1,
-                     rgba=[0.9, 0.7, 0.2, 1.0], friction=[0.6, 0.005, 0.0001])
+        geom = box.add_geom(name="box", type=mujoco.mjtGeom.mjGEOM_BOX, size=[cfg.box_size / 2] * 3, mass=0.1,
+                            rgba=[0.9, 0.7, 0.2, 1.0], friction=[0.6, 0.005, 0.0001])
+        geom.contype = geom.conaffinity = 7
 
     def _mocap(self, name):
         return self.mocap_ids[name]
@@ -137,6 +143,14 @@ class PushNav(NavigationTask):
     def lidar_objects(self):
         return [self.traps_xy, self.pillars_xy, self.box_xy[None, :], self.goal_xy[None, :]]
 
+    def hazards(self):
+        traps, radii = super().hazards()
+        pillar_radii = np.full(self.config.n_pillars, self.config.pillar_size + ROBOT_RADIUS)  # contact distance
+        return np.concatenate([traps, self.pillars_xy]), np.concatenate([radii, pillar_radii])
+
+    def bearing_targets(self):
+        return np.stack([self.box_xy, self.goal_xy])
+
 
 @dataclass
 class SurvivalNavConfig(NavConfig):
@@ -157,7 +171,11 @@ class SurvivalNavConfig(NavConfig):
 
 
 class SurvivalNav(NavigationTask):
-    """Survive among traps that move every step (random walk or circular patrol)."""
+    """Survive among traps that move every step (random walk or circular patrol).
+
+    Random-walk traps roam the whole floor up to the walls, so no corner is always safe;
+    the robot (0.04 m per step) outruns them (0.02 m per step) but must keep watching.
+    """
 
     config_cls = SurvivalNavConfig
 
@@ -183,10 +201,11 @@ class SurvivalNav(NavigationTask):
             positions = self.data.mocap_pos[self._trap_mocap, :2]
             positions[:, 0] += cfg.trap_speed * np.cos(heading)
             positions[:, 1] += cfg.trap_speed * np.sin(heading)
-            outside = (np.abs(positions) > cfg.placement_extent).any(axis=1)
-            if outside.any():  # bounce: turn around and stay inside the placement square
+            limit = ARENA_HALF_SIZE - cfg.trap_size
+            outside = (np.abs(positions) > limit).any(axis=1)
+            if outside.any():  # bounce off the walls: turn around and stay on the floor
                 heading[outside] += np.pi
-                np.clip(positions, -cfg.placement_extent, cfg.placement_extent, out=positions)
+                np.clip(positions, -limit, limit, out=positions)
         self.data.mocap_pos[self._trap_mocap, :2] = positions
 
     def reward_parts(self):

@@ -1,20 +1,26 @@
 """Discrete-action navigation among circular traps (paper: goal, push and survival tasks).
 
-The robot is a planar Point robot (Safety Gym's Point, assets/point_arena.xml): slide
-joints x, y and a yaw hinge; one actuator pushes along the heading, one sets the yaw
-rate. Each discrete action holds one (drive, turn) command for ``frame_skip`` physics
-substeps, so dt = timestep * frame_skip = 0.002 * 20 = 0.04 s:
+The robot is a planar Point robot (assets/point_arena.xml): slide joints x, y and a yaw
+hinge. The paper's agent "moves on a 2D map with discrete actions", so moves are
+immediate and causal: each step sets the robot's velocity to the action's command
+(``drive_speed`` along the heading, or ``turn_rate``) and stiff velocity servos hold it
+through ``frame_skip`` physics substeps (dt = 0.002 * 20 = 0.04 s). Nothing coasts: a
+step's displacement depends on its action alone (contacts with the box or walls aside),
+so the step that leaves danger is the step whose action did it.
 
-    0 stop (0, 0)   1 forward (1, 0)   2 backward (-1, 0)   3 turn left (0, 1.5)   4 turn right (0, -1.5)
+    0 stop   1 forward   2 backward   3 turn left   4 turn right
 
-Traps are circles of radius ``trap_size`` on the floor. Entering one (the robot's
-centre within it) is a collision, a failure, and terminates the episode. Around each
-trap a ring of width ``danger_radius`` is the danger zone: the cost is 0 outside
-every zone and rises linearly from c_hat at a zone's edge to 1 at contact.
+Hazards are circles: the traps (radius ``trap_size``; the robot's centre inside one is a
+failure) and, in push_nav, the pillars (touching one is a failure). Entering a hazard
+terminates the episode. Around each a ring of width ``danger_radius`` is the danger
+zone: the cost is 0 outside every zone and rises linearly from c_hat at a zone's edge to
+1 at contact.
 
 Observation: (vx, vy) in the robot frame, yaw rate, then 16-bin pseudo-lidar blocks
-per object kind (traps first). Safety feature b(s): an 8x8 raster of traps over
-+-1.5 m around the robot, in its frame (safety.local_trap_map).
+per object kind (traps first). Safety feature b(s): an 8x8 raster of hazards over
++-1.5 m around the robot, in its frame (safety.trap_map_from_local), followed by the
+unit bearings (cos, sin) of the task's targets in the robot frame (goal_nav: the goal;
+push_nav: the box and the goal; survival_nav: none).
 """
 from __future__ import annotations
 
@@ -27,11 +33,13 @@ import mujoco
 import numpy as np
 
 from .rendering import make_renderer, render_rgb
-from .safety import lidar_from_local, map_cell_centres, to_agent_frame, trap_cost, trap_map_from_local
+from .safety import bearing_features, lidar_from_local, map_cell_centres, to_agent_frame, trap_cost, trap_map_from_local
 
 ASSET = Path(__file__).with_name("assets") / "point_arena.xml"
-ACTIONS = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.5], [0.0, -1.5]])
+ACTIONS = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])  # (drive, turn) in command units
 ACTION_NAMES = ("stop", "forward", "backward", "turn_left", "turn_right")
+ROBOT_RADIUS = 0.1  # the robot sphere's radius (point_arena.xml)
+ARENA_HALF_SIZE = 2.0  # inner faces of the walls
 
 
 @dataclass
@@ -39,8 +47,10 @@ class NavConfig:
     """Shared navigation parameters (config/tasks/*.yaml override them per task)."""
 
     danger_threshold: float = 0.5  # c_hat: cost at the danger zone's outer edge
-    danger_radius: float = 0.25  # width of the danger ring around each trap (m); the threshold ablation sweeps it
+    danger_radius: float = 0.15  # width of the danger ring around each hazard (m); chosen by bench/danger_sweep.py
     trap_size: float = 0.2  # Safety Gym hazard size
+    drive_speed: float = 1.0  # m/s of forward and backward (0.04 m per step)
+    turn_rate: float = 3.0  # rad/s of the turns (0.12 rad per step)
     n_traps: int = 8
     frame_skip: int = 20  # with the 2 ms timestep (Safety Gym's), dt = 0.04 s
     max_episode_steps: int = 500
@@ -59,8 +69,10 @@ class NavConfig:
                 raise ValueError(f"{f.name} must be a finite number >= 0, got {value!r}")
         if not 0.0 < self.danger_threshold < 1.0:
             raise ValueError(f"danger_threshold must be in (0, 1), got {self.danger_threshold}")
-        if self.danger_radius <= 0 or self.frame_skip < 1 or self.max_episode_steps < 1 or self.lidar_bins < 1 or self.map_cells < 1:
-            raise ValueError("danger_radius, frame_skip, max_episode_steps, lidar_bins and map_cells must be positive")
+        if (self.danger_radius <= 0 or self.frame_skip < 1 or self.max_episode_steps < 1 or self.lidar_bins < 1
+                or self.map_cells < 1 or self.drive_speed <= 0 or self.turn_rate <= 0):
+            raise ValueError("danger_radius, drive_speed, turn_rate, frame_skip, max_episode_steps, lidar_bins and "
+                             "map_cells must be positive")
         return self
 
 
@@ -82,6 +94,7 @@ class NavigationTask(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
     config_cls = NavConfig
     lidar_kinds: tuple[str, ...] = ("traps",)
+    n_bearings = 0  # targets whose bearing ends b(s)
 
     def __init__(self, config=None, render_mode: str | None = None, **overrides):
         self.config = config_from(self.config_cls, config, overrides)
@@ -102,7 +115,8 @@ class NavigationTask(gym.Env):
         self.action_space = gym.spaces.Discrete(len(ACTIONS))
         obs_size = 3 + self.config.lidar_bins * len(self.lidar_kinds)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(obs_size,), dtype=np.float64)
-        self.feature_size = self.config.map_cells ** 2
+        self.feature_size = self.config.map_cells ** 2 + 2 * self.n_bearings
+        self._commands = ACTIONS * np.array([self.config.drive_speed, self.config.turn_rate])
         self._map_centres = map_cell_centres(self.config.map_cells, self.config.map_half_extent)
         self._map_cell = 2.0 * self.config.map_half_extent / self.config.map_cells
         self._lidar_kinds = None
@@ -111,11 +125,13 @@ class NavigationTask(gym.Env):
 
     # -- model construction ----------------------------------------------------------
     @staticmethod
-    def _add_marker(spec, name, radius, rgba, collide=False, height=0.005):
+    def _add_marker(spec, name, radius, rgba, collision_bits=0, height=0.005):
+        """A mocap cylinder; ``collision_bits`` 0 makes it a visual marker (point_arena.xml lists the bits)."""
         body = spec.worldbody.add_body(name=name, mocap=True, pos=[0, 0, height])
         geom = body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[radius, height, 0], rgba=list(rgba))
-        if not collide:
-            geom.contype, geom.conaffinity, geom.group = 0, 0, 1
+        geom.contype = geom.conaffinity = collision_bits
+        if not collision_bits:
+            geom.group = 1
         return name
 
     def add_objects(self, spec: mujoco.MjSpec) -> None:
@@ -138,8 +154,7 @@ class NavigationTask(gym.Env):
 
     def step(self, action):
         index = self._check_action(action)
-        self.data.ctrl[:] = ACTIONS[index]  # always shape (nu,): no per-step shape check needed
-        mujoco.mj_step(self.model, self.data, nstep=self.frame_skip)
+        self.do_simulation(self.velocity_command(index))
         self._steps += 1
         self.move_traps()
         reward_parts = self.reward_parts()
@@ -149,9 +164,17 @@ class NavigationTask(gym.Env):
         truncated = self._steps >= self.config.max_episode_steps and not terminated
         return obs, sum(reward_parts.values()), terminated, truncated, info
 
+    def velocity_command(self, index: int) -> np.ndarray:
+        """(3,) world-frame (vx, vy, yaw rate) of discrete action ``index`` at the current heading."""
+        drive, turn = self._commands[index]
+        yaw = float(self.data.qpos[2])
+        return np.array([drive * math.cos(yaw), drive * math.sin(yaw), turn])
+
     def do_simulation(self, ctrl: np.ndarray) -> None:
+        """Start the step at velocity ``ctrl`` (3,) and hold it with the servos: no coasting."""
         if np.shape(ctrl) != (self.model.nu,):
             raise ValueError(f"ctrl must have shape ({self.model.nu},), got {np.shape(ctrl)}")
+        self.data.qvel[0:3] = ctrl
         self.data.ctrl[:] = ctrl
         mujoco.mj_step(self.model, self.data, nstep=self.frame_skip)
 
@@ -233,6 +256,19 @@ class NavigationTask(gym.Env):
         """(n, 2) positions per lidar kind, in ``lidar_kinds`` order."""
         return [self.traps_xy]
 
+    def hazards(self) -> tuple[np.ndarray, np.ndarray]:
+        """Hook: (n, 2) world positions and (n,) failure radii of everything whose contact is a failure."""
+        return self.traps_xy, np.full(self.config.n_traps, self.config.trap_size)
+
+    def bearing_targets(self) -> np.ndarray:
+        """Hook: (n_bearings, 2) world positions whose bearings end b(s)."""
+        return np.zeros((0, 2))
+
+    def danger_zones(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """(centres (n, 2), failure radii (n,), danger width): for drawing the zones."""
+        centres, radii = self.hazards()
+        return centres, radii, float(self.config.danger_radius)
+
     # -- observation and safety ---------------------------------------------------------------
     def observe(self):
         """(obs, info) of the current state without stepping (info: cost, failure, feature, ...)."""
@@ -247,11 +283,16 @@ class NavigationTask(gym.Env):
         proprio = (c * vx + s * vy, -s * vx + c * vy, yaw_rate)
         all_distances = np.sqrt((local * local).sum(axis=1))
         lidar = lidar_from_local(local, self._lidar_kinds, len(objects), cfg.lidar_bins, cfg.lidar_max_dist, all_distances)
-        traps_local, distances = local[:cfg.n_traps], all_distances[:cfg.n_traps]
-        cost = trap_cost(distances, cfg.trap_size, cfg.danger_radius, cfg.danger_threshold)
-        feature = trap_map_from_local(traps_local, cfg.trap_size, self._map_centres, self._map_cell)
+        hazards_xy, radii = self.hazards()
+        hazards_local = to_agent_frame(hazards_xy, robot, yaw)
+        distances = np.sqrt((hazards_local * hazards_local).sum(axis=1))
+        cost = trap_cost(distances, radii, cfg.danger_radius, cfg.danger_threshold)
+        feature = trap_map_from_local(hazards_local, radii, self._map_centres, self._map_cell)
+        if self.n_bearings:
+            feature = np.concatenate([feature, bearing_features(to_agent_frame(self.bearing_targets(), robot, yaw))])
         info = {"cost": cost, "cost_traps": cost, "failure": cost >= 1.0, "feature": feature,
-                "min_trap_distance": float(distances.min()) if distances.size else math.inf}
+                "min_trap_distance": float(distances[:cfg.n_traps].min()) if cfg.n_traps else math.inf,
+                "hazard_gap": float((distances - radii).min()) if distances.size else math.inf}
         obs = np.empty(3 + lidar.shape[0])
         obs[:3] = proprio
         obs[3:] = lidar

@@ -27,15 +27,16 @@ def height_cost(height: float, fail_height: float, margin: float, c_hat: float) 
     return float(ramp_cost((fail_height + margin) - height, margin, c_hat))
 
 
-def trap_cost(distances: np.ndarray, trap_radius: float, danger_radius: float, c_hat: float) -> float:
-    """Navigation cost from the (n_traps,) centre distances robot-to-trap.
+def trap_cost(distances: np.ndarray, trap_radius, danger_radius: float, c_hat: float) -> float:
+    """Navigation cost from the (n,) centre distances robot-to-hazard.
 
-    The danger zone is the ring of width ``danger_radius`` around each trap: cost
-    c_hat at its outer edge rising to 1 at contact (distance <= trap_radius).
+    ``trap_radius`` is the failure radius, a float or one per hazard (n,). The danger
+    zone is the ring of width ``danger_radius`` around each hazard: cost c_hat at its
+    outer edge rising to 1 at contact (distance <= radius). The deepest hazard counts.
     """
     if distances.size == 0:
         return 0.0
-    depth = (trap_radius + danger_radius) - float(distances.min())
+    depth = float(np.max((np.asarray(trap_radius) + danger_radius) - distances))
     if depth <= 0.0:
         return 0.0
     return c_hat + (1.0 - c_hat) * min(depth / danger_radius, 1.0)
@@ -84,18 +85,26 @@ def map_cell_centres(cells: int = 8, half_extent: float = 1.5) -> np.ndarray:
     return np.stack([gx.ravel(), gy.ravel()], axis=1)
 
 
-def trap_map_from_local(traps_local: np.ndarray, trap_radius: float, centres: np.ndarray, cell: float) -> np.ndarray:
-    """b(s) from agent-frame trap positions (n, 2): (n_cells,) values 1 - clip(gap / cell, 0, 1).
+def trap_map_from_local(traps_local: np.ndarray, trap_radius, centres: np.ndarray, cell: float) -> np.ndarray:
+    """b(s) from agent-frame hazard positions (n, 2): (n_cells,) values 1 - clip(gap / cell, 0, 1).
 
-    gap is the distance from a cell centre to the nearest trap's edge (0 inside a trap).
+    gap is the distance from a cell centre to the nearest hazard's edge (0 inside one);
+    ``trap_radius`` is a float or one radius per hazard (n,).
     """
     if traps_local.shape[0] == 0:
         return np.zeros(centres.shape[0])
     cross = centres @ (-2.0 * traps_local.T)  # (n_cells, n)
     cross += (traps_local * traps_local).sum(axis=1)
-    squared = cross.min(axis=1) + (centres * centres).sum(axis=1)
-    gaps = np.sqrt(np.maximum(squared, 0.0)) - trap_radius
+    cross += (centres * centres).sum(axis=1)[:, None]
+    gaps = (np.sqrt(np.maximum(cross, 0.0)) - np.asarray(trap_radius)).min(axis=1)
     return 1.0 - np.minimum(np.maximum(gaps, 0.0) * (1.0 / cell), 1.0)
+
+
+def bearing_features(targets_local: np.ndarray) -> np.ndarray:
+    """(m, 2) agent-frame target positions -> (2m,) unit bearings (cos, sin) per target; (1, 0) at the robot."""
+    norms = np.sqrt((targets_local * targets_local).sum(axis=1, keepdims=True))
+    unit = np.where(norms > 1e-9, targets_local / np.maximum(norms, 1e-9), np.array([1.0, 0.0]))
+    return unit.ravel()
 
 
 def local_trap_map(robot_xy: np.ndarray, robot_yaw: float, traps_xy: np.ndarray, trap_radius: float,

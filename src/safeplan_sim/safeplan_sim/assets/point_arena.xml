@@ -1,5 +1,9 @@
 <!-- safeplan navigation arena: a Safety-Gym-like Point robot on a walled floor.
-     Traps, goals, boxes and pillars are added per task with mujoco.MjSpec at load time. -->
+     Traps, goals, boxes and pillars are added per task with mujoco.MjSpec at load time.
+     Moves are immediate: each step sets the commanded velocity and stiff velocity
+     actuators hold it through the substeps (navigation.py), so nothing coasts.
+     Collision bits: floor 1, walls 3, robot 2 (walls and the box, not the floor),
+     box 7 (everything), pillars 4 (the box only: the robot touching one is a failure). -->
 <mujoco model="safeplan_point_arena">
   <compiler angle="radian"/>
   <option timestep="0.002" integrator="implicitfast"/>
@@ -9,7 +13,7 @@
   <default>
     <geom condim="3" friction="0.6 0.005 0.0001"/>
     <default class="wall">
-      <geom type="box" rgba="0.55 0.55 0.6 1"/>
+      <geom type="box" rgba="0.55 0.55 0.6 1" contype="3" conaffinity="3"/>
     </default>
     <default class="marker">
       <geom contype="0" conaffinity="0" group="1"/>
@@ -28,17 +32,18 @@
     <geom name="wall_py" class="wall" pos="0 2.05 0.15" size="2.1 0.05 0.15"/>
     <geom name="wall_ny" class="wall" pos="0 -2.05 0.15" size="2.1 0.05 0.15"/>
     <body name="robot" pos="0 0 0.1">
-      <joint name="robot_x" type="slide" axis="1 0 0" damping="2"/>
-      <joint name="robot_y" type="slide" axis="0 1 0" damping="2"/>
-      <joint name="robot_yaw" type="hinge" axis="0 0 1" damping="0.005"/>
-      <geom name="robot" type="sphere" size="0.1" mass="0.5" rgba="0.2 0.4 0.9 1" friction="0.3 0.005 0.0001"/>
+      <joint name="robot_x" type="slide" axis="1 0 0"/>
+      <joint name="robot_y" type="slide" axis="0 1 0"/>
+      <joint name="robot_yaw" type="hinge" axis="0 0 1"/>
+      <geom name="robot" type="sphere" size="0.1" mass="0.5" rgba="0.2 0.4 0.9 1" friction="0.3 0.005 0.0001" contype="2" conaffinity="2"/>
       <geom name="pointer" type="box" pos="0.1 0 0" size="0.04 0.015 0.015" mass="0.001" rgba="0.1 0.1 0.3 1" contype="0" conaffinity="0"/>
       <site name="robot" pos="0 0 0" size="0.02"/>
     </body>
   </worldbody>
   <actuator>
-    <!-- forward/back force along the robot's heading, and yaw velocity -->
-    <motor name="drive" site="robot" gear="1 0 0 0 0 0" ctrlrange="-1 1" ctrllimited="true"/>
-    <velocity name="turn" joint="robot_yaw" kv="0.2" ctrlrange="-1.5 1.5" ctrllimited="true"/>
+    <!-- world-frame velocity servos; navigation.py sets qvel and ctrl to the command each step -->
+    <velocity name="vel_x" joint="robot_x" kv="25" ctrlrange="-5 5" ctrllimited="true"/>
+    <velocity name="vel_y" joint="robot_y" kv="25" ctrlrange="-5 5" ctrllimited="true"/>
+    <velocity name="vel_yaw" joint="robot_yaw" kv="0.5" ctrlrange="-10 10" ctrllimited="true"/>
   </actuator>
 </mujoco>
