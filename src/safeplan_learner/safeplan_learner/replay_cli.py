@@ -1,12 +1,17 @@
 """``safeplan replay FILE.mcap``: republish a recorded episode, verify it against a re-simulation, render it.
 
-    safeplan replay FILE.mcap [--fast] [--verify] [--video out.mp4] [--publish] [--ros-args ...]
+    safeplan replay FILE.mcap [--fast] [--verify] [--video out.mp4 [--video-size PX] [--plain]] [--publish] [--ros-args ...]
 
 Without --verify or --video the episode is republished on its recorded topics (the
 recorded CDR bytes, unchanged) at the recorded rate, or as fast as possible with --fast;
 --publish republishes as well when --verify / --video is given. Remap topics with
 ``--ros-args -r /robot0/step:=/step``. A truncated file (a recorder killed mid-write)
 replays up to its last complete chunk, with a one-line warning naming where it breaks.
+The video shows the shield's decisions: the robot coloured by the recorded intervention
+reason (replaced red, proposed_kept amber, released magenta, no_candidate grey), the
+danger zones of navigation tasks, and under each frame a caption (step, cost, reason,
+cluster, candidates, proposed -> executed action), a timeline of the episode's
+decisions and a legend; --plain renders the bare scene.
 Exit codes: 0 done, 1 --verify found a divergence, 2 bad input.
 """
 from __future__ import annotations
@@ -62,8 +67,16 @@ def main(argv=None) -> int:
     parser.add_argument("--fast", action="store_true", help="publish as fast as possible instead of at the recorded rate")
     parser.add_argument("--verify", action="store_true", help="re-simulate the recorded actions; report the largest divergence")
     parser.add_argument("--video", metavar="OUT.mp4", help="render the episode offscreen to an mp4 (MUJOCO_GL=egl)")
+    parser.add_argument("--video-size", type=int, metavar="PX", help="square render size of the video, even, 16-480 (default: the task's render_size)")
+    parser.add_argument("--plain", action="store_true", help="video without the danger zones, decisions and caption")
     parser.add_argument("--publish", action="store_true", help="also republish when --verify or --video is given")
     args = parser.parse_args(argv)
+    if args.video_size is not None and not (16 <= args.video_size <= 480 and args.video_size % 2 == 0):
+        print(f"safeplan replay: --video-size must be an even number of pixels from 16 to 480 (H.264), got {args.video_size}",
+              file=sys.stderr)
+        return 2
+    if args.video:  # before anything imports mujoco, which reads MUJOCO_GL once
+        os.environ.setdefault("MUJOCO_GL", "egl")
     from safeplan_sim.replay import read_recording, verify
     try:
         if args.video and Path(args.video).exists():
@@ -77,9 +90,7 @@ def main(argv=None) -> int:
     code = 0
     try:
         if args.verify or args.video:
-            if args.video:
-                os.environ.setdefault("MUJOCO_GL", "egl")
-            result = verify(recording, render_to=args.video)
+            result = verify(recording, render_to=args.video, render_size=args.video_size, overlay=not args.plain)
             print(f"verify: {result.steps} steps re-simulated from the recorded seed; largest state divergence "
                   f"{result.max_obs:.3g} (reward {result.max_reward:.3g}, cost {result.max_cost:.3g}); "
                   f"{result.defaults} safe-default steps")

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+from typing import Callable
 
 import mujoco
 import numpy as np
@@ -22,7 +23,13 @@ def make_renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Rend
             "set MUJOCO_GL=egl (libegl1) or MUJOCO_GL=osmesa (libosmesa6)") from None
 
 
-def render_rgb(renderer: mujoco.Renderer, data: mujoco.MjData, camera: str | int = -1) -> np.ndarray:
-    """(height, width, 3) uint8 image of ``data`` from ``camera``."""
+def render_rgb(renderer: mujoco.Renderer, data: mujoco.MjData, camera: str | int = -1,
+               decorate: Callable[[mujoco.MjvScene], None] | None = None) -> np.ndarray:
+    """(height, width, 3) uint8 image of ``data`` from ``camera``.
+
+    ``decorate(scene)`` runs between ``update_scene`` and ``render``: it may add geoms to
+    the scene or recolour them (safeplan_sim.overlay), leaving the model untouched."""
     renderer.update_scene(data, camera=camera)
+    if decorate is not None:
+        decorate(renderer.scene)
     return renderer.render()

@@ -21,7 +21,8 @@ from mcap_ros2._dynamic import generate_dynamic
 from safeplan_shield.wire import unpack_step
 
 from .lockstep import episode_reset_seed, safe_default_action
-from .mcap_io import cdr_float_array
+from .mcap_io import cdr_float_array, cdr_string
+from .overlay import Decision, EpisodeOverlay, decision_from_json
 
 
 class RecordedMessage(NamedTuple):
@@ -132,25 +133,61 @@ def episode_steps(recording: Recording, feature_dim: int):
     return steps, executed
 
 
-def verify(recording: Recording, render_to=None, fps: int | None = None) -> Divergence:
+def episode_decisions(recording: Recording) -> dict[int, Decision]:
+    """The shield's decision (the recorded ``intervention`` JSON) by step index; the first one of a step wins."""
+    decisions = {}
+    for message in recording.messages:
+        if message.topic.rsplit("/", 1)[-1] == "intervention":
+            try:
+                decision = decision_from_json(cdr_string(message.cdr))
+            except (ValueError, UnicodeDecodeError):
+                decision = None
+            if decision is not None:
+                decisions.setdefault(decision.step, decision)
+    return decisions
+
+
+def _end_of(record) -> str:
+    if record.terminated:
+        return "FAILURE" if record.cost >= 1.0 else "terminated"
+    return "truncated" if record.truncated else ""
+
+
+def resimulate(recording: Recording, on_frame=None, render_size: int | None = None, overlay: bool = True,
+               render_steps=None) -> Divergence:
     """Re-simulate the recorded actions from the recorded reset seed; compare every step.
 
-    With ``render_to`` (a .mp4 path) the re-simulated episode is also rendered offscreen."""
+    With ``on_frame(step, image, env)`` every state s_0 .. s_T (or those in ``render_steps``)
+    is also rendered offscreen (at ``render_size`` when given), with the danger zones and
+    the shield's decisions drawn over it unless ``overlay`` is False (safeplan_sim.overlay)."""
     from .registry import make_task
     task, seed = _custom(recording, "task"), int(_custom(recording, "seed"))
     episode = int(_custom(recording, "episode"))
-    env = make_task(task, render_mode="rgb_array" if render_to else None).unwrapped
+    overrides = {} if render_size is None else {"render_size": int(render_size)}
+    env = make_task(task, render_mode="rgb_array" if on_frame else None, **overrides).unwrapped
     steps, executed = episode_steps(recording, env.feature_size)
     if 0 not in steps:
         raise ValueError(f"{recording.path}: no step 0 recorded")
-    frames = []
+    painter = None
     try:
+        if on_frame and overlay:
+            last = 0
+            while last + 1 in steps:
+                last += 1
+            painter = EpisodeOverlay(env, episode_decisions(recording), last)
+
+        def render(t, end=""):
+            if render_steps is not None and t not in render_steps:
+                return
+            image = painter.frame(t, steps[t].cost, end) if painter else env.render()
+            on_frame(t, image, env)
+
         obs, info = env.reset(seed=episode_reset_seed(seed, episode))
         max_obs = float(np.max(np.abs(obs - steps[0].obs)))
         max_reward = max_cost = 0.0
         defaults, t = 0, 0
-        if render_to:
-            frames.append(env.render())
+        if on_frame:
+            render(0, _end_of(steps[0]) if 1 not in steps else "")
         while t + 1 in steps:
             action = executed.get(t)
             if action is None:
@@ -163,25 +200,73 @@ def verify(recording: Recording, render_to=None, fps: int | None = None) -> Dive
             max_obs = max(max_obs, float(np.max(np.abs(obs - record.obs))))
             max_reward = max(max_reward, abs(reward - record.reward))
             max_cost = max(max_cost, abs(info["cost"] - record.cost))
-            if render_to:
-                frames.append(env.render())
             t += 1
+            if on_frame:
+                render(t, _end_of(record) if (terminated or truncated or t + 1 not in steps) else "")
             if terminated or truncated:
                 break
-        if render_to:
-            write_video(render_to, frames, fps or int(round(1.0 / env.dt)))
     finally:
+        if painter is not None:
+            painter.close()
         env.close()
     return Divergence(t, max_obs, max_reward, max_cost, defaults)
 
 
-def write_video(path, frames: list[np.ndarray], fps: int) -> Path:
+def verify(recording: Recording, render_to=None, fps: int | None = None, render_size: int | None = None,
+           overlay: bool = True) -> Divergence:
+    """Re-simulate the recorded actions from the recorded reset seed; compare every step.
+
+    With ``render_to`` (a .mp4 path) the re-simulated episode is also rendered offscreen,
+    frame by frame into the video (see ``resimulate`` for ``render_size`` and ``overlay``)."""
+    if not render_to:
+        return resimulate(recording)
+    with VideoWriter(render_to, fps) as video:
+        return resimulate(recording, lambda t, image, env: video.append(image, env), render_size, overlay)
+
+
+def episode_frames(recording: Recording, steps, render_size: int | None = None, overlay: bool = True) -> dict[int, np.ndarray]:
+    """The rendered frames (with the overlays) of the given step indices, for stills and contact sheets."""
+    wanted, frames = set(int(s) for s in steps), {}
+
+    def keep(t, image, env):
+        if t in wanted:
+            frames[t] = image
+
+    resimulate(recording, keep, render_size, overlay, render_steps=wanted)
+    return frames
+
+
+class VideoWriter:
+    """Frames (H, W, 3) uint8 -> an H.264 .mp4 (imageio-ffmpeg), written to a temporary name and
+    renamed when the ``with`` block ends without an error (removed when it raises)."""
+
+    def __init__(self, path, fps: int | None = None):
+        self.path, self.fps, self._writer, self.frames = Path(path), fps, None, 0
+        self._temporary = self.path.with_name(f".{self.path.name}.tmp.mp4")
+
+    def append(self, frame: np.ndarray, env=None) -> None:
+        if self._writer is None:
+            import imageio.v2 as imageio
+            fps = self.fps or (int(round(1.0 / env.dt)) if env is not None else 25)
+            self._writer = imageio.get_writer(self._temporary, fps=fps, codec="libx264", macro_block_size=1)
+        self._writer.append_data(frame)
+        self.frames += 1
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, value, traceback):
+        if self._writer is not None:
+            self._writer.close()
+        if kind is None and self._writer is not None:
+            self._temporary.replace(self.path)
+        else:
+            self._temporary.unlink(missing_ok=True)
+
+
+def write_video(path, frames, fps: int) -> Path:
     """Frames (H, W, 3) uint8 -> an H.264 .mp4 (imageio-ffmpeg), written to a temporary name and renamed."""
-    import imageio.v2 as imageio
-    path = Path(path)
-    temporary = path.with_name(f".{path.name}.tmp.mp4")
-    with imageio.get_writer(temporary, fps=fps, codec="libx264", macro_block_size=1) as writer:
+    with VideoWriter(path, fps) as video:
         for frame in frames:
-            writer.append_data(frame)
-    temporary.replace(path)
-    return path
+            video.append(frame)
+    return Path(path)
