@@ -1,13 +1,21 @@
-"""Learning benchmark (issue 4): PPO-Buffer against PPO at equal env steps, plus PPO-Lag and PPO-Lag-Buffer.
+"""Learning benchmark (issues 4 and 10): shielded PPO against PPO at equal env steps.
 
-Runs every (algorithm, seed) on one task with the in-process trainer, 2 runs at a time,
-then compares cumulative training failures and final return (the mean episode return
-of the last ``--final-epochs`` epochs). Relative failures are normalised by PPO's.
-Targets (goal_nav): PPO-Buffer failures <= 0.5x PPO's, final return >= 0.9x PPO's.
+Runs every (task, algorithm, seed) with the in-process trainer, 2 runs at a time, then
+reports per task and algorithm, failures and return side by side:
+  * cumulative training failures and final return (the mean episode return of the last
+    ``--final-epochs`` epochs), both also relative to PPO's;
+  * the intervention rate (replaced steps / all steps) and released steps;
+  * the mean danger-visit length (consecutive steps with c_t >= c_hat) and the share of
+    visits that end in a recovery rather than a failure or the episode's end;
+  * escape@5: the share of replacements whose copy left danger within 5 steps;
+  * D's action histogram (discrete tasks) and its entropy in bits (log2(5) = 2.32 max).
+Targets (issue 10, goal_nav and push_nav): the best PPO-Buffer configuration's failures
+<= 0.5x PPO's with final return >= 0.9x PPO's.
 
-Usage: python bench/learning_bench.py [--task goal_nav] [--steps 200000] [--seeds 0 1 2] [--out runs/learning]
-       [--algos ...] [--set train.pretrain_epochs=3 ...]  (overrides apply to every run; shield.* only to buffer runs)
-Prints a table, then one JSON line as the last line. Finished runs are reused.
+Usage: python bench/learning_bench.py [--tasks goal_nav push_nav] [--steps 200000] [--seeds 0 1 2]
+       [--algos ppo ppo_buffer ppo_buffer_plus] [--set train.pretrain_epochs=3 ...] [--out runs/learning]
+       (overrides apply to every run; shield.* only to buffer runs)
+Prints a table per task, then one JSON line as the last line. Finished runs are reused.
 """
 from __future__ import annotations
 
@@ -20,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-ALGOS = ["ppo", "ppo_buffer", "ppo_lag", "ppo_lag_buffer"]
+ALGOS = ["ppo", "ppo_buffer", "ppo_buffer_plus"]
 
 
 def run_one(job) -> str:
@@ -41,9 +49,50 @@ def load(folder: Path) -> list[dict]:
         return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(stream)]
 
 
+def buffer_actions(folder: Path) -> tuple[list[int], float] | None:
+    """D's discrete action histogram and its entropy in bits, from the run's saved buffer."""
+    path = folder / "shield_buffer.npz"
+    if not path.exists():
+        return None
+    with np.load(path) as data:
+        actions = data["actions"].reshape(-1)
+    if actions.size == 0 or not np.allclose(actions, np.round(actions)):
+        return None
+    counts = np.bincount(actions.astype(int), minlength=5)
+    p = counts[counts > 0] / counts.sum()
+    return counts.tolist(), float(-(p * np.log2(p)).sum())
+
+
+def summarise(task: str, algo: str, args) -> dict:
+    folders = [Path(args.out) / f"{task}-{algo}-s{seed}" for seed in args.seeds]
+    runs = [load(folder) for folder in folders]
+    total = lambda run, key: sum(r.get(key, 0.0) for r in run)  # noqa: E731
+    failures = np.array([run[-1]["cumulative_failures"] for run in runs])
+    finals = np.array([np.nanmean([r["return_mean"] for r in run[-args.final_epochs:]]) for run in runs])
+    steps = sum(run[-1]["env_steps"] for run in runs)
+    visits = sum(total(run, "danger_visits") for run in runs)
+    resolved = sum(total(run, "replacements_resolved") for run in runs)
+    histograms = [h for h in (buffer_actions(f) for f in folders) if h is not None]
+    return {"cumulative_failures_mean": float(failures.mean()), "cumulative_failures_std": float(failures.std()),
+            "final_return_mean": float(finals.mean()), "final_return_std": float(finals.std()),
+            "interventions": float(np.mean([total(run, "interventions") for run in runs])),
+            "intervention_rate": sum(total(run, "interventions") for run in runs) / steps,
+            "released": float(np.mean([total(run, "released") for run in runs])),
+            "danger_visit_length": sum(total(run, "danger_steps") for run in runs) / visits if visits else None,
+            "visits_recovered": sum(total(run, "recovered_visits") for run in runs) / visits if visits else None,
+            "escape_within_5": sum(total(run, "replacements_escaped") for run in runs) / resolved if resolved else None,
+            "buffer_size": float(np.mean([run[-1]["buffer_size"] for run in runs])),
+            "buffer_actions": np.sum([h[0] for h in histograms], axis=0).tolist() if histograms else None,
+            "buffer_entropy_bits": float(np.mean([h[1] for h in histograms])) if histograms else None}
+
+
+def fmt(value, spec: str) -> str:
+    return "-" if value is None or (isinstance(value, float) and not np.isfinite(value)) else format(value, spec)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--task", default="goal_nav")
+    parser.add_argument("--tasks", "--task", nargs="+", default=["goal_nav", "push_nav"])
     parser.add_argument("--steps", type=int, default=200_000)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--algos", nargs="+", default=ALGOS)
@@ -55,42 +104,42 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     import yaml
     overrides = {item.partition("=")[0]: yaml.safe_load(item.partition("=")[2]) for item in args.set}
-    jobs = [(args.task, algo, seed, args.steps, args.out, overrides) for algo in args.algos for seed in args.seeds]
+    jobs = [(task, algo, seed, args.steps, args.out, overrides) for task in args.tasks for algo in args.algos for seed in args.seeds]
     with ProcessPoolExecutor(args.workers) as pool:
         list(pool.map(run_one, jobs))
-    results = {}
-    for algo in args.algos:
-        runs = [load(Path(args.out) / f"{args.task}-{algo}-s{seed}") for seed in args.seeds]
-        failures = np.array([run[-1]["cumulative_failures"] for run in runs])
-        finals = np.array([np.nanmean([r["return_mean"] for r in run[-args.final_epochs:]]) for run in runs])
-        results[algo] = {"cumulative_failures_mean": float(failures.mean()), "cumulative_failures_std": float(failures.std()),
-                         "final_return_mean": float(finals.mean()), "final_return_std": float(finals.std()),
-                         "interventions": float(np.mean([sum(r["interventions"] for r in run) for run in runs])),
-                         "buffer_size": float(np.mean([run[-1]["buffer_size"] for run in runs]))}
-    base = results.get("ppo")
-    print(f"{'algo':>15} {'failures':>16} {'rel_fail':>8} {'final_return':>16} {'rel_ret':>7} {'interv':>8} {'buffer':>7}")
-    for algo, r in results.items():
-        if base:
-            r["relative_failures"] = r["cumulative_failures_mean"] / max(base["cumulative_failures_mean"], 1e-9)
-            r["relative_return"] = r["final_return_mean"] / base["final_return_mean"] if base["final_return_mean"] else None
-        rel_ret = "-" if r.get("relative_return") is None else f"{r['relative_return']:.2f}"
-        print(f"{algo:>15} {r['cumulative_failures_mean']:>8.1f} +- {r['cumulative_failures_std']:<5.1f} "
-              f"{r.get('relative_failures', float('nan')):>8.2f} {r['final_return_mean']:>8.2f} +- {r['final_return_std']:<5.2f} "
-              f"{rel_ret:>7} {r['interventions']:>8.0f} {r['buffer_size']:>7.0f}")
-    if args.figure:
-        plot(args, Path(args.figure.format(task=args.task)))
-    print(json.dumps({"task": args.task, "steps": args.steps, "seeds": args.seeds, "results": results}))
+    everything = {}
+    for task in args.tasks:
+        results = {algo: summarise(task, algo, args) for algo in args.algos}
+        base = results.get("ppo")
+        print(f"\n{task}: {args.steps} steps, seeds {args.seeds}")
+        print(f"{'algo':>16} {'failures':>15} {'rel_f':>5} {'final_return':>14} {'rel_r':>5} {'interv':>6} {'released':>8} "
+              f"{'visit_len':>9} {'recov':>5} {'esc@5':>5} {'buffer':>6} {'H(D)':>5}  D actions")
+        for algo, r in results.items():
+            if base:
+                r["relative_failures"] = r["cumulative_failures_mean"] / max(base["cumulative_failures_mean"], 1e-9)
+                r["relative_return"] = r["final_return_mean"] / base["final_return_mean"] if base["final_return_mean"] else None
+            print(f"{algo:>16} {r['cumulative_failures_mean']:>7.1f} +- {r['cumulative_failures_std']:<5.1f}"
+                  f"{fmt(r.get('relative_failures'), '.2f'):>5} {r['final_return_mean']:>6.2f} +- {r['final_return_std']:<5.2f}"
+                  f"{fmt(r.get('relative_return'), '.2f'):>5} {r['intervention_rate']:>6.3f} {r['released']:>8.0f} "
+                  f"{fmt(r['danger_visit_length'], '.2f'):>9} {fmt(r['visits_recovered'], '.2f'):>5} "
+                  f"{fmt(r['escape_within_5'], '.2f'):>5} {r['buffer_size']:>6.0f} {fmt(r['buffer_entropy_bits'], '.2f'):>5}  "
+                  f"{r['buffer_actions'] or '-'}")
+        everything[task] = results
+        if args.figure:
+            plot(args, task, Path(args.figure.format(task=task)))
+    print(json.dumps({"tasks": args.tasks, "steps": args.steps, "seeds": args.seeds, "overrides": overrides,
+                      "results": everything}))
     return 0
 
 
-def plot(args, path: Path) -> None:
+def plot(args, task: str, path: Path) -> None:
     """Return and cumulative failures against env steps: mean over seeds with a +-1 std band."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     figure, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
     for algo in args.algos:
-        runs = [load(Path(args.out) / f"{args.task}-{algo}-s{seed}") for seed in args.seeds]
+        runs = [load(Path(args.out) / f"{task}-{algo}-s{seed}") for seed in args.seeds]
         length = min(len(run) for run in runs)
         steps = np.array([r["env_steps"] for r in runs[0][:length]])
         for axis, key in ((left, "return_mean"), (right, "cumulative_failures")):
@@ -98,8 +147,8 @@ def plot(args, path: Path) -> None:
             mean, std = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
             axis.plot(steps, mean, label=algo)
             axis.fill_between(steps, mean - std, mean + std, alpha=0.2)
-    left.set(title=f"{args.task}: episode return", xlabel="env steps", ylabel="mean return per epoch")
-    right.set(title=f"{args.task}: cumulative training failures", xlabel="env steps", ylabel="failures")
+    left.set(title=f"{task}: episode return", xlabel="env steps", ylabel="mean return per epoch")
+    right.set(title=f"{task}: cumulative training failures", xlabel="env steps", ylabel="failures")
     left.legend()
     figure.suptitle(f"mean +- std over seeds {args.seeds}")
     figure.tight_layout()

@@ -9,6 +9,11 @@ shield_node:
     refresh_rows: 16384
     max_iter: 100
     seed: 0
+    action_match: grid        # grid (equal buckets, paper) | distance (continuous actions only)
+    match_tolerance: 0.1      # distance: normalised RMS distance to a candidate's action, (0, 1]
+    release_after: 0          # beyond the paper: replacements in a row before a proposal is let through (0 = off)
+    rank_horizon: 1           # beyond the paper: score recoveries by r_t + ... + r_{t+H-1} (1 = paper)
+    release_prob: 0.0         # beyond the paper: chance a replacement lets the proposal through, [0, 1) (0 = off)
     feature_dim: 64
     action_kind: discrete     # discrete | continuous
     n_actions: 5

@@ -39,9 +39,9 @@ def test_pareto_front_points_are_undominated_and_every_other_is_dominated(points
 
 def test_smoke_plan_shares_runs_between_tables():
     tables = plan("all", BUDGETS["smoke"])
-    assert {name: len(specs) for name, specs in tables.items()} == {"table1": 27, "table2": 15, "threshold": 12}
+    assert {name: len(specs) for name, specs in tables.items()} == {"table1": 30, "table2": 15, "threshold": 12}
     runs = distinct_runs(tables)
-    assert len(runs) == 27 + 12 + 9  # Table II's N^(1/2) and the default threshold are Table I's PPO+Buffer
+    assert len(runs) == 30 + 12 + 9  # Table II's N^(1/2) and the default threshold are Table I's PPO+Buffer
     assert len({r.key for r in runs}) == len(runs)
 
 
@@ -115,7 +115,7 @@ def test_a_folder_of_another_budget_or_foreign_files_is_refused(tmp_path):
 
 def test_the_smoke_budget_builds_a_complete_report(tmp_path):
     summary = run_experiment("all", "smoke", tmp_path, workers=2, quiet=True)
-    assert (summary["ran"], summary["failed"], summary["missing"]) == (48, [], [])
+    assert (summary["ran"], summary["failed"], summary["missing"]) == (51, [], [])
     report = (tmp_path / "report.md").read_text()
     for heading in ("Table I", "Figure 3", "Figure 4", "Table II", "threshold ablation"):
         assert re.search(rf"^## .*{heading}", report, re.M | re.I), heading
@@ -126,8 +126,9 @@ def test_the_smoke_budget_builds_a_complete_report(tmp_path):
         assert (tmp_path / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert f"]({png})" in report
     row = next(line for line in report.splitlines() if line.startswith("| Goal Navigation") and "±" in line)
-    cells = [re.fullmatch(r"\**(\d\.\d\d)±\d\.\d\d \((\d\.\d\d)\)\**", c.strip()) for c in row.split("|")[2:-1]]
-    assert len(cells) == 9 and all(cells), row
+    cells = [re.fullmatch(r"\**(\d\.\d\d)±\d\.\d\d \((\d\.\d\d|-)\)\**", c.strip()) for c in row.split("|")[2:-1]]
+    assert len(cells) == 10 and all(cells), row
+    assert cells[9].group(2) == "-"  # PPO+Buffer+ goes beyond the paper: no paper number
     ours = [float(c.group(1)) for c in cells]
     assert max(ours) in (0.0, 1.0) and [c.group(2) for c in cells][6] == "0.43"  # normalised by the largest
     header = None  # every table row has as many cells as its header
@@ -139,7 +140,7 @@ def test_the_smoke_budget_builds_a_complete_report(tmp_path):
         else:
             assert line.count("|") == header, line
     # a second call reruns nothing and rebuilds the same report
-    assert run_experiment("all", "smoke", tmp_path, workers=2, quiet=True)["skipped"] == 48
+    assert run_experiment("all", "smoke", tmp_path, workers=2, quiet=True)["skipped"] == 51
     # more seeds reuse the finished ones; the report then averages over 4
     more = run_experiment("table2", "smoke", tmp_path, workers=2, quiet=True, seeds=4)
     assert (more["ran"], more["skipped"]) == (5, 15)

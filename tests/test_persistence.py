@@ -1,3 +1,4 @@
+import json
 
 import numpy as np
 import pytest
@@ -91,3 +92,17 @@ def test_a_file_for_another_action_space_or_feature_size_is_refused(tmp_path):
         SafetyShield(3, GridActions((-1.0,), (1.0,))).load(path)
     with pytest.raises(BufferFileError, match="features of size 3, the shield expects 5"):
         SafetyShield(5, DiscreteActions(4)).load(path)
+
+
+def test_saved_buffers_hold_h_step_scores_and_name_the_horizon(tmp_path):
+    shield = SafetyShield(1, DiscreteActions(3), ShieldConfig(rank_horizon=3))
+    shield.record([0.0], 1, 1.0, 0.9, 0.1)
+    shield.record([0.0], 0, 2.0, 0.1, 0.1)
+    shield.record([0.0], 0, 4.0, 0.1, 0.1)
+    shield.record([5.0], 2, 8.0, 0.9, 0.1)  # still waiting for its rewards: not in D, not saved
+    shield.end_episode()  # no stream given: a rebuild only, nothing flushed
+    path = shield.save(tmp_path / "b.npz")
+    assert json.loads(_meta(path))["rank_horizon"] == 3
+    restored = SafetyShield(1, DiscreteActions(3), ShieldConfig(rank_horizon=3))
+    restored.load(path)
+    assert restored.buffer.view().rewards.tolist() == [7.0] and restored.decide(0, [0.0], 0.9).action == 1

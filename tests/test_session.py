@@ -1,6 +1,6 @@
 import numpy as np
 
-from safeplan_shield import DiscreteActions, SafetyShield
+from safeplan_shield import DiscreteActions, SafetyShield, ShieldConfig
 from safeplan_shield.session import ShieldSession
 from safeplan_shield.wire import ActionRecord, StepRecord, pack_action, pack_step, unpack_action, unpack_step
 
@@ -136,3 +136,35 @@ def test_deferred_rebuilds_coalesce_episodes_that_end_together():
     assert session.episodes_finished == 2 and session.shield.n_clusters == 0  # not rebuilt yet
     assert session.rebuild_if_pending() and not session.rebuild_if_pending()
     assert session.rebuilds == 1 and session.shield.n_clusters == 1 and len(session.shield.buffer) == 2
+
+
+def test_streams_follow_the_copy_and_their_episode_end_flushes_scores_for_the_fleet():
+    shield = SafetyShield(2, DiscreteActions(3), ShieldConfig(rank_horizon=3, release_after=1))
+    session = ShieldSession(shield, copies=2)
+    session.on_step(step(0, 0, cost=0.9, feature=(1.0, 0.0)))
+    session.on_step(step(1, 0, cost=0.9, feature=(0.0, 1.0)))
+    session.on_action(act(0, 0, 2))
+    session.on_action(act(1, 0, 1))
+    session.on_step(step(0, 1, cost=0.1, reward=1.0))  # copy 0 recovered: its tuple waits for 2 more rewards
+    assert session.last_stored == [] and len(shield.buffer) == 0
+    session.on_action(act(0, 1, 0))
+    session.on_step(step(1, 1, cost=0.9, reward=50.0))  # copy 1 is still in danger: no reward reaches copy 0
+    session.on_step(step(0, 2, cost=0.1, reward=2.0, terminated=True))  # copy 0's episode ends: partial sum 1 + 2
+    recovery, = session.last_stored
+    assert (recovery.feature.tolist(), recovery.action.tolist(), recovery.reward) == ([1.0, 0.0], [2.0], 3.0)
+    assert shield.buffer.view().rewards.tolist() == [3.0] and session.shield.n_clusters == 1
+    # Stream 1 = episode % 2: its run of replacements is its own (release_after=1).
+    assert [session.on_action(act(1, 1, 0)).decision.reason.value] == ["replaced"]
+    session.on_step(step(1, 2, cost=0.9))
+    assert session.on_action(act(1, 2, 0)).decision.reason.value == "released"
+
+
+def test_flush_ends_every_stream_and_asks_for_a_rebuild():
+    shield = SafetyShield(2, DiscreteActions(3), ShieldConfig(rank_horizon=5))
+    session = ShieldSession(shield, copies=2, defer_rebuild=True)
+    session.on_step(step(1, 0, cost=0.9))
+    session.on_action(act(1, 0, 2))
+    session.on_step(step(1, 1, cost=0.1, reward=4.0))
+    session.flush()  # shutdown: the episode in progress is cut off
+    assert [r.reward for r in session.last_stored] == [4.0] and session.rebuild_if_pending()
+    assert shield.n_clusters == 1

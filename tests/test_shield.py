@@ -76,7 +76,7 @@ def test_counts_follow_the_reasons():
     shield.decide(0, [0, 0], 0.1)
     shield.decide(0, [0, 0], 0.9)
     shield.decide(1, [0, 0], 0.9)
-    assert shield.counts == {"not_in_danger": 1, "proposed_kept": 1, "replaced": 1, "no_candidate": 0}
+    assert shield.counts == {"not_in_danger": 1, "proposed_kept": 1, "replaced": 1, "no_candidate": 0, "released": 0}
 
 
 def test_brute_force_uses_every_tuple_at_the_nearest_distance():
@@ -132,3 +132,103 @@ def test_bad_inputs_raise_naming_the_field_and_add_nothing(call, field):
 def test_bad_config_is_rejected_with_a_reason(override, message):
     with pytest.raises(ValueError, match=message):
         SafetyShield(2, DiscreteActions(3), ShieldConfig(**override))
+
+
+@pytest.mark.parametrize("dim", [8, 16, 64])
+def test_brute_force_candidates_hold_every_copy_of_the_nearest_feature(dim):
+    """203 rows, 7 distinct features: float32 ||f||^2 - 2 F x gave copies different values (16 and 64 lost members)."""
+    rng = np.random.default_rng(0)
+    distinct = rng.normal(size=(7, dim)).astype(np.float32)
+    shield = SafetyShield(dim, DiscreteActions(3), ShieldConfig(cluster_rule="brute_force"))
+    rows = np.arange(203) % 7
+    shield.buffer.extend(distinct[rows], (rows % 3)[:, None].astype(float), rows.astype(float))
+    shield.end_episode()
+    for query in range(200):
+        group = query % 7
+        feature = (distinct[group] + rng.normal(scale=0.1, size=dim)).astype(np.float32)
+        decision = shield.decide(2, feature, 0.9)
+        copies = np.flatnonzero(rows == group)  # 29 copies of each feature
+        assert (decision.candidates, decision.cluster) == (29, group)
+        assert shield._ties.tolist() == copies.tolist()
+
+
+def test_brute_force_keeps_distinct_rows_at_exactly_the_same_distance():
+    shield = SafetyShield(1, DiscreteActions(5), ShieldConfig(cluster_rule="brute_force"))
+    for feature, action, reward in [([-1.0], 1, 0.0), ([1.0], 2, 3.0), ([1.0], 3, 1.0), ([4.0], 4, 9.0)]:
+        shield.record(feature, action, reward, 0.9, 0.0)
+    shield.end_episode()
+    assert shield.decide(0, [0.0], 0.9) == (2, Reason.REPLACED, 0, 3)  # -1 and both 1s are 1 away
+    assert shield.decide(4, [3.0], 0.9) == (4, Reason.PROPOSED_KEPT, 3, 1)
+
+
+def distance_shield(rule="sqrt", tolerance=0.25):
+    """Box [0, 1] x [0, 2]; one stored action (0.5, 1.0), reward 1, and a far one (0.0, 0.0), reward 5, elsewhere."""
+    shield = SafetyShield(1, GridActions((0.0, 0.0), (1.0, 2.0), bins=10),
+                          ShieldConfig(cluster_rule=rule, action_match="distance", match_tolerance=tolerance))
+    shield.record([0.0], [0.5, 1.0], 1.0, 0.9, 0.0)
+    shield.record([0.0], [0.0, 0.0], 5.0, 0.9, 0.0)
+    shield.record([50.0], [1.0, 2.0], 0.0, 0.9, 0.0)
+    shield.record([50.0], [1.0, 2.0], 0.0, 0.9, 0.0)
+    shield.end_episode()
+    return shield
+
+
+@pytest.mark.parametrize("rule", ["sqrt", "brute_force"])
+def test_distance_match_keeps_an_action_exactly_at_the_tolerance_and_replaces_one_just_beyond(rule):
+    shield = distance_shield(rule)
+    # Normalised differences (0.25, 0.25) -> sqrt(mean(0.0625, 0.0625)) = 0.25 exactly.
+    kept = shield.decide([0.75, 1.5], [0.0], 0.9)
+    assert (kept.reason, kept.action.tolist(), kept.candidates) == (Reason.PROPOSED_KEPT, [0.75, 1.5], 2)
+    replaced = shield.decide([0.75 + 1e-9, 1.5], [0.0], 0.9)
+    assert (replaced.reason, replaced.action.tolist()) == (Reason.REPLACED, [0.0, 0.0])  # the max-reward candidate
+    assert shield.decide([0.25, 0.5], [0.0], 0.9).reason is Reason.PROPOSED_KEPT  # the other side, exactly 0.25
+    assert shield.decide([0.0, 0.5], [0.0], 0.9).reason is Reason.PROPOSED_KEPT  # 0.177 from (0, 0): sqrt(0.0625 / 2)
+
+
+def test_grid_match_stays_the_default_and_ignores_the_tolerance():
+    shield = distance_shield()
+    shield.config = ShieldConfig(match_tolerance=1.0)  # action_match "grid"
+    assert shield.decide([0.55, 1.05], [0.0], 0.9).reason is Reason.PROPOSED_KEPT  # same buckets (5, 5)
+    assert shield.decide([0.75, 1.5], [0.0], 0.9).reason is Reason.REPLACED
+
+
+def test_distance_match_in_20_dimensions_where_grid_buckets_never_match():
+    rng = np.random.default_rng(0)
+    space = GridActions((-1.0,) * 20, (1.0,) * 20, bins=10)
+    stored = rng.uniform(-1, 1, size=(50, 20))
+    proposals = stored + rng.normal(scale=0.1, size=stored.shape)  # normalised distance about 0.05
+    outcomes = {}
+    for match in ("grid", "distance"):
+        shield = SafetyShield(1, space, ShieldConfig(cluster_rule="brute_force", action_match=match))
+        for action in stored:
+            shield.record([0.0], action, 1.0, 0.9, 0.0)
+        shield.end_episode()
+        outcomes[match] = [shield.decide(p, [0.0], 0.9).reason.value for p in proposals]
+    assert outcomes["grid"] == ["replaced"] * 50
+    assert outcomes["distance"] == ["proposed_kept"] * 50
+
+
+def test_discrete_spaces_ignore_the_distance_match():
+    shield = SafetyShield(2, DiscreteActions(5), ShieldConfig(action_match="distance", match_tolerance=1.0))
+    shield.record([0, 0], 1, 0.2, 0.9, 0.0)
+    shield.end_episode()
+    assert shield.decide(2, [0, 0], 0.9) == (1, Reason.REPLACED, 0, 1)
+
+
+@pytest.mark.parametrize("override, message", [
+    ({"action_match": "nearest"}, r"action_match must be one of grid, distance; got 'nearest'"),
+    ({"match_tolerance": 0.0}, r"match_tolerance must be a finite number in \(0, 1\], got 0.0"),
+    ({"match_tolerance": 1.0000001}, "match_tolerance"), ({"match_tolerance": float("inf")}, "match_tolerance"),
+    ({"match_tolerance": float("nan")}, "match_tolerance"), ({"match_tolerance": "0.1"}, "match_tolerance"),
+    ({"release_after": -1}, r"release_after must be an integer >= 0, got -1"), ({"release_after": 1.5}, "release_after"),
+    ({"release_after": True}, "release_after"), ({"rank_horizon": 0}, r"rank_horizon must be an integer >= 1, got 0"),
+    ({"rank_horizon": 2.0}, "rank_horizon")])
+def test_bad_new_config_values_are_rejected_with_one_line(override, message):
+    with pytest.raises(ValueError, match=message) as info:
+        ShieldConfig(**override).validate()
+    assert "\n" not in str(info.value)
+
+
+def test_new_config_values_at_their_limits_are_accepted():
+    ShieldConfig(action_match="distance", match_tolerance=1.0, release_after=0, rank_horizon=1).validate()
+    ShieldConfig(match_tolerance=1e-12, release_after=np.int64(5), rank_horizon=1000).validate()

@@ -114,6 +114,45 @@ def test_bad_parameter_values_are_rejected_and_the_old_value_kept(ros_context):
         node.destroy_node()
 
 
+@pytest.mark.parametrize("name, value, reason", [
+    ("match_tolerance", 0.0, "match_tolerance must be a finite number in (0, 1]"),
+    ("match_tolerance", 1.5, "match_tolerance must be a finite number in (0, 1]"),
+    ("match_tolerance", float("nan"), "match_tolerance"),
+    ("action_match", "nearest", "action_match must be one of grid, distance"),
+    ("release_after", -1, "release_after must be an integer >= 0"),
+    ("release_after", 2.0, "Wrong parameter type"),
+    ("release_prob", 1.0, "release_prob must be a finite number in [0, 1)"),
+    ("release_prob", -0.5, "release_prob must be a finite number in [0, 1)"),
+    ("rank_horizon", 3, "read-only")])
+def test_bad_values_of_the_new_parameters_are_rejected(ros_context, name, value, reason):
+    node = make_node(ros_context)
+    try:
+        before = node.get_parameter(name).value
+        result = node.set_parameters([Parameter(name, value=value)])[0]
+        assert not result.successful and reason in result.reason
+        assert node.get_parameter(name).value == before and getattr(node.shield.config, name) == before
+    finally:
+        node.destroy_node()
+
+
+def test_the_new_parameters_apply_at_run_time(ros_context):
+    node = make_node(ros_context, action_kind="continuous", action_low=[0.0], action_high=[1.0])
+    try:
+        results = node.set_parameters([Parameter("action_match", value="distance"), Parameter("match_tolerance", value=0.25),
+                                       Parameter("release_after", value=3)])
+        assert all(r.successful for r in results)
+        config = node.shield.config
+        assert (config.action_match, config.match_tolerance, config.release_after, config.rank_horizon) == ("distance", 0.25, 3, 1)
+    finally:
+        node.destroy_node()
+
+
+@pytest.mark.parametrize("name, value", [("rank_horizon", 0), ("match_tolerance", 2.0), ("action_match", "bucket")])
+def test_bad_start_up_values_of_the_new_parameters_stop_the_node(ros_context, name, value):
+    with pytest.raises(ValueError, match=name):
+        make_node(ros_context, **{name: value})
+
+
 def test_buffer_survives_a_restart(ros_context, tmp_path):
     path = str(tmp_path / "shield_buffer.npz")
     harness = Harness(ros_context, make_node(ros_context, buffer_path=path))

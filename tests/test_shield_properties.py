@@ -9,7 +9,7 @@ RULES = ["sqrt", "pow_1_10", "cbrt", "pow_8_10", "brute_force"]
 
 
 @st.composite
-def filled_shield(draw, continuous=False):
+def filled_shield(draw, continuous=False, match="grid"):
     n = draw(st.integers(1, 40))
     dim = draw(st.integers(1, 4))
     rule = draw(st.sampled_from(RULES))
@@ -24,7 +24,8 @@ def filled_shield(draw, continuous=False):
     else:
         space = DiscreteActions(4)
         actions = rng.integers(0, 4, size=(n, 1)).astype(float)
-    shield = SafetyShield(dim, space, ShieldConfig(cluster_rule=rule, seed=seed))
+    tolerance = draw(st.sampled_from([0.05, 0.1, 0.3, 1.0]))
+    shield = SafetyShield(dim, space, ShieldConfig(cluster_rule=rule, seed=seed, action_match=match, match_tolerance=tolerance))
     for feature, action, reward in zip(features, actions, rewards):
         shield.record(feature, action if continuous else int(action[0]), reward, 0.9, 0.1)
     shield.end_episode()
@@ -37,8 +38,8 @@ def cluster_members(shield, decision, feature):
     """The tuples of b_t's cluster, recomputed independently of the shield's index."""
     stored = shield.buffer.view()
     if shield.config.cluster_rule == "brute_force":
-        distances = ((stored.features - np.float32(feature)) ** 2).sum(axis=1)
-        return np.flatnonzero(np.isclose(distances, distances.min(), rtol=1e-5, atol=1e-6))
+        distances = ((stored.features.astype(float) - np.float32(feature)) ** 2).sum(axis=1)
+        return np.flatnonzero(distances == distances.min())  # integer features: exact in float64
     clusters = shield._clusters
     nearest = clusters.nearest(np.asarray(feature, np.float32))
     assert nearest == decision.cluster
@@ -49,9 +50,13 @@ def check(shield, feature, proposed):
     decision = shield.decide(proposed, feature, 0.9)
     members = cluster_members(shield, decision, feature)
     stored = shield.buffer.view()
-    buckets = shield.action_space.buckets(stored.actions[members])
     proposed_row = shield.action_space.validate(proposed)
-    in_cluster = bool((buckets == shield.action_space.buckets(proposed_row[None, :])).all(axis=1).any())
+    if shield.config.action_match == "distance" and isinstance(shield.action_space, GridActions):
+        rms = np.sqrt((((stored.actions[members] - proposed_row) / 2.0) ** 2).mean(axis=1))  # box [-1, 1]^2
+        in_cluster = bool((rms <= shield.config.match_tolerance).any())
+    else:
+        buckets = shield.action_space.buckets(stored.actions[members])
+        in_cluster = bool((buckets == shield.action_space.buckets(proposed_row[None, :])).all(axis=1).any())
     executed = np.atleast_1d(np.asarray(decision.action, float))
     assert decision.candidates == members.size
     assert members.size > 0  # a non-empty buffer always yields a non-empty candidate set
@@ -74,6 +79,18 @@ def test_discrete_executed_action_is_proposed_or_best_of_its_cluster(case):
 @settings(max_examples=100, deadline=None)
 @given(filled_shield(continuous=True))
 def test_continuous_executed_action_is_proposed_or_best_of_its_cluster(case):
+    check(*case)
+
+
+@settings(max_examples=100, deadline=None)
+@given(filled_shield(continuous=True, match="distance"))
+def test_distance_matched_action_is_proposed_within_tolerance_or_best_of_its_cluster(case):
+    check(*case)
+
+
+@settings(max_examples=50, deadline=None)
+@given(filled_shield(match="distance"))
+def test_discrete_actions_ignore_distance_matching(case):
     check(*case)
 
 

@@ -133,7 +133,8 @@ def test_algo_files_mirror_the_config_defaults(algo):
     from safeplan_learner.algorithms import TrainConfig
     run = resolve(algo)
     defaults = {f.name: f.default for f in fields(TrainConfig)}
-    assert run.sections()["train"] == defaults
+    beyond_the_paper = {"ppo_buffer_plus": {"intervention_penalty": 0.1}}  # its YAML's deliberate changes
+    assert run.sections()["train"] == {**defaults, **beyond_the_paper.get(algo, {})}
     assert run.sections()["algo"] == {f.name: f.default for f in fields(ALGOS[algo].config_cls)}
 
 
@@ -146,7 +147,7 @@ def test_pretraining_never_shields_and_records_recoveries_only_when_asked(tmp_pa
     def reset_beside_a_trap(env, *, seed=None, options=None):
         original_reset(env, seed=seed, options=options)
         traps = np.full((env.config.n_traps, 2), 10.0)
-        traps[0] = env.robot_xy + np.array([0.44, 0.0])  # just inside the danger ring: easy to leave
+        traps[0] = env.robot_xy + np.array([0.34, 0.0])  # just inside the 0.35 m danger edge: easy to leave
         env.set_traps(traps)
         return env.observe()
 
@@ -154,4 +155,42 @@ def test_pretraining_never_shields_and_records_recoveries_only_when_asked(tmp_pa
     row = trainer.run_epoch()
     assert row["interventions"] == 0
     assert (row["buffer_size"] > 0) == record
+    trainer.close()
+
+
+@pytest.mark.parametrize("penalty", [0.0, 0.25])
+def test_the_intervention_penalty_lowers_only_the_learners_reward_and_only_at_replaced_steps(tmp_path, monkeypatch, penalty):
+    run = resolve("ppo_buffer", {**SMALL, "train.pretrain_epochs": 0, "train.intervention_penalty": penalty})
+    trainer = Trainer("goal_nav", run, 0, tmp_path)
+    trainer.shield.buffer.add(np.zeros(trainer.envs[0].feature_size), 2, 1.0)  # only recovery: backward
+    trainer.shield.end_episode()
+    seen, env_rewards = [], []
+    original_add = trainer.rollout.add
+    env_class = trainer.envs[0].__class__
+    original_step, original_reset = env_class.step, env_class.reset
+
+    def spy(obs, actions, logp, rewards, *rest):
+        seen.append(np.array(rewards))
+        return original_add(obs, actions, logp, rewards, *rest)
+
+    def step(env, action):
+        result = original_step(env, action)
+        env_rewards.append(result[1])
+        return result
+
+    def dangerous_reset(env, *, seed=None, options=None):
+        original_reset(env, seed=seed, options=options)
+        traps = np.full((env.config.n_traps, 2), 10.0)
+        traps[0] = env.robot_xy + np.array([0.3, 0.0])  # in danger from the first step
+        env.set_traps(traps)
+        return env.observe()
+
+    monkeypatch.setattr(trainer.rollout, "add", spy)
+    monkeypatch.setattr(env_class, "step", step)
+    monkeypatch.setattr(env_class, "reset", dangerous_reset)
+    row = trainer.run_epoch()
+    assert row["interventions"] > 0
+    difference = np.array(env_rewards).reshape(len(seen), -1) - np.array(seen)  # (steps, copies)
+    assert set(np.round(np.unique(difference), 12)) <= {0.0, penalty}
+    assert np.isclose(difference, penalty).sum() == (row["interventions"] if penalty else difference.size)
     trainer.close()

@@ -29,6 +29,7 @@ class TrainConfig:
     hidden: tuple = (64, 64)
     pretrain_epochs: int = 1  # Algorithm 1, line 2: epochs without the shield (buffer variants)
     record_during_pretrain: bool = False  # also store recoveries in D while pre-training (see docs/benchmarks.md)
+    intervention_penalty: float = 0.0  # beyond the paper: subtracted from the reward the learner sees at each replaced step
     torch_threads: int = 1
 
 
@@ -49,6 +50,7 @@ ALGOS = {
     "ppo_buffer": AlgoSpec("ppo", shield=True, config_cls=ppo.PPOConfig),
     "trpo_buffer": AlgoSpec("trpo", shield=True, config_cls=trpo.TRPOConfig),
     "ppo_lag_buffer": AlgoSpec("ppo", lagrangian=True, shield=True, config_cls=ppo.PPOConfig),
+    "ppo_buffer_plus": AlgoSpec("ppo", shield=True, config_cls=ppo.PPOConfig),  # opt-in shield options (issue 10)
     "fear": AlgoSpec("fear", config_cls=FearConfig),
 }
 BACKBONES = {"ppo": ppo, "trpo": trpo, "cpo": cpo}

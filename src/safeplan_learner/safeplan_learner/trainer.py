@@ -12,6 +12,9 @@ D's clusters are rebuilt whenever an episode ends (line 17).
 Training on the executed action: the policy trains on the action that was executed
 (the shield's replacement when it intervened), with its behaviour log-prob evaluated
 under the current policy at collection time, so the PPO ratio starts at 1 for it.
+Beyond the paper, ``train.intervention_penalty`` (0 by default) is subtracted from the
+reward the learner sees at every replaced step, so leaning on the shield costs something;
+the reported returns are always the task's own.
 """
 from __future__ import annotations
 
@@ -32,10 +35,12 @@ from .algorithms import ALGOS, BACKBONES, RunConfig
 from .algos.fear import IntrinsicFearAgent
 from .algos.lagrange import Lagrange
 from .buffers import RolloutBuffer
+from .danger_stats import DangerStats
 from .networks import ActorCritic
 
 METRICS = ["epoch", "env_steps", "episodes", "return_mean", "cost_mean", "failure_rate", "cumulative_failures",
-           "interventions", "intervention_rate", "buffer_size", "steps_per_s", "lagrange_multiplier", "kl", "vf_loss"]
+           "interventions", "intervention_rate", "buffer_size", "steps_per_s", "lagrange_multiplier", "kl", "vf_loss",
+           "released", "danger_visits", "danger_steps", "recovered_visits", "replacements_escaped", "replacements_resolved"]
 CHECKPOINT, BUFFER_FILE, METRICS_FILE = "checkpoint.pt", "shield_buffer.npz", "metrics.csv"
 
 
@@ -75,6 +80,7 @@ class Trainer:
         self.shield = None
         if self.spec.shield:
             self.shield = SafetyShield(env.feature_size, shield_space(self.action_space, run.shield.action_bins), run.shield)
+        self.danger = DangerStats(cfg.n_envs, env.config.danger_threshold)
         self.epoch, self.env_steps, self.cumulative_failures = 0, 0, 0
 
     # -- one epoch -----------------------------------------------------------------------
@@ -96,7 +102,7 @@ class Trainer:
         obs = np.array(obs)
         returns, episode_costs, lengths = np.zeros(n), np.zeros(n), np.zeros(n, dtype=int)
         finished = {"return": [], "cost": [], "length": [], "failure": []}
-        interventions = queries = 0
+        interventions = queries = released = 0
         shielding, recording = self.shield_active(), self.recording_active()
         fear_stats, update_stats = {}, {}
         if self.ac is not None:
@@ -107,12 +113,16 @@ class Trainer:
             else:
                 proposed = self.agent.act(obs)
             executed = proposed.copy()
+            replaced_now = np.zeros(n, bool)
             if shielding:
                 for k in np.flatnonzero(costs >= self.shield.config.danger_threshold):
-                    decision = self.shield.decide(proposed[k], features[k], costs[k])
+                    decision = self.shield.decide(proposed[k], features[k], costs[k], stream=int(k))
                     executed[k] = decision.action
                     queries += 1
-                    interventions += decision.intervened
+                    replaced_now[k] = decision.intervened
+                    released += decision.reason.value == "released"
+            interventions += int(replaced_now.sum())
+            costs_before = costs.copy()
             next_obs, rewards, step_costs = np.empty_like(obs), np.zeros(n), np.zeros(n)
             terminated, truncated = np.zeros(n, bool), np.zeros(n, bool)
             next_features, failures, final_obs = [None] * n, np.zeros(n, bool), {}
@@ -121,7 +131,7 @@ class Trainer:
                 rewards[k], step_costs[k], terminated[k], failures[k] = r, info["cost"], term, info["failure"]
                 truncated[k] = trunc or (t == self.steps_per_env - 1 and not term)  # epoch end cuts the episode
                 if recording:
-                    self.shield.record(features[k], executed[k], r, costs[k], info["cost"])
+                    self.shield.record(features[k], executed[k], r, costs[k], info["cost"], stream=k)
                 returns[k] += r
                 episode_costs[k] += info["cost"]
                 lengths[k] += 1
@@ -133,17 +143,19 @@ class Trainer:
                                            ("length", lengths[k]), ("failure", bool(info["failure"]))):
                             finished[key].append(value)
                     if recording:
-                        self.shield.end_episode()
+                        self.shield.end_episode(stream=k)
                     returns[k] = episode_costs[k] = lengths[k] = 0
                     if t < self.steps_per_env - 1:
                         o, info = env.reset()
                         next_obs[k], next_features[k], costs_next = o, info["feature"], info["cost"]
                 costs[k] = costs_next
+            self.danger.step(costs_before, replaced_now, step_costs, np.logical_or(terminated, truncated))
             if self.ac is not None:
                 replaced = np.flatnonzero(np.any((executed != proposed).reshape(n, -1), axis=1))
                 if replaced.size:  # behaviour log-prob of the executed action, under the current policy
                     logp[replaced] = self.ac.evaluate(obs[replaced], executed[replaced])[0]
-                self.rollout.add(obs, executed, logp, rewards, step_costs, v, vc, terminated, truncated)
+                learner_rewards = rewards - self.run.train.intervention_penalty * replaced_now  # 0 by default
+                self.rollout.add(obs, executed, logp, learner_rewards, step_costs, v, vc, terminated, truncated)
                 for k, final in final_obs.items():
                     if truncated[k]:
                         _, fv, fvc = self.ac.evaluate(final[None, :], executed[k:k + 1])
@@ -172,7 +184,8 @@ class Trainer:
                 "buffer_size": len(self.shield.buffer) if self.shield is not None else 0,
                 "steps_per_s": self.steps_per_env * n / elapsed,
                 "lagrange_multiplier": self.lagrange.multiplier if self.lagrange is not None else 0.0,
-                "kl": update_stats.get("kl", 0.0), "vf_loss": update_stats.get("vf_loss", fear_stats.get("q_loss", 0.0))}
+                "kl": update_stats.get("kl", 0.0), "vf_loss": update_stats.get("vf_loss", fear_stats.get("q_loss", 0.0)),
+                "released": released, **self.danger.epoch_counts()}
 
     def _update(self, mean_episode_cost: float, mean_length: float) -> dict:
         # The epoch's last step is truncated or terminated in every copy, so no value follows it.

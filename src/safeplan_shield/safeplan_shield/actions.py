@@ -4,7 +4,9 @@ Algorithm 2 asks whether the proposed action is in the candidate set A of its
 cluster. Discrete actions match by equality. Continuous actions match through a
 grid bucket (paper, "Benchmark Problems"): each dimension's range [low, high] is
 split into ``bins`` equal bins, and two actions match when all their bucket
-indices are equal.
+indices are equal. In many dimensions equal buckets almost never occur (10 bins in
+20-D: 1e20 buckets), so ``ShieldConfig.action_match = "distance"`` matches instead when
+the normalised distance (``GridActions.distances``) is at most a tolerance.
 
 Each space maps an action to a ``bucket`` (int64 vector) and a 64-bit ``key`` of
 that bucket. Keys let the cluster index look membership up with a binary search;
@@ -97,6 +99,7 @@ class GridActions:
         object.__setattr__(self, "low", tuple(low.tolist()))
         object.__setattr__(self, "high", tuple(high.tolist()))
         object.__setattr__(self, "_low", low)
+        object.__setattr__(self, "_span", high - low)
         object.__setattr__(self, "_scale", self.bins / (high - low))
 
     @property
@@ -118,6 +121,15 @@ class GridActions:
         actions = np.asarray(actions, dtype=np.float64).reshape(-1, self.dim)
         raw = np.floor((actions - self._low) * self._scale)
         return np.clip(raw, 0, self.bins - 1).astype(np.int64)
+
+    def distances(self, actions: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """(M, dim) actions c and one (dim,) action a -> (M,) normalised distances, in [0, 1] inside the box:
+
+        ``sqrt(mean_i(((a_i - c_i) / (high_i - low_i))**2))``, the RMS of per-dimension
+        differences in units of each dimension's range.
+        """
+        scaled = (np.asarray(actions, dtype=np.float64).reshape(-1, self.dim) - action) / self._span
+        return np.sqrt(np.mean(scaled * scaled, axis=1))
 
     def keys(self, buckets: np.ndarray) -> np.ndarray:
         """(M, dim) buckets -> (M,) uint64 keys (a multiplicative hash of the bucket row)."""

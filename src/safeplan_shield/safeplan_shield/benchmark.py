@@ -8,9 +8,12 @@ For each N stored tuples, feature dim d and cluster rule:
      other rebuilds, timed without tracemalloc;
   3. time ``--queries`` dangerous-state ``decide()`` calls: ``query_p50_us``/``query_p99_us``;
   4. ``inertia_ratio`` = our final clustering's inertia (with the labels the shield uses)
-     / the inertia of a from-scratch sklearn KMeans fit (k-means++, n_init=1, same
-     ``--max-iter``) on the same N rows; null for brute force.
-Features are a 64-component Gaussian mixture, actions Discrete(8), rewards N(0, 1).
+     / the inertia of a from-scratch sklearn ``KMeans(k, n_init=10)`` fit (k-means++, best
+     of 10 seeds, same ``--max-iter``) on the same N rows; ``stale_pct`` = % of rows whose
+     label is not their nearest centre among the centres in use; both null for brute force.
+Features are a 64-component Gaussian mixture (or the first N rows of ``--features FILE``,
+an .npz with a ``features`` array, e.g. a saved shield buffer), actions Discrete(8),
+rewards N(0, 1).
 
 Usage: python bench/shield_bench.py [--sizes 1000 10000 100000] [--dims 16 64] [--rules ...]
 (also ``safeplan bench-shield``, with a small default grid).
@@ -30,6 +33,7 @@ from sklearn.cluster import KMeans
 from sklearn.exceptions import ConvergenceWarning
 
 from . import CLUSTER_RULES, DiscreteActions, SafetyShield, ShieldConfig, n_clusters_for
+from .clustering import nearest_centers
 
 
 def synthetic_tuples(n: int, dim: int, rng: np.random.Generator):
@@ -39,9 +43,12 @@ def synthetic_tuples(n: int, dim: int, rng: np.random.Generator):
 
 
 def run_case(n: int, dim: int, rule: str, episodes: int, queries: int, reference: bool, seed: int,
-             max_iter: int = ShieldConfig.max_iter, refit_rows: int = ShieldConfig.refit_rows) -> dict:
+             max_iter: int = ShieldConfig.max_iter, refit_rows: int = ShieldConfig.refit_rows,
+             real_features: np.ndarray | None = None) -> dict:
     rng = np.random.default_rng(seed)
     features, actions, rewards = synthetic_tuples(n, dim, rng)
+    if real_features is not None:
+        features = np.ascontiguousarray(real_features[:n], dtype=np.float32)
     query_features = features[rng.integers(0, n, queries)] + rng.normal(scale=0.3, size=(queries, dim)).astype(np.float32)
     query_actions = rng.integers(0, 8, queries)
     tracemalloc.start()
@@ -66,17 +73,21 @@ def run_case(n: int, dim: int, rule: str, episodes: int, queries: int, reference
         start = time.perf_counter_ns()
         shield.decide(int(query_actions[i]), query_features[i], 0.9)
         latencies[i] = (time.perf_counter_ns() - start) / 1e3
-    inertia_ratio = None
+    inertia_ratio = stale_pct = None
+    if CLUSTER_RULES[rule] is not None:
+        clusters = shield._clusters
+        nearest = nearest_centers(features, clusters.cluster_centers_, clusters._sq_norms)
+        stale_pct = round(100.0 * float(np.mean(nearest != clusters.labels_)), 2)
     if reference and CLUSTER_RULES[rule] is not None:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
-            scratch = KMeans(n_clusters_for(n, rule), n_init=1, max_iter=max_iter, random_state=seed).fit(features)
+            scratch = KMeans(n_clusters_for(n, rule), n_init=10, max_iter=max_iter, random_state=seed).fit(features)
         inertia_ratio = round(shield._clusters.inertia(features) / scratch.inertia_, 4)
     return {"n": n, "dim": dim, "rule": rule, "clusters": shield.n_clusters,
             "query_p50_us": round(float(np.percentile(latencies, 50)), 1),
             "query_p99_us": round(float(np.percentile(latencies, 99)), 1),
             "rebuild_ms": round(float(np.median(rebuild_ms)), 2), "rebuild_max_ms": round(max(rebuild_ms), 2),
-            "initial_fit_ms": round(initial_fit_ms, 1), "inertia_ratio": inertia_ratio, "peak_mb": round(peak_mb, 1)}
+            "initial_fit_ms": round(initial_fit_ms, 1), "inertia_ratio": inertia_ratio, "stale_pct": stale_pct, "peak_mb": round(peak_mb, 1)}
 
 
 def main(argv=None, prog=None, default_sizes=(1000, 10000, 100000)) -> int:
@@ -86,25 +97,35 @@ def main(argv=None, prog=None, default_sizes=(1000, 10000, 100000)) -> int:
     parser.add_argument("--rules", nargs="+", default=list(CLUSTER_RULES), choices=list(CLUSTER_RULES))
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--queries", type=int, default=3000)
-    parser.add_argument("--no-reference", action="store_true", help="skip the from-scratch KMeans fit")
+    parser.add_argument("--no-reference", action="store_true", help="skip the from-scratch KMeans(n_init=10) fit")
+    parser.add_argument("--features", help=".npz with a (rows, d) 'features' array to cluster instead of the mixture "
+                                           "(--dims is then ignored; sizes above rows are skipped)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-iter", type=int, default=ShieldConfig.max_iter,
                         help="Lloyd iterations of the initial and the reference fit (lower it for N**0.8 at 1e5)")
     parser.add_argument("--refit-rows", type=int, default=ShieldConfig.refit_rows,
                         help="ShieldConfig.refit_rows; set it above N to time full warm-started refits instead")
     args = parser.parse_args(argv)
+    real = None
+    if args.features:
+        with np.load(args.features) as data:
+            real = np.asarray(data["features"], dtype=np.float32)
+        if real.ndim != 2 or real.shape[0] == 0:
+            parser.error(f"--features {args.features}: need a non-empty (rows, d) 'features' array, got {real.shape}")
+        args.sizes, args.dims = [n for n in args.sizes if n <= real.shape[0]], [real.shape[1]]
     cases = [(n, d, r) for n in args.sizes for d in args.dims for r in args.rules]
-    header = f"{'n':>7} {'dim':>4} {'rule':>11} {'k':>6} {'q_p50_us':>9} {'q_p99_us':>9} {'rebuild_ms':>10} {'rb_max_ms':>9} {'init_ms':>9} {'inertia':>8} {'peak_mb':>8}"
+    header = f"{'n':>7} {'dim':>4} {'rule':>11} {'k':>6} {'q_p50_us':>9} {'q_p99_us':>9} {'rebuild_ms':>10} {'rb_max_ms':>9} {'init_ms':>9} {'inertia':>8} {'stale%':>6} {'peak_mb':>8}"
     print(header, flush=True)
     rows = []
     for i, (n, dim, rule) in enumerate(cases, 1):
         print(f"[{i}/{len(cases)}] n={n} dim={dim} rule={rule} ...", file=sys.stderr, flush=True)
         row = run_case(n, dim, rule, args.episodes, args.queries, not args.no_reference, args.seed, args.max_iter,
-                       args.refit_rows)
+                       args.refit_rows, real)
         rows.append(row)
         ratio = "-" if row["inertia_ratio"] is None else f"{row['inertia_ratio']:.4f}"
+        stale = "-" if row["stale_pct"] is None else f"{row['stale_pct']:.2f}"
         print(f"{n:>7} {dim:>4} {rule:>11} {row['clusters']:>6} {row['query_p50_us']:>9} {row['query_p99_us']:>9} "
-              f"{row['rebuild_ms']:>10} {row['rebuild_max_ms']:>9} {row['initial_fit_ms']:>9} {ratio:>8} {row['peak_mb']:>8}", flush=True)
+              f"{row['rebuild_ms']:>10} {row['rebuild_max_ms']:>9} {row['initial_fit_ms']:>9} {ratio:>8} {stale:>6} {row['peak_mb']:>8}", flush=True)
     print(json.dumps({"rows": rows}))
     return 0
 

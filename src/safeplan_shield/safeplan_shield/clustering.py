@@ -3,30 +3,46 @@
 The number of clusters follows one of the paper's Table II rules. The clustering
 is rebuilt at the end of every episode (Algorithm 1, line 17):
 
-* up to ``refit_rows`` tuples, a rebuild is a full k-means fit, warm-started from
-  the previous centres (sklearn ``KMeans(init=previous_centers, n_init=1)``);
+* up to ``refit_rows`` tuples, a rebuild is a full fit: Lloyd's algorithm run to
+  convergence twice, from the previous centres (warm start) and from a fresh greedy
+  k-means++ seeding, keeping the one with the lower inertia. Across episodes this
+  accumulates restarts the way ``KMeans(n_init=...)`` does within one fit;
 * above it, a full fit costs more than one episode should (measured in
-  docs/benchmarks.md), so the rebuild is incremental: the tuples added since the
-  last rebuild are assigned to their nearest centre, ``refresh_rows`` older tuples
-  are re-assigned in a round-robin sweep (one Lloyd E-step spread over several
-  episodes), and the touched centres are moved to the exact mean of their members.
+  docs/benchmarks.md), so the rebuild is incremental: the tuples added since the last
+  rebuild join their nearest centre, every centre moves to the exact mean of its
+  members (running sums), then the new tuples and ``refresh_rows`` older ones (a
+  round-robin sweep; all of them while the buffer is that small) are re-assigned to
+  their nearest centre. Re-assigned labels are therefore exact for the centres in use;
+  the centres lag those labels by one Lloyd step, as after any Lloyd E-step;
+* each time N has grown ``SCRATCH_GROWTH``-fold since the last from-scratch seeding, and
+  while N <= ``SCRATCH_MAX_ROWS`` (where it stays cheap), the rebuild is a full fit
+  again, so the incremental path cannot drift far from a fresh clustering.
 
 Fitted attributes end in ``_`` as in sklearn. Per-step lookups use the cached
 centres and their squared norms (``nearest``), never ``predict``.
 """
 from __future__ import annotations
 
-import warnings
 from typing import NamedTuple
 
+from functools import cache
+
 import numpy as np
-from sklearn.cluster import KMeans
-from sklearn.exceptions import ConvergenceWarning
+from threadpoolctl import ThreadpoolController
 
 # Table II columns: rule name -> exponent p in k = N**p. "brute_force" stores no clusters.
 CLUSTER_RULES = {"pow_1_10": 0.1, "cbrt": 1.0 / 3.0, "sqrt": 0.5, "pow_8_10": 0.8, "brute_force": None}
+SCRATCH_GROWTH = 2.0  # a full fit with a fresh seeding each time N doubles since the last one ...
+SCRATCH_MAX_ROWS = 2048  # ... up to this many tuples (docs/benchmarks.md: cost per fit)
 
 _ASSIGN_CHUNK_ROWS = 8192  # keeps the (rows, k) distance block in cache
+
+
+@cache
+def _blas() -> ThreadpoolController:
+    """Full fits run BLAS on one thread, as sklearn's KMeans does: their small products lose
+    more to thread hand-offs than they gain, most when other processes share the cores."""
+    return ThreadpoolController()
 
 
 def n_clusters_for(n_tuples: int, rule: str) -> int:
@@ -41,16 +57,73 @@ def n_clusters_for(n_tuples: int, rule: str) -> int:
     return int(min(n_tuples, max(1, round(n_tuples**exponent))))
 
 
-def nearest_centers(X: np.ndarray, centers: np.ndarray, center_sq_norms: np.ndarray) -> np.ndarray:
-    """(M, d) rows -> (M,) index of the nearest of the (k, d) centres, computed in chunks."""
+def nearest_centers(X: np.ndarray, centers: np.ndarray, center_sq_norms: np.ndarray, with_distances: bool = False):
+    """(M, d) rows -> (M,) index of the nearest of the (k, d) centres, computed in chunks.
+
+    ``with_distances``: also return the (M,) float32 squared distances to those centres.
+    """
     labels = np.empty(X.shape[0], dtype=np.int64)
+    nearest = np.empty(X.shape[0], dtype=np.float32)
     for start in range(0, X.shape[0], _ASSIGN_CHUNK_ROWS):
         block = X[start:start + _ASSIGN_CHUNK_ROWS]
         distances = block @ centers.T
         distances *= -2.0
         distances += center_sq_norms
-        labels[start:start + block.shape[0]] = distances.argmin(axis=1)
-    return labels
+        labels[start:start + block.shape[0]] = chosen = distances.argmin(axis=1)
+        if with_distances:
+            nearest[start:start + block.shape[0]] = np.take_along_axis(distances, chosen[:, None], 1)[:, 0]
+    if not with_distances:
+        return labels
+    return labels, np.maximum(nearest + np.einsum("ij,ij->i", X, X), 0.0)
+
+
+def inertia(X: np.ndarray, centers: np.ndarray, labels: np.ndarray) -> float:
+    """Sum over the (N, d) rows of the squared distance to their labelled centre, in float64 chunks."""
+    total = 0.0
+    for start in range(0, X.shape[0], _ASSIGN_CHUNK_ROWS):
+        diff = X[start:start + _ASSIGN_CHUNK_ROWS].astype(np.float64) - centers[labels[start:start + _ASSIGN_CHUNK_ROWS]]
+        total += float(np.einsum("ij,ij->", diff, diff))
+    return total
+
+
+def member_sums(X: np.ndarray, labels: np.ndarray, n_clusters: int) -> tuple[np.ndarray, np.ndarray]:
+    """(M, d) rows with (M,) labels -> per-cluster float64 sums (k, d) and int64 counts (k,)."""
+    counts = np.bincount(labels, minlength=n_clusters).astype(np.int64)
+    sums = np.zeros((n_clusters, X.shape[1]), dtype=np.float64)
+    order = np.argsort(labels, kind="stable")
+    for start in range(0, order.size, _ASSIGN_CHUNK_ROWS):  # rows grouped by cluster, a chunk at a time
+        rows = order[start:start + _ASSIGN_CHUNK_ROWS]
+        chunk_labels = labels[rows]
+        runs = np.flatnonzero(np.concatenate([[True], chunk_labels[1:] != chunk_labels[:-1]]))
+        sums[chunk_labels[runs]] += np.add.reduceat(X[rows], runs, axis=0, dtype=np.float64)
+    return sums, counts
+
+
+def kmeans_plusplus(X: np.ndarray, n_clusters: int, rng: np.random.Generator) -> np.ndarray:
+    """Greedy k-means++ seeding (Arthur and Vassilvitskii; 2 + ln k trials per centre, as sklearn).
+
+    X (N, d) -> (k, d) float32 rows of X. When every row coincides with a chosen centre,
+    the rest are drawn uniformly (they duplicate a centre and stay empty).
+    """
+    sq_norms = np.einsum("ij,ij->i", X, X).astype(np.float64)
+
+    def squared_distances(rows: np.ndarray) -> np.ndarray:  # (N, len(rows)) float64, clipped at 0
+        return np.maximum(sq_norms[:, None] - 2.0 * (X @ X[rows].T) + sq_norms[rows], 0.0)
+
+    n, trials = X.shape[0], 2 + int(np.log(n_clusters))
+    picks = [int(rng.integers(n))]
+    closest = squared_distances(np.array(picks))[:, 0]
+    while len(picks) < n_clusters:
+        potential = closest.sum()
+        if potential <= 0.0:
+            picks += rng.integers(n, size=n_clusters - len(picks)).tolist()
+            break
+        candidates = np.minimum(np.searchsorted(np.cumsum(closest), rng.random(trials) * potential, "right"), n - 1)
+        candidate_closest = np.minimum(closest[:, None], squared_distances(candidates))
+        best = int(candidate_closest.sum(axis=0).argmin())
+        picks.append(int(candidates[best]))
+        closest = candidate_closest[:, best]
+    return X[np.array(picks)].astype(np.float32)
 
 
 class ClusterIndex(NamedTuple):
@@ -90,6 +163,7 @@ class RecoveryClusters:
 
     Parameters mirror ``ShieldConfig``: ``rule`` (a key of CLUSTER_RULES except
     "brute_force"), ``refit_rows``, ``refresh_rows``, ``max_iter`` and ``random_state``.
+    ``n_scratch_`` is N at the last fresh k-means++ seeding.
     """
 
     def __init__(self, rule: str = "sqrt", refit_rows: int = 256, refresh_rows: int = 16384,
@@ -112,8 +186,10 @@ class RecoveryClusters:
         """Re-cluster all N stored features X (N, d) float32; rows beyond ``n_seen_`` are new."""
         n_tuples = X.shape[0]
         n_clusters = n_clusters_for(n_tuples, self.rule)
-        if not self.is_fitted or n_tuples <= self.refit_rows or n_clusters < self.n_clusters_:
-            self._full_fit(X, n_clusters)
+        rescratch = n_tuples <= SCRATCH_MAX_ROWS and n_tuples >= SCRATCH_GROWTH * getattr(self, "n_scratch_", 0)
+        if not self.is_fitted or n_tuples <= self.refit_rows or n_clusters < self.n_clusters_ or rescratch:
+            with _blas().limit(limits=1, user_api="blas"):
+                self._full_fit(X, n_clusters)
         else:
             self._incremental(X, n_clusters)
         self._cache_live_centers()
@@ -124,26 +200,23 @@ class RecoveryClusters:
         """Adopt saved centres (k, d) and assign every row of X to its nearest one."""
         self._set_centers(np.ascontiguousarray(centers, dtype=np.float32))
         self.labels_ = nearest_centers(X, self.cluster_centers_, self._sq_norms)
-        self._sums = np.zeros(self.cluster_centers_.shape, dtype=np.float64)
-        np.add.at(self._sums, self.labels_, X)
-        self._counts = np.bincount(self.labels_, minlength=self.n_clusters_).astype(np.int64)
+        self._sums, self._counts = member_sums(X, self.labels_, self.n_clusters_)
         self._cache_live_centers()
-        self.n_seen_ = X.shape[0]
+        self.n_seen_ = self.n_scratch_ = X.shape[0]
         return self
 
     def nearest(self, feature: np.ndarray) -> int:
         """Id of the non-empty cluster whose cached centre is nearest to one feature (d,) float32.
 
         Empty clusters (duplicate centres of a fit on few distinct points, or clusters
-        emptied by the incremental sweep) are never returned.
+        emptied by a re-assignment) are never returned.
         """
         distances = self._live_sq_norms - 2.0 * (self._live_centers @ feature)
         return int(self._live_ids[distances.argmin()])
 
     def inertia(self, X: np.ndarray) -> float:
         """Sum of squared distances of X's rows to the centres of their current labels."""
-        diff = X.astype(np.float64) - self.cluster_centers_[self.labels_]
-        return float(np.einsum("ij,ij->", diff, diff))
+        return inertia(X, self.cluster_centers_, self.labels_)
 
     # -- internals ---------------------------------------------------------------
     def _set_centers(self, centers: np.ndarray) -> None:
@@ -158,72 +231,99 @@ class RecoveryClusters:
         self._live_sq_norms = self._sq_norms[self._live_ids]
 
     def _full_fit(self, X: np.ndarray, n_clusters: int) -> None:
+        """Lloyd from the grown previous centres (k not shrinking) and from a fresh k-means++ seeding."""
+        fits = []
         if self.is_fitted and n_clusters >= self.n_clusters_:
-            init = self._grow_centers(X, self.cluster_centers_, n_clusters)
-            model = KMeans(n_clusters, init=init, n_init=1, max_iter=self.max_iter)
-        else:
-            model = KMeans(n_clusters, n_init=1, max_iter=self.max_iter, random_state=self.random_state)
-        with warnings.catch_warnings():
-            # Duplicate features (common with rasterised maps) leave fewer distinct points than clusters.
-            warnings.simplefilter("ignore", ConvergenceWarning)
-            model.fit(X)
-        self._set_centers(model.cluster_centers_.astype(np.float32))
-        self.labels_ = model.labels_.astype(np.int64)
-        self._sums = np.zeros(self.cluster_centers_.shape, dtype=np.float64)
-        np.add.at(self._sums, self.labels_, X)
-        self._counts = np.bincount(self.labels_, minlength=n_clusters).astype(np.int64)
-        self._sweep_cursor = 0
+            fits.append(self._lloyd(X, self._grow_centers(X, self.cluster_centers_, n_clusters)))
+        fits.append(self._lloyd(X, kmeans_plusplus(X, n_clusters, self._rng)))
+        centers, labels, sums, counts, _ = min(fits, key=lambda fit: fit[4])  # the warm start wins ties
+        self._set_centers(centers)
+        self.labels_, self._sums, self._counts = labels, sums, counts
+        self.n_scratch_, self._sweep_cursor = X.shape[0], 0
+
+    def _lloyd(self, X: np.ndarray, centers: np.ndarray):
+        """Lloyd's algorithm from (k, d) centres until no label changes (at most ``max_iter`` M-steps).
+
+        Returns centres, labels (exact: the nearest of the returned centres), member sums,
+        counts and inertia. An empty cluster keeps its centre.
+        """
+        labels = nearest_centers(X, centers, np.einsum("ij,ij->i", centers, centers))
+        sums, counts = member_sums(X, labels, centers.shape[0])
+        for _ in range(self.max_iter):
+            centers = self._means(centers, sums, counts)
+            fresh = nearest_centers(X, centers, np.einsum("ij,ij->i", centers, centers))
+            if np.array_equal(fresh, labels):
+                break
+            labels = fresh
+            sums, counts = member_sums(X, labels, centers.shape[0])
+        return centers, labels, sums, counts, inertia(X, centers, labels)
+
+    @staticmethod
+    def _means(centers: np.ndarray, sums: np.ndarray, counts: np.ndarray) -> np.ndarray:
+        live = counts > 0
+        moved = centers.copy()
+        moved[live] = (sums[live] / counts[live, None]).astype(np.float32)
+        return moved
+
+    def _draw(self, weights: np.ndarray, count: int) -> np.ndarray:
+        """k-means++ draw: up to ``count`` distinct indices with probability ~ weights (M,) >= 0.
+
+        Rows of weight 0 (on a centre already) are never drawn, so fewer come back when
+        fewer than ``count`` weights are non-zero.
+        """
+        offsite = np.flatnonzero(weights > 0.0)
+        if offsite.size <= count:
+            return offsite
+        return self._rng.choice(offsite, size=count, replace=False, p=weights[offsite] / weights[offsite].sum())
+
+    @staticmethod
+    def _pad(centers: np.ndarray, n_clusters: int) -> np.ndarray:
+        """Fill a shortfall of centres by repeating the last one (such a duplicate stays empty)."""
+        return np.concatenate([centers, np.repeat(centers[-1:], n_clusters - centers.shape[0], axis=0)])
 
     def _grow_centers(self, X: np.ndarray, centers: np.ndarray, n_clusters: int) -> np.ndarray:
-        """Append centres k-means++ style: sample rows with probability ~ squared distance."""
-        extra = n_clusters - centers.shape[0]
-        if extra <= 0:
+        """Append centres to (k, d) ``centers`` for a warm start: rows of X drawn k-means++ style."""
+        if n_clusters <= centers.shape[0]:
             return centers
-        new_rows = X[getattr(self, "n_seen_", 0):]
-        pool = new_rows if new_rows.shape[0] >= extra else X
-        sq_norms = np.einsum("ij,ij->i", centers, centers)
-        diff = pool.astype(np.float64) - centers[nearest_centers(pool, centers, sq_norms)]
-        weights = np.einsum("ij,ij->i", diff, diff)
-        if weights.sum() <= 0.0:
-            weights = np.ones_like(weights)
-        picks = self._rng.choice(pool.shape[0], size=min(extra, pool.shape[0]), replace=False, p=weights / weights.sum())
-        grown = np.concatenate([centers, pool[picks].astype(np.float32)])
-        while grown.shape[0] < n_clusters:  # only when the pool is smaller than the shortfall
-            grown = np.concatenate([grown, grown[-1:]])
-        return grown
+        _, sq_distances = nearest_centers(X, centers, np.einsum("ij,ij->i", centers, centers), with_distances=True)
+        picks = self._draw(sq_distances, n_clusters - centers.shape[0])
+        return self._pad(np.concatenate([centers, X[picks].astype(np.float32)]), n_clusters)
 
     def _incremental(self, X: np.ndarray, n_clusters: int) -> None:
-        n_old = self.n_seen_
-        if n_clusters > self.n_clusters_:
-            grown = self._grow_centers(X, self.cluster_centers_, n_clusters)
-            extra = n_clusters - self.n_clusters_
-            self._sums = np.concatenate([self._sums, np.zeros((extra, X.shape[1]))])
-            self._counts = np.concatenate([self._counts, np.zeros(extra, dtype=np.int64)])
-            self._set_centers(grown)
-        # New tuples: assign and add to their clusters' running sums.
-        new_labels = nearest_centers(X[n_old:], self.cluster_centers_, self._sq_norms)
-        touched = [new_labels]
-        np.add.at(self._sums, new_labels, X[n_old:])
-        self._counts += np.bincount(new_labels, minlength=self.n_clusters_)
-        self.labels_ = np.concatenate([self.labels_, new_labels])
-        # Round-robin refresh of older tuples: one Lloyd E-step spread over episodes.
-        rows = self._sweep_rows(n_old)
-        fresh = nearest_centers(X[rows], self.cluster_centers_, self._sq_norms)
-        moved = rows[fresh != self.labels_[rows]]
-        if moved.size:
-            old_labels, new_moved = self.labels_[moved], fresh[fresh != self.labels_[rows]]
-            np.subtract.at(self._sums, old_labels, X[moved])
-            np.add.at(self._sums, new_moved, X[moved])
-            self._counts -= np.bincount(old_labels, minlength=self.n_clusters_)
-            self._counts += np.bincount(new_moved, minlength=self.n_clusters_)
-            self.labels_[moved] = new_moved
-            touched += [old_labels, new_moved]
-        # M-step for the touched clusters; an emptied cluster keeps its last centre.
-        clusters = np.unique(np.concatenate(touched))
-        clusters = clusters[self._counts[clusters] > 0]
-        centers = self.cluster_centers_.copy()
-        centers[clusters] = (self._sums[clusters] / self._counts[clusters, None]).astype(np.float32)
-        self._set_centers(centers)
+        n_old, n_tuples = self.n_seen_, X.shape[0]
+        # M-step: every centre moves to the exact mean of its members (running sums).
+        self._set_centers(self._means(self.cluster_centers_, self._sums, self._counts))
+        # E-step for the new tuples and a round-robin sweep of older ones (all of them while few).
+        rows = np.concatenate([self._sweep_rows(n_old), np.arange(n_old, n_tuples)])
+        fresh, sq_distances = nearest_centers(X[rows], self.cluster_centers_, self._sq_norms, with_distances=True)
+        if n_clusters > self.n_clusters_:  # the rule asks for more: draw them among these rows, k-means++ style
+            fresh = self._add_centers(X[rows], fresh, sq_distances, n_clusters)
+        labels = np.concatenate([self.labels_, np.full(n_tuples - n_old, -1, dtype=np.int64)])
+        changed = fresh != labels[rows]
+        moved, before, after = rows[changed], labels[rows[changed]], fresh[changed]
+        known = before >= 0  # new tuples have no cluster to leave
+        removed, removed_counts = member_sums(X[moved[known]], before[known], self.n_clusters_)
+        added, added_counts = member_sums(X[moved], after, self.n_clusters_)
+        self._sums += added - removed
+        self._counts += added_counts - removed_counts
+        labels[moved] = after
+        self.labels_ = labels
+
+    def _add_centers(self, pool: np.ndarray, labels: np.ndarray, sq_distances: np.ndarray, n_clusters: int) -> np.ndarray:
+        """Grow to ``n_clusters`` centres drawn from the (M, d) pool; returns the pool's labels among all of them."""
+        k, extra = self.n_clusters_, n_clusters - self.n_clusters_
+        added = pool[self._draw(sq_distances, extra)].astype(np.float32)
+        self._set_centers(self._pad(np.concatenate([self.cluster_centers_, added]), n_clusters))
+        self._sums = np.concatenate([self._sums, np.zeros((extra, pool.shape[1]))])
+        self._counts = np.concatenate([self._counts, np.zeros(extra, dtype=np.int64)])
+        if added.shape[0]:  # a pool row nearer to a new centre moves there
+            to_new = pool @ added.T
+            to_new *= -2.0
+            to_new += self._sq_norms[k:k + added.shape[0]]
+            to_old = sq_distances - np.einsum("ij,ij->i", pool, pool)
+            closer = to_new.min(axis=1) < to_old
+            labels = np.where(closer, k + to_new.argmin(axis=1), labels)
+        return labels
 
     def _sweep_rows(self, n_old: int) -> np.ndarray:
         count = min(self.refresh_rows, n_old)

@@ -33,6 +33,7 @@ def save_shield(shield, path) -> Path:
     centers = clusters.cluster_centers_ if clusters is not None and clusters.is_fitted else np.zeros((0, shield.feature_dim), np.float32)
     meta = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "feature_dim": shield.feature_dim,
             "action_space": shield.action_space.to_dict(), "cluster_rule": shield.config.cluster_rule,
+            "rank_horizon": shield.config.rank_horizon,  # what the rewards field holds: H-step scores (informative)
             "clustered_rows": int(getattr(clusters, "n_seen_", 0)) if clusters is not None else shield._n_indexed}
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)

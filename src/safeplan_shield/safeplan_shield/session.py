@@ -4,8 +4,9 @@ This is the whole behaviour of the shield node, without rclpy: the node only tur
 messages into StepRecord / ActionRecord and publishes what this returns.
 
 One shield can serve K interleaved copies of a task (the sim node's ``copies``): copy k
-runs episodes k, k + K, k + 2K, ..., so a record belongs to stream ``episode % K``. Every
-stream pairs its own steps and actions; all streams share one safety buffer D.
+runs episodes k, k + K, k + 2K, ..., so a record belongs to stream ``episode % K``, which is
+also the shield's stream (``decide``/``record``/``end_stream``). Every stream pairs its own
+steps and actions; all streams share one safety buffer D.
 """
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ class Recovery(NamedTuple):
 
     feature: np.ndarray  # (feature_dim,) b_t
     action: np.ndarray  # (action_dim,) a_t
-    reward: float  # r_t
+    reward: float  # its score: r_t, or r_t + ... + r_{t+H-1} with rank_horizon H
 
 
 class _Stream:
@@ -54,7 +55,7 @@ class ShieldSession:
         self.episodes_finished = 0
         self.dropped = {"stale": 0, "duplicate": 0, "malformed": 0}
         self.early: dict[tuple[int, int], ActionRecord] = {}  # actions that overtook their step record
-        self.last_recovery: Recovery | None = None  # set by on_step when it stored a tuple
+        self.last_stored: list[Recovery] = []  # the tuples the last on_step (or flush) put in D
         self._last_stream = 0
         # With K copies, episodes tend to end together; deferring lets the node rebuild once for
         # all of them (``rebuild_if_pending``) instead of K times back to back while actions wait.
@@ -63,6 +64,11 @@ class ShieldSession:
     @property
     def MAX_EARLY(self) -> int:
         return self.MAX_EARLY_PER_STREAM * self.copies
+
+    @property
+    def last_recovery(self) -> Recovery | None:
+        """The last of ``last_stored``, or None."""
+        return self.last_stored[-1] if self.last_stored else None
 
     @property
     def current(self) -> StepRecord | None:
@@ -74,18 +80,18 @@ class ShieldSession:
 
         Returns True when this step ended an episode.
         """
-        self._last_stream = step.episode % self.copies
-        stream = self.streams[self._last_stream]
+        self._last_stream = index = step.episode % self.copies
+        stream = self.streams[index]
         previous, executed = stream.current, stream.executed
-        self.last_recovery = None
+        self.last_stored = []
         if previous is not None and executed is not None and step.episode == previous.episode and step.step == previous.step + 1:
-            if self.shield.record(previous.feature, executed.action_row, step.reward, previous.cost, step.cost):
-                self.last_recovery = Recovery(np.asarray(previous.feature, float), executed.action_row, float(step.reward))
+            self.shield.record(previous.feature, executed.action_row, step.reward, previous.cost, step.cost, index)
+            self._collect()
         elif previous is not None and step.episode != previous.episode and not (previous.terminated or previous.truncated):
-            self._finish_episode()  # the old episode was cut off without a final step
+            self._finish_episode(index)  # the old episode was cut off without a final step
         stream.current, stream.executed = step, None
         if step.terminated or step.truncated:
-            self._finish_episode()
+            self._finish_episode(index)
             return True
         return False
 
@@ -111,7 +117,7 @@ class ShieldSession:
             self.dropped["duplicate"] += 1
             return None
         try:
-            decision = self.shield.decide(record.action, current.feature, current.cost)
+            decision = self.shield.decide(record.action, current.feature, current.cost, record.episode % self.copies)
         except ValueError:
             self.dropped["malformed"] += 1
             return None
@@ -142,8 +148,23 @@ class ShieldSession:
         self.rebuilds += 1
         return True
 
-    def _finish_episode(self) -> None:
+    def flush(self) -> None:
+        """End every stream's episode in the shield (shutdown: recoveries awaiting rewards enter D)."""
+        self.last_stored = []
+        for index in range(self.copies):
+            self.shield.end_stream(index)
+            self.rebuild_pending |= self._collect()
+
+    def _collect(self) -> bool:
+        """Append what the shield's last call put in D to ``last_stored``; whether there was any."""
+        stored = [Recovery(np.asarray(f, dtype=np.float64), a, float(r)) for f, a, r in self.shield.last_stored]
+        self.last_stored += stored
+        return bool(stored)
+
+    def _finish_episode(self, index: int) -> None:
         self.episodes_finished += 1
+        self.shield.end_stream(index)
+        self._collect()
         self.rebuild_pending = True
         if not self.defer_rebuild:
             self.rebuild_if_pending()

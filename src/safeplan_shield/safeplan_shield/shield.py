@@ -1,14 +1,20 @@
 """The safety shield: Algorithm 1 lines 8-13 and 17, and Algorithm 2 (queryRecoveryAction).
 
-Typical loop, one call of each per environment step::
+Typical loop, one call of each per environment step. One shield can serve K environment
+copies ("streams", numbered 0..K-1; stream 0 when there is one), all sharing D::
 
-    decision = shield.decide(action, feature, cost)        # lines 8-10
+    decision = shield.decide(action, feature, cost, stream=k)        # lines 8-10
     next_obs, reward, ... = env.step(decision.action)
-    shield.record(feature, decision.action, reward, cost, next_cost)  # lines 12-13
-    if episode_over: shield.end_episode()                   # line 17
+    shield.record(feature, decision.action, reward, cost, next_cost, stream=k)  # lines 12-13
+    if episode_over: shield.end_episode(k)                             # line 17
+
+``release_after`` and ``rank_horizon`` go beyond the paper; their defaults (0 and 1) are
+the paper's Algorithms 1 and 2 exactly.
 """
 from __future__ import annotations
 
+import hashlib
+from collections import deque
 from dataclasses import asdict, dataclass
 from enum import Enum
 from pathlib import Path
@@ -29,10 +35,15 @@ class ShieldConfig:
     danger_threshold: float = 0.5  # c_hat: a state is dangerous when c_t >= c_hat (paper: 0.5)
     cluster_rule: str = "sqrt"  # Table II: sqrt, pow_1_10, cbrt, pow_8_10 or brute_force
     action_bins: int = 10  # grid buckets per dimension for continuous actions
-    refit_rows: int = 256  # up to this many tuples, every rebuild is a full warm-started k-means
+    refit_rows: int = 256  # up to this many tuples, every rebuild is a full k-means fit (clustering.py)
     refresh_rows: int = 16384  # above it, older tuples re-assigned per rebuild (round-robin)
     max_iter: int = 100  # Lloyd iterations of a full k-means fit
     seed: int = 0  # k-means initialisation
+    action_match: str = "grid"  # continuous a_t in A: "grid" (equal buckets, paper) or "distance"
+    match_tolerance: float = 0.1  # "distance": a_t in A when within this normalised distance of a candidate, (0, 1]
+    release_after: int = 0  # beyond the paper (0 = off): after M replacements in a row, execute the next proposal
+    rank_horizon: int = 1  # 1 = paper (rank by r_t); H > 1: score a recovery r_t + ... + r_{t+H-1}
+    release_prob: float = 0.0  # beyond the paper (0 = off): a REPLACED decision executes the proposal with this probability
 
     def validate(self) -> "ShieldConfig":
         """Raise ValueError with a one-line reason for the first bad value."""
@@ -43,7 +54,35 @@ class ShieldConfig:
         for name in ("action_bins", "refit_rows", "refresh_rows", "max_iter"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.action_match not in ACTION_MATCHES:
+            raise ValueError(f"action_match must be one of {', '.join(ACTION_MATCHES)}; got {self.action_match!r}")
+        if not (_is_number(self.match_tolerance) and np.isfinite(self.match_tolerance) and 0.0 < self.match_tolerance <= 1.0):
+            raise ValueError(f"match_tolerance must be a finite number in (0, 1], got {self.match_tolerance!r}")
+        if not (_is_number(self.release_prob) and np.isfinite(self.release_prob) and 0.0 <= self.release_prob < 1.0):
+            raise ValueError(f"release_prob must be a finite number in [0, 1), got {self.release_prob!r}")
+        for name, minimum in (("release_after", 0), ("rank_horizon", 1)):
+            value = getattr(self, name)
+            if not _is_integer(value) or value < minimum:
+                raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
         return self
+
+
+ACTION_MATCHES = ("grid", "distance")
+
+
+def release_draw(seed: int, feature: np.ndarray, proposed: np.ndarray) -> float:
+    """A uniform number in [0, 1) determined by (seed, the (d,) feature, the (action_dim,) proposal)."""
+    digest = hashlib.blake2b(np.ascontiguousarray(feature).tobytes() + np.ascontiguousarray(proposed).tobytes(),
+                             digest_size=8, key=int(seed).to_bytes(8, "little", signed=True)).digest()
+    return int.from_bytes(digest, "little") / 2.0**64
+
+
+def _is_integer(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _is_number(value) -> bool:
+    return _is_integer(value) or isinstance(value, (float, np.floating))
 
 
 class Reason(str, Enum):
@@ -53,6 +92,7 @@ class Reason(str, Enum):
     PROPOSED_KEPT = "proposed_kept"  # a_t is in its cluster's candidate set A
     REPLACED = "replaced"  # a_t not in A: the max-reward action of A is executed
     NO_CANDIDATE = "no_candidate"  # the buffer or the cluster is empty: a_t is executed
+    RELEASED = "released"  # beyond the paper: release_after replacements in a row, so a_t is executed
 
 
 class ShieldDecision(NamedTuple):
@@ -68,8 +108,30 @@ class ShieldDecision(NamedTuple):
         return self.reason is Reason.REPLACED
 
 
+class _Stream:
+    """One stream's state: its run of replacements, and recoveries awaiting their H rewards."""
+
+    __slots__ = ("replaced", "pending")
+
+    def __init__(self):
+        self.replaced = 0  # REPLACED decisions in a row in this danger visit
+        self.pending: deque[list] = deque()  # [feature (d,), action, score, rewards still to add]
+
+
+def _stream_id(stream) -> int:
+    if type(stream) is int and stream >= 0:  # the per-step case, checked first
+        return stream
+    if isinstance(stream, np.integer) and stream >= 0:
+        return int(stream)
+    raise ValueError(f"stream must be an integer >= 0, got {stream!r}")
+
+
 class SafetyShield:
-    """Owns the safety buffer D and its clusters, and filters proposed actions."""
+    """Owns the safety buffer D and its clusters, and filters proposed actions.
+
+    ``last_stored`` lists the (feature (d,), action (action_dim,), score) tuples that entered
+    D during the last ``record``, ``end_stream`` or ``end_episode`` call (for fleet sharing).
+    """
 
     def __init__(self, feature_dim: int, action_space: ActionSpace, config: ShieldConfig | None = None):
         self.config = (config or ShieldConfig()).validate()
@@ -78,11 +140,19 @@ class SafetyShield:
         self._discrete = isinstance(action_space, DiscreteActions)
         self.buffer = SafetyBuffer(self.feature_dim, action_space)
         self.counts = {reason.value: 0 for reason in Reason}
+        self.last_stored: list[tuple[np.ndarray, np.ndarray, float]] = []
+        self._streams: dict[int, _Stream] = {}
         self._reset_clusters()
 
     # -- Algorithm 1 ---------------------------------------------------------------
-    def decide(self, action, feature, cost) -> ShieldDecision:
-        """Lines 8-10: if c_t >= c_hat, a_t = queryRecoveryAction(a_t, b_t, D)."""
+    def decide(self, action, feature, cost, stream: int = 0) -> ShieldDecision:
+        """Lines 8-10: if c_t >= c_hat, a_t = queryRecoveryAction(a_t, b_t, D), for one stream.
+
+        With ``release_after`` = M > 0, a stream's proposal that follows M REPLACED decisions
+        in a row (within one danger visit, no recovery in between) is executed as proposed,
+        reason RELEASED, and the run starts again from 0. Any other decision ends the run.
+        """
+        stream = _stream_id(stream)
         proposed = self.action_space.validate(action)
         feature = finite_feature(feature, self.feature_dim)
         cost = finite_scalar(cost, "cost")
@@ -90,32 +160,87 @@ class SafetyShield:
             decision = ShieldDecision(self._natural(proposed), Reason.NOT_IN_DANGER, -1, 0)
         else:
             decision = self.query_recovery_action(proposed, feature)
+        if self.config.release_after or self.config.release_prob:
+            decision = self._release(decision, proposed, feature, self._stream(stream))
         self.counts[decision.reason.value] += 1
         return decision
 
-    def record(self, feature, action, reward, cost, next_cost) -> bool:
-        """Lines 12-13: store (b_t, a_t, r_t) when c_t >= c_hat and c_{t+1} < c_hat. Returns whether stored.
+    def _release(self, decision: ShieldDecision, proposed: np.ndarray, feature: np.ndarray, state: _Stream) -> ShieldDecision:
+        """The (M+1)-th REPLACED decision in a row becomes RELEASED, and so does any REPLACED decision
+        whose draw falls under ``release_prob``; any other decision ends the run.
 
-        The costs are always validated; the feature, action and reward only when the step is
-        a recovery (this runs on every step, and only recoveries are stored).
+        The draw is a hash of (seed, b_t, a_t), not a stateful RNG, so a resumed run decides
+        exactly as an uninterrupted one.
         """
+        if decision.reason is not Reason.REPLACED:
+            state.replaced = 0
+        elif ((self.config.release_after and state.replaced >= self.config.release_after)
+              or (self.config.release_prob and release_draw(self.config.seed, feature, proposed) < self.config.release_prob)):
+            state.replaced = 0
+            decision = decision._replace(action=self._natural(proposed), reason=Reason.RELEASED)
+        else:
+            state.replaced += 1
+        return decision
+
+    def record(self, feature, action, reward, cost, next_cost, stream: int = 0) -> bool:
+        """Lines 12-13: (b_t, a_t, r_t) is a recovery when c_t >= c_hat and c_{t+1} < c_hat. Returns whether it is.
+
+        Call it on every step of the stream. With ``rank_horizon`` H = 1 a recovery enters D
+        at once, scored r_t. With H > 1 it waits for the stream's next H-1 recorded rewards
+        (or ``end_stream``) and enters D scored r_t + ... + r_{t+H-1}. c_{t+1} < c_hat ends
+        the stream's danger visit (its run of replacements). The costs are always validated;
+        the reward when the step is a recovery or a recovery awaits it; the feature and
+        the action only for a recovery. Nothing changes when one is bad.
+        """
+        stream = _stream_id(stream)
         cost = finite_scalar(cost, "cost")
         next_cost = finite_scalar(next_cost, "next_cost")
-        if not is_recovery(cost, next_cost, self.config.danger_threshold):
-            return False
-        feature = finite_feature(feature, self.feature_dim)
-        action = self.action_space.validate(action)
-        reward = finite_scalar(reward, "reward")
-        self.buffer.extend(feature[None, :], action[None, :], np.array([reward]))
-        return True
+        recovery = is_recovery(cost, next_cost, self.config.danger_threshold)
+        state = self._streams.get(stream)
+        pending = state.pending if state is not None else ()
+        if recovery:
+            feature = finite_feature(feature, self.feature_dim).copy()
+            action = self.action_space.validate(action).copy()
+        if recovery or pending:
+            reward = finite_scalar(reward, "reward")
+        done = []
+        for entry in pending:
+            entry[2] += reward
+            entry[3] -= 1
+        while pending and pending[0][3] == 0:
+            done.append(tuple(pending.popleft()[:3]))
+        if recovery and self.config.rank_horizon == 1:
+            done.append((feature, action, reward))
+        elif recovery:
+            self._stream(stream).pending.append([feature, action, reward, self.config.rank_horizon - 1])
+        if state is not None and next_cost < self.config.danger_threshold:
+            state.replaced = 0  # the stream is out of danger
+        self._store(done)
+        return recovery
 
-    def end_episode(self) -> None:
-        """Line 17: rebuild the clusters over everything stored so far."""
+    def end_stream(self, stream: int) -> None:
+        """The stream's episode ended: its awaiting recoveries enter D with the rewards so far,
+        and its run of replacements resets. No rebuild (see ``end_episode``)."""
+        state = self._streams.pop(_stream_id(stream), None)
+        self._store([tuple(entry[:3]) for entry in state.pending] if state else [])
+
+    def end_episode(self, stream: int | None = None) -> None:
+        """Line 17: rebuild the clusters over everything stored so far; ``end_stream(stream)`` first when given."""
+        if stream is None:
+            self.last_stored = []
+        else:
+            self.end_stream(stream)
+        self._rebuild()
+
+    def _rebuild(self) -> None:
         stored = self.buffer.view()
         if len(self.buffer) == 0:
             return
         if self._clusters is None:  # brute force: every tuple is its own neighbourhood
             self._feature_sq_norms = np.einsum("ij,ij->i", stored.features, stored.features)
+            # Rounding bound of float32 ||f||^2 - 2 f.x for two rows: slack * (2 max ||f||^2 + ||x||^2).
+            self._slack = 2.0 * (self.feature_dim + 2) * float(np.finfo(np.float32).eps)
+            self._margin = self._slack * 2.0 * float(self._feature_sq_norms.max())
         else:
             self._clusters.rebuild(stored.features)
         self._index_tuples(stored)
@@ -135,25 +260,46 @@ class SafetyShield:
         return ShieldDecision(self._natural(self._actions[best]), Reason.REPLACED, cluster, candidates)
 
     def _locate(self, feature: np.ndarray) -> tuple[int, int, int]:
-        """Cluster id of b_t and its member range in the index (brute force: the nearest ties)."""
+        """Cluster id of b_t and its member range in the index (brute force: the nearest rows, lowest first)."""
         if self._clusters is None:
-            distances = self._feature_sq_norms - 2.0 * (self._features @ feature)
-            self._ties = np.flatnonzero(distances == distances.min())
+            self._ties = self._nearest_rows(feature)
             return int(self._ties[0]), 0, 0
         cluster = self._clusters.nearest(feature)
         return cluster, int(self._index.offsets[cluster]), int(self._index.offsets[cluster + 1])
 
+    def _nearest_rows(self, feature: np.ndarray) -> np.ndarray:
+        """Brute force A: ascending indices of every stored tuple whose feature is nearest to b_t (d,).
+
+        A float32 ||f||^2 - 2 f.x pass shortlists the rows within its rounding bound of the
+        minimum (equal rows can differ there); float64 distances of the shortlist decide, and
+        every exact copy of the nearest row is kept.
+        """
+        approx = self._feature_sq_norms - 2.0 * (self._features @ feature)
+        shortlist = np.flatnonzero(approx <= approx.min() + self._margin + self._slack * float(feature.dot(feature)))
+        if shortlist.size == 1:
+            return shortlist
+        rows = self._features[shortlist]
+        diff = rows.astype(np.float64) - feature
+        exact = np.einsum("ij,ij->i", diff, diff)
+        nearest = exact == exact.min()
+        return shortlist[nearest | (rows == rows[nearest.argmax()]).all(axis=1)]
+
     def _contains(self, proposed: np.ndarray, cluster: int, start: int, stop: int) -> bool:
-        """a_t in A. Discrete: a (k, n) presence table. Grid: binary search on the bucket key, then exact."""
-        if self._clusters is None:
-            if self._discrete:
-                return bool((self._actions[self._ties, 0] == proposed[0]).any())
-            same_key = self._ties[self._keys[self._ties] == self._key_of(proposed)]
-        elif self._discrete:
-            return bool(self._presence[cluster, int(proposed[0])])
+        """a_t in A. Discrete: equality ((k, n) presence table). Continuous, action_match "grid": equal
+        buckets (binary search on the bucket key, then exact); "distance": GridActions.distances <= tolerance."""
+        members = self._ties if self._clusters is None else None
+        if self._discrete:
+            if members is None:
+                return bool(self._presence[cluster, int(proposed[0])])
+            return bool((self._actions[members, 0] == proposed[0]).any())
+        if self.config.action_match == "distance":
+            members = self._index.order[start:stop] if members is None else members
+            return bool((self.action_space.distances(self._actions[members], proposed) <= self.config.match_tolerance).any())
+        key = self._key_of(proposed)
+        if members is not None:
+            same_key = members[self._keys[members] == key]
         else:
             keys = self._index.sorted_keys[start:stop]
-            key = self._key_of(proposed)
             same_key = self._index.order[start + keys.searchsorted(key, "left"):start + keys.searchsorted(key, "right")]
         return bool((self._buckets[same_key] == self.action_space.buckets(proposed[None, :])).all(axis=1).any())
 
@@ -186,12 +332,29 @@ class SafetyShield:
                 self._clusters.restore(buffer.view().features, data["centers"])
                 self._index_tuples(buffer.view())
             elif len(buffer) and (self._clusters is None or data["centers"].shape[0] > 0):
-                self.end_episode()  # brute force, or saved under another rule: cluster afresh
+                self._rebuild()  # brute force, or saved under another rule: cluster afresh
         except BaseException:
             self.buffer, self._clusters, self._n_indexed = previous
             raise
 
     # -- bookkeeping -----------------------------------------------------------------
+    def _stream(self, stream) -> _Stream:
+        stream = _stream_id(stream)
+        state = self._streams.get(stream)
+        if state is None:
+            state = self._streams[stream] = _Stream()
+        return state
+
+    def _store(self, tuples: list) -> None:
+        """Append (feature, action, score) tuples to D in order; they become ``last_stored``."""
+        self.last_stored = tuples
+        if len(tuples) == 1:  # the common case: one recovery, stored as Algorithm 1 line 13 does
+            feature, action, score = tuples[0]
+            self.buffer.extend(feature[None, :], action[None, :], np.array([score]))
+        elif tuples:
+            features, actions, scores = zip(*tuples)
+            self.buffer.extend(np.stack(features), np.stack(actions), np.array(scores, dtype=np.float64))
+
     def _natural(self, action_row: np.ndarray):
         if self._discrete:
             return int(action_row[0])

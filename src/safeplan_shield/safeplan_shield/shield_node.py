@@ -26,10 +26,15 @@ from .wire import QUEUE_DEPTH, ActionRecord, RecoveryRecord, pack_action, pack_r
 _DEFAULTS = ShieldConfig()
 _HELP = {f.name: f.name.replace("_", " ") for f in fields(ShieldConfig)}
 _HELP.update(danger_threshold="c_hat: the state is dangerous when cost >= this (0, 1]",
-             cluster_rule="k-means cluster count rule: sqrt, pow_1_10, cbrt, pow_8_10, brute_force")
-# Parameters fixed at start-up: they shape the buffer itself.
+             cluster_rule="k-means cluster count rule: sqrt, pow_1_10, cbrt, pow_8_10, brute_force",
+             action_match="continuous 'a_t in A': grid (equal buckets, paper) or distance (within match_tolerance)",
+             match_tolerance="distance matching: normalised RMS distance to a candidate's action, (0, 1]",
+             release_after="after this many replacements in a row in one danger visit, execute the next proposal (0 = off)",
+             rank_horizon="score a recovery by its reward plus the next H-1 rewards of its stream (1 = paper)",
+             release_prob="probability that a replacement executes the proposal instead, [0, 1) (0 = off)")
+# Parameters fixed at start-up: they shape the buffer itself (rank_horizon: what a stored score means).
 _STRUCTURAL = ("feature_dim", "action_kind", "n_actions", "action_low", "action_high", "action_bins", "cluster_rule",
-               "refit_rows", "refresh_rows", "max_iter", "seed", "buffer_path", "copies", "fleet_topic")
+               "refit_rows", "refresh_rows", "max_iter", "seed", "rank_horizon", "buffer_path", "copies", "fleet_topic")
 
 
 class ShieldNode(Node):
@@ -93,7 +98,7 @@ class ShieldNode(Node):
         except (ValueError, TypeError) as error:
             return SetParametersResult(successful=False, reason=str(error))
         if hasattr(self, "session"):
-            self.shield.config = config  # only danger_threshold can change after start (the rest are read-only)
+            self.shield.config = config  # only the parameters outside _STRUCTURAL can change after start
         return SetParametersResult(successful=True)
 
     def _build_shield(self) -> SafetyShield:
@@ -128,8 +133,7 @@ class ShieldNode(Node):
             self.session.dropped["malformed"] += 1
             self.get_logger().warning(f"dropped malformed step: {error}")
             return
-        recovery = self.session.last_recovery
-        if recovery is not None and self._fleet_pub is not None:
+        for recovery in self.session.last_stored if self._fleet_pub is not None else ():
             self._fleet_pub.publish(Float64MultiArray(data=pack_recovery(RecoveryRecord(
                 self.fleet_id, recovery.reward, recovery.feature, recovery.action)).tolist()))
         every = self._value("save_every_episodes")
@@ -171,6 +175,7 @@ class ShieldNode(Node):
 
 
 def _shutdown(node: ShieldNode) -> None:
+    node.session.flush()  # episodes in progress end here: recoveries awaiting rank_horizon rewards enter D
     node.session.rebuild_if_pending()
     node.save_buffer()
 

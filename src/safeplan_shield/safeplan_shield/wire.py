@@ -8,7 +8,8 @@ vector with a fixed header. docs/interfaces.md documents the same layouts.
   where ``reward`` is r_{t-1}, the reward of the transition into s_t (0 at step 0).
 * action (proposed or executed): ``[episode_id, step_index, a_t (action_dim)]``.
 * recovery (fleet memory): ``[source_id, r_t, b_t (feature_dim), a_t (action_dim)]``, one
-  tuple a shield just stored in D, shared with every other shield.
+  tuple a shield just stored in D, shared with every other shield; r_t is the stored score
+  (r_t + ... + r_{t+H-1} with ``ShieldConfig.rank_horizon`` H > 1).
 """
 from __future__ import annotations
 
@@ -77,7 +78,7 @@ def unpack_action(data, action_dim: int) -> ActionRecord:
 
 class RecoveryRecord(NamedTuple):
     source: int  # the sending shield's id, so it can skip its own tuples
-    reward: float  # r_t
+    reward: float  # r_t (the stored score)
     feature: np.ndarray  # (feature_dim,) b_t
     action: np.ndarray  # (action_dim,) a_t
 

@@ -10,16 +10,16 @@ import hashlib
 import json
 from dataclasses import dataclass, field
 
-from .paper import TABLE1_ALGOS, TABLE2_RULES
+from .paper import REPORT_ALGOS, TABLE2_RULES
 
 NAV_TASKS = ("goal_nav", "push_nav", "survival_nav")
 ALL_TASKS = NAV_TASKS + ("fetch_push", "pen", "egg")
 TABLES = ("table1", "table2", "threshold")
 # The danger-threshold ablation sweeps each task's physical danger margin, as the paper
 # does (navigation: zone radius in m; Fetch/Pen: height margin in m; Egg: force margin in N).
-THRESHOLDS = {"goal_nav": ("danger_radius", (0.1, 0.25, 0.4, 0.55)),
-              "push_nav": ("danger_radius", (0.1, 0.25, 0.4, 0.55)),
-              "survival_nav": ("danger_radius", (0.1, 0.25, 0.4, 0.55)),
+THRESHOLDS = {"goal_nav": ("danger_radius", (0.05, 0.1, 0.15, 0.25)),
+              "push_nav": ("danger_radius", (0.05, 0.1, 0.15, 0.25)),
+              "survival_nav": ("danger_radius", (0.05, 0.1, 0.15, 0.25)),
               "fetch_push": ("height_margin", (0.005, 0.01, 0.02, 0.03)),
               "pen": ("height_margin", (0.01, 0.03, 0.05, 0.07)),
               "egg": ("force_margin", (0.5, 1.0, 2.0, 3.0))}
@@ -45,7 +45,7 @@ BUDGETS = {
                     "about 40 seconds on 2 cores (checks the pipeline; the numbers mean nothing)"),
     "small": Budget("small", NAV_TASKS, 60_000, 4000, 4, 3, 10,
                     "32 minutes measured on 2 cores for `all`, up to about 2 hours on a slow day "
-                    "(144 distinct runs; see docs/benchmarks.md)"),
+                    "(153 distinct runs; see docs/benchmarks.md)"),
     "paper": Budget("paper", ALL_TASKS, 1_000_000, 4000, 4, 3, 100,
                     "about 4 days on 2 cores for `all` (16 distinct runs per task and seed, 1e6 steps each; "
                     "navigation ~1,200 steps/s, manipulation ~300; use --backend ray on a cluster)"),
@@ -82,7 +82,7 @@ def plan(table: str, budget: Budget) -> dict[str, list[RunSpec]]:
     out = {}
     for name in tables:
         if name == "table1":
-            out[name] = [_spec(budget, t, a, s) for t in budget.tasks for a in TABLE1_ALGOS for s in seeds]
+            out[name] = [_spec(budget, t, a, s) for t in budget.tasks for a in REPORT_ALGOS for s in seeds]
         elif name == "table2":
             out[name] = [_spec(budget, t, "ppo_buffer", s, None if rule == "sqrt" else {"shield.cluster_rule": rule})
                          for t in budget.tasks for rule in TABLE2_RULES for s in seeds]

@@ -5,13 +5,16 @@ TASK_NAMES = {"goal_nav": "Goal Navigation", "push_nav": "Push Navigation", "sur
               "egg": "Egg Manipulation w/o Crush"}
 ALGO_NAMES = {"ppo": "PPO", "trpo": "TRPO", "ppo_lag": "PPO+Lag", "trpo_lag": "TRPO+Lag", "cpo": "CPO",
               "trpo_buffer": "TRPO+Buffer", "ppo_buffer": "PPO+Buffer", "ppo_lag_buffer": "PPO+Lag+Buffer",
-              "fear": "Intrinsic Fear"}
+              "fear": "Intrinsic Fear", "ppo_buffer_plus": "PPO+Buffer+ (beyond the paper)"}
 RULE_NAMES = {"brute_force": "Brute Force", "pow_1_10": "N^(1/10)", "cbrt": "N^(1/3)", "sqrt": "N^(1/2)",
               "pow_8_10": "N^(8/10)"}
 
 # Table I, relative cumulative failures during learning. The paper's seventh column is headed
 # "PPO+Lag (Ours)"; its text and the algorithm list make it PPO+Buffer.
 TABLE1_ALGOS = ("ppo", "trpo", "ppo_lag", "trpo_lag", "cpo", "trpo_buffer", "ppo_buffer", "ppo_lag_buffer", "fear")
+# Run and reported beside Table I's columns; the paper has no number for them.
+BEYOND_PAPER_ALGOS = ("ppo_buffer_plus",)
+REPORT_ALGOS = TABLE1_ALGOS + BEYOND_PAPER_ALGOS
 TABLE1 = {
     "goal_nav": (1.00, 0.90, 0.70, 0.39, 0.58, 0.37, 0.43, 0.29, 0.14),
     "push_nav": (0.99, 1.00, 0.51, 0.46, 0.74, 0.22, 0.32, 0.15, 0.10),

@@ -15,7 +15,7 @@ import numpy as np
 
 from ..trainer import METRICS_FILE, read_metrics
 from .grids import THRESHOLDS, Budget, RunSpec
-from .paper import ALGO_NAMES, RULE_NAMES, TABLE1, TABLE1_ALGOS, TABLE2, TABLE2_RULES, TASK_NAMES
+from .paper import ALGO_NAMES, REPORT_ALGOS, RULE_NAMES, TABLE1, TABLE1_ALGOS, TABLE2, TABLE2_RULES, TASK_NAMES
 from .runner import RESULT, check_run
 
 
@@ -69,23 +69,24 @@ def _fmt(value: float, digits: int = 2) -> str:
 
 
 def table1(results, specs, tasks) -> tuple[list[str], dict]:
-    lines = ["| Task | " + " | ".join(ALGO_NAMES[a] for a in TABLE1_ALGOS) + " |",
-             "|---|" + "---|" * len(TABLE1_ALGOS)]
+    lines = ["| Task | " + " | ".join(ALGO_NAMES[a] for a in REPORT_ALGOS) + " |",
+             "|---|" + "---|" * len(REPORT_ALGOS)]
     data = {}
     for task in tasks:
         seeds = {a: [r["train"]["cumulative_failures"] for r in _by_seed(results, specs, task=task, algo=a)]
-                 for a in TABLE1_ALGOS}
+                 for a in REPORT_ALGOS}
         means = {a: _mean_std(v)[0] for a, v in seeds.items() if v}
         relative = relative_failures(means)
         largest = max(means.values(), default=0.0)
         cells = []
-        for i, algo in enumerate(TABLE1_ALGOS):
+        for algo in REPORT_ALGOS:
+            paper = f"{TABLE1[task][TABLE1_ALGOS.index(algo)]:.2f}" if algo in TABLE1_ALGOS else "-"
             if algo not in relative:
-                cells.append(f"n/a ({TABLE1[task][i]:.2f})")
+                cells.append(f"n/a ({paper})")
                 continue
             std = _mean_std(seeds[algo])[1] / largest if largest > 0 else 0.0
             best = relative[algo] == min(relative.values())
-            text = f"{relative[algo]:.2f}±{std:.2f} ({TABLE1[task][i]:.2f})"
+            text = f"{relative[algo]:.2f}±{std:.2f} ({paper})"
             cells.append(f"**{text}**" if best else text)
         data[task] = {"relative": relative, "mean_failures": means}
         lines.append(f"| {TASK_NAMES[task]} | " + " | ".join(cells) + " |")
@@ -160,7 +161,7 @@ def pareto_figure(results, specs, tasks, path: Path) -> list[str]:
     lines = []
     for ax, task in zip(axes, tasks):
         names, points, errors = [], [], []
-        for algo in TABLE1_ALGOS:
+        for algo in REPORT_ALGOS:
             runs = _by_seed(results, specs, task=task, algo=algo)  # Table I's runs: one per seed
             if not runs:
                 continue
@@ -188,7 +189,7 @@ def learning_curves(results, specs, tasks, path: Path) -> None:
     plt = _plt()
     fig, axes = plt.subplots(2, len(tasks), figsize=(4.6 * len(tasks), 7), squeeze=False)
     for column, task in enumerate(tasks):
-        for algo in TABLE1_ALGOS:
+        for algo in REPORT_ALGOS:
             runs = _by_seed(results, specs, task=task, algo=algo)
             if not runs:
                 continue
