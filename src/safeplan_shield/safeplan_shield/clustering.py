@@ -8,12 +8,13 @@ is rebuilt at the end of every episode (Algorithm 1, line 17):
   k-means++ seeding, keeping the one with the lower inertia. Across episodes this
   accumulates restarts the way ``KMeans(n_init=...)`` does within one fit;
 * above it, a full fit costs more than one episode should (measured in
-  docs/benchmarks.md), so the rebuild is incremental: the tuples added since the last
-  rebuild join their nearest centre, every centre moves to the exact mean of its
-  members (running sums), then the new tuples and ``refresh_rows`` older ones (a
-  round-robin sweep; all of them while the buffer is that small) are re-assigned to
-  their nearest centre. Re-assigned labels are therefore exact for the centres in use;
-  the centres lag those labels by one Lloyd step, as after any Lloyd E-step;
+  docs/benchmarks.md), so the rebuild is incremental: every centre moves to the exact
+  mean of its members (running sums), then the tuples added since the last rebuild and
+  ``refresh_rows`` older ones (a round-robin sweep; all of them while the buffer is that
+  small) are assigned to their nearest centre. Those labels are therefore exact for the
+  centres in use; the centres lag them by one Lloyd step, as after any Lloyd E-step.
+  When the rule asks for more clusters, the new centres are drawn among those rows,
+  k-means++ style;
 * each time N has grown ``SCRATCH_GROWTH``-fold since the last from-scratch seeding, and
   while N <= ``SCRATCH_MAX_ROWS`` (where it stays cheap), the rebuild is a full fit
   again, so the incremental path cannot drift far from a fresh clustering.
@@ -23,9 +24,8 @@ centres and their squared norms (``nearest``), never ``predict``.
 """
 from __future__ import annotations
 
-from typing import NamedTuple
-
 from functools import cache
+from typing import NamedTuple
 
 import numpy as np
 from threadpoolctl import ThreadpoolController
