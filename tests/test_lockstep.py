@@ -15,7 +15,7 @@ def test_copies_step_in_lockstep_with_unique_episode_ids():
     assert [(r.episode, r.step) for r in first] == [(0, 0), (1, 0)]
     (nxt,) = sim.apply(act(first[1], 1))
     assert (nxt.episode, nxt.step) == (1, 1) and sim.current[0] is first[0]
-    assert nxt.feature.shape == (64,) and nxt.obs.shape == (35,)
+    assert nxt.feature.shape == (66,) and nxt.obs.shape == (35,)
 
 
 def test_stale_duplicate_and_malformed_actions_never_reach_the_physics():

@@ -62,7 +62,7 @@ def test_sim_shield_and_policy_nodes_run_a_closed_loop(tmp_path):
     executor = SingleThreadedExecutor(context=context)
     nodes = [SimNode(context=context, parameter_overrides=[Parameter("task", value="goal_nav"),
                                                            Parameter("action_timeout", value=30.0)]),
-             ShieldNode(context=context, parameter_overrides=[Parameter("feature_dim", value=64), Parameter("n_actions", value=5)]),
+             ShieldNode(context=context, parameter_overrides=[Parameter("feature_dim", value=66), Parameter("n_actions", value=5)]),
              PolicyNode(context=context, parameter_overrides=[Parameter("task", value="goal_nav")])]
     for node in nodes:
         executor.add_node(node)
