@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 import safeplan_sim
-from safeplan_shield import DiscreteActions, GridActions, SafetyShield
+from safeplan_shield import DiscreteActions, GridActions, Reason, SafetyShield
 
 from .algorithms import ALGOS, BACKBONES, RunConfig
 from .algos.fear import IntrinsicFearAgent
@@ -120,7 +120,7 @@ class Trainer:
                     executed[k] = decision.action
                     queries += 1
                     replaced_now[k] = decision.intervened
-                    released += decision.reason.value == "released"
+                    released += decision.reason is Reason.RELEASED
             interventions += int(replaced_now.sum())
             costs_before = costs.copy()
             next_obs, rewards, step_costs = np.empty_like(obs), np.zeros(n), np.zeros(n)
