@@ -126,6 +126,55 @@ def test_the_shield_intervenes_and_the_policy_trains_on_the_executed_action(tmp_
     trainer.close()
 
 
+def test_learn_action_proposed_trains_on_the_proposal_with_its_own_log_prob(tmp_path, monkeypatch):
+    run = resolve("ppo_buffer", {**SMALL, "train.pretrain_epochs": 0, "train.learn_action": "proposed"})
+    trainer = Trainer("goal_nav", run, 0, tmp_path)
+    trainer.shield.buffer.add(np.zeros(trainer.envs[0].feature_size), 2, 1.0)  # only recovery: backward
+    trainer.shield.end_episode()
+    proposals, added, executed = [], [], []
+    original_act, original_add = trainer.ac.act_and_evaluate, trainer.rollout.add
+    env_class = trainer.envs[0].__class__
+    original_reset, original_step = env_class.reset, env_class.step
+
+    def act(obs, generator):
+        result = original_act(obs, generator)
+        proposals.append((np.array(result[0]), np.array(result[1])))
+        return result
+
+    def add(obs, actions, logp, *rest):
+        added.append((np.array(actions), np.array(logp)))
+        return original_add(obs, actions, logp, *rest)
+
+    def step(env, action):
+        executed.append(int(action))
+        return original_step(env, action)
+
+    def dangerous_reset(env, *, seed=None, options=None):
+        original_reset(env, seed=seed, options=options)
+        traps = np.full((env.config.n_traps, 2), 10.0)
+        traps[0] = env.robot_xy + np.array([0.3, 0.0])
+        env.set_traps(traps)
+        return env.observe()
+
+    monkeypatch.setattr(trainer.ac, "act_and_evaluate", act)
+    monkeypatch.setattr(trainer.rollout, "add", add)
+    monkeypatch.setattr(env_class, "step", step)
+    monkeypatch.setattr(env_class, "reset", dangerous_reset)
+    row = trainer.run_epoch()
+    assert row["interventions"] > 0
+    assert executed[:2] == [2, 2]  # the env ran the shield's replacement
+    for (proposed, logp), (actions, learned_logp) in zip(proposals, added):
+        np.testing.assert_array_equal(actions, proposed)  # the learner saw the proposal, replaced or not
+        np.testing.assert_array_equal(learned_logp, logp)
+    assert any(np.any(p != 2) for p, _ in proposals)  # some proposals really were replaced
+    trainer.close()
+
+
+def test_learn_action_rejects_unknown_values():
+    with pytest.raises(ValueError, match=r"learn_action must be one of executed, proposed, got 'shield'"):
+        resolve("ppo_buffer", {"train.learn_action": "shield"})
+
+
 @pytest.mark.parametrize("algo", list(ALGOS))
 def test_algo_files_mirror_the_config_defaults(algo):
     from dataclasses import fields

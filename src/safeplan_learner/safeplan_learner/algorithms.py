@@ -17,6 +17,9 @@ from .algos.fear import FearConfig
 from .algos.lagrange import LagrangeConfig
 
 
+LEARN_ACTIONS = ("executed", "proposed")
+
+
 @dataclass
 class TrainConfig:
     """Collection settings shared by every algorithm."""
@@ -30,7 +33,12 @@ class TrainConfig:
     pretrain_epochs: int = 1  # Algorithm 1, line 2: epochs without the shield (buffer variants)
     record_during_pretrain: bool = False  # also store recoveries in D while pre-training (see docs/benchmarks.md)
     intervention_penalty: float = 0.0  # beyond the paper: subtracted from the reward the learner sees at each replaced step
+    learn_action: str = "executed"  # executed (the shield's replacement) | proposed (beyond the paper: the policy's own action)
     torch_threads: int = 1
+
+    def validate(self):
+        if self.learn_action not in LEARN_ACTIONS:
+            raise ValueError(f"learn_action must be one of {', '.join(LEARN_ACTIONS)}, got {self.learn_action!r}")
 
 
 @dataclass(frozen=True)
@@ -104,7 +112,10 @@ def _build(cls, values: dict, where: str):
         if isinstance(value, (int, float)) and not isinstance(value, bool) and value < 0:
             raise ValueError(f"{where}: {f.name} must be >= 0, got {value}")
     if hasattr(config, "validate"):
-        config.validate()
+        try:
+            config.validate()
+        except ValueError as error:
+            raise ValueError(f"{where}: {error}") from None
     return config
 
 

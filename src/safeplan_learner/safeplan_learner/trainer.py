@@ -14,7 +14,11 @@ Training on the executed action: the policy trains on the action that was execut
 under the current policy at collection time, so the PPO ratio starts at 1 for it.
 Beyond the paper, ``train.intervention_penalty`` (0 by default) is subtracted from the
 reward the learner sees at every replaced step, so leaning on the shield costs something;
-the reported returns are always the task's own.
+the reported returns are always the task's own. With ``train.learn_action: proposed``
+(beyond the paper) the policy trains on its own proposal instead: the shield then counts
+as part of the environment, the sample is exactly on-policy, and a proposal that gets
+replaced earns the replacement's outcome (minus the penalty), as in shielding with
+punishment (Alshiekh et al., 2018).
 """
 from __future__ import annotations
 
@@ -151,11 +155,12 @@ class Trainer:
                 costs[k] = costs_next
             self.danger.step(costs_before, replaced_now, step_costs, np.logical_or(terminated, truncated))
             if self.ac is not None:
+                learned = executed if self.run.train.learn_action == "executed" else proposed
                 replaced = np.flatnonzero(np.any((executed != proposed).reshape(n, -1), axis=1))
-                if replaced.size:  # behaviour log-prob of the executed action, under the current policy
+                if replaced.size and learned is executed:  # behaviour log-prob of the executed action, under the current policy
                     logp[replaced] = self.ac.evaluate(obs[replaced], executed[replaced])[0]
                 learner_rewards = rewards - self.run.train.intervention_penalty * replaced_now  # 0 by default
-                self.rollout.add(obs, executed, logp, learner_rewards, step_costs, v, vc, terminated, truncated)
+                self.rollout.add(obs, learned, logp, learner_rewards, step_costs, v, vc, terminated, truncated)
                 for k, final in final_obs.items():
                     if truncated[k]:
                         _, fv, fvc = self.ac.evaluate(final[None, :], executed[k:k + 1])
