@@ -1,5 +1,6 @@
 # Sourced by scripts/run.sh and scripts/test.sh: create or reuse .venv, install
-# everything pinned in requirements.txt plus the three packages (editable), and
+# everything pinned in requirements.txt plus the three Python packages (editable), build the
+# message package safeplan_interfaces into it, and
 # keep DDS on this machine. Reinstalls only when requirements or setup files change.
 set -euo pipefail
 REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -25,6 +26,7 @@ if [ "$(cat "$STAMP" 2>/dev/null)" != "$WANT" ]; then
   echo "$WANT" > "$STAMP"
   echo "safeplan: install done"
 fi
+source "$REPO/scripts/build_interfaces.sh"
 export PATH="$VENV/bin:$PATH"
 # DDS stays on loopback. Multi-host use is an explicit opt-in: set SAFEPLAN_DDS_RANGE=SUBNET.
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${SAFEPLAN_DDS_RANGE:-LOCALHOST}"

@@ -1,4 +1,5 @@
-"""colcon builds the three ament_python packages, and the executables sit where `ros2 run` looks."""
+"""colcon builds the four packages (three ament_python, one ament_cmake message package), and the
+executables sit where `ros2 run` looks."""
 import os
 import shutil
 import signal
@@ -20,7 +21,8 @@ def workspace(tmp_path_factory):
     result = subprocess.run(
         [COLCON, "--log-base", str(root / "log"), "build", "--base-paths", str(REPO / "src"),
          "--build-base", str(root / "build"), "--install-base", str(root / "install")],
-        cwd=root, capture_output=True, text=True, timeout=300)
+        cwd=root, capture_output=True, text=True, timeout=600,
+        env={**os.environ, "AMENT_PREFIX_PATH": sys.prefix})  # the ROS wheels' prefix, as setup_env.sh builds with
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     return root / "install"
 
@@ -60,9 +62,11 @@ def start_then_interrupt(command: list[str], env: dict, ready: str, timeout: flo
 
 def test_every_package_is_indexed_with_its_manifest(workspace):
     env = sourced_env(workspace)
-    for package in PACKAGES:
+    for package in PACKAGES + ("safeplan_interfaces",):
         prefix = ros2_run_path(env, package, "x").parents[2]
         assert (prefix / "share" / package / "package.xml").is_file()
+    assert (workspace / "safeplan_interfaces/share/safeplan_interfaces/msg/StepBatch.msg").is_file()
+    assert list(workspace.glob("safeplan_interfaces/lib/python3*/site-packages/safeplan_interfaces/msg/_step_batch.py"))
     assert (workspace / "safeplan_shield/share/safeplan_shield/config/shield.yaml").is_file()
     assert len(list((workspace / "safeplan_sim/share/safeplan_sim/config/tasks").glob("*.yaml"))) == 6
     assert list(workspace.glob("safeplan_sim/lib/python3*/site-packages/safeplan_sim/assets/point_arena.xml"))
