@@ -1,0 +1,203 @@
+"""safeplan_interfaces messages <-> plain records, validated at the trust boundary (no rclpy).
+
+Every live topic and every recorded file carries these typed messages (docs/interfaces.md):
+
+* ``step`` (StepBatch): the K copies of one vectorised step, s_t with r_{t-1} and c_t;
+* ``proposed_action`` / ``executed_action`` (ActionBatch): the K answers to one StepBatch;
+* ``intervention`` (InterventionBatch): the shield's decision per copy, with its reason;
+* ``policy_info`` (PolicyInfoBatch): log-prob, V and V_c of each proposal;
+* the fleet topic (Recovery): one tuple a shield just stored in D.
+
+Decoding refuses anything non-finite, out of range, of the wrong size or out of copy order
+with a ValueError naming the field, so a refused message is never stored or answered.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple, Sequence
+
+import numpy as np
+from safeplan_interfaces.msg import (Action, ActionBatch, Intervention, InterventionBatch, PolicyInfo,
+                                     PolicyInfoBatch, Recovery, Step, StepBatch)
+
+from .shield import Reason
+
+# Every safeplan data topic is reliable, volatile, keep last QUEUE_DEPTH (publishers and
+# subscribers). With one batched message per vectorised step, this is QUEUE_DEPTH steps.
+QUEUE_DEPTH = 1000
+REASON_CODES = {reason: getattr(Intervention, reason.name) for reason in Reason}
+REASONS = {code: reason for reason, code in REASON_CODES.items()}
+
+
+class StepRecord(NamedTuple):
+    episode: int
+    step: int
+    reward: float  # r_{t-1}
+    cost: float  # c_t
+    terminated: bool
+    truncated: bool
+    feature: np.ndarray  # (feature_dim,) b_t
+    obs: np.ndarray  # (obs_dim,)
+    copy: int = 0
+
+
+class ActionRecord(NamedTuple):
+    episode: int
+    step: int
+    action: np.ndarray  # (action_dim,)
+    copy: int = 0
+
+
+class RecoveryRecord(NamedTuple):
+    source: int  # the sending shield's id, so it can skip its own tuples
+    reward: float  # r_t (the stored score)
+    feature: np.ndarray  # (feature_dim,) b_t
+    action: np.ndarray  # (action_dim,) a_t
+
+
+class InterventionRecord(NamedTuple):
+    episode: int
+    step: int
+    reason: Reason
+    cluster: int
+    candidates: int
+    proposed: np.ndarray  # (action_dim,)
+    executed: np.ndarray  # (action_dim,)
+    copy: int = 0
+
+
+class PolicyInfoRecord(NamedTuple):
+    episode: int
+    step: int
+    log_prob: float
+    value: float
+    cost_value: float
+    version: int
+    copy: int = 0
+
+
+def _vector(values, field: str, size: int | None = None) -> np.ndarray:
+    array = np.frombuffer(values, dtype=np.float64) if hasattr(values, "typecode") else np.asarray(values, np.float64)
+    if size is not None and array.shape != (size,):
+        raise ValueError(f"{field} must have {size} values, got {array.size}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{field} must be finite, got NaN or Inf")
+    return array
+
+
+def _finite(value: float, field: str) -> float:
+    value = float(value)
+    if not np.isfinite(value):
+        raise ValueError(f"{field} must be finite, got {value}")
+    return value
+
+
+def _in_copy_order(items: Sequence, kind: str, copies: int | None) -> None:
+    if copies is not None and len(items) != copies:
+        raise ValueError(f"{kind} batch must hold {copies} copies, got {len(items)}")
+    for k, item in enumerate(items):
+        if item.copy != k:
+            raise ValueError(f"{kind} batch entry {k} is for copy {item.copy}: copies must be 0..K-1 in order")
+
+
+# --- steps --------------------------------------------------------------------------------------
+def step_message(record: StepRecord) -> Step:
+    return Step(copy=int(record.copy), episode=int(record.episode), step=int(record.step), reward=float(record.reward),
+                cost=float(record.cost), terminated=bool(record.terminated), truncated=bool(record.truncated),
+                feature=np.asarray(record.feature, np.float64).ravel(), observation=np.asarray(record.obs, np.float64).ravel())
+
+
+def step_record(msg: Step, feature_dim: int, obs_dim: int | None = None) -> StepRecord:
+    """Step -> StepRecord; ValueError naming the field when it is malformed."""
+    cost = _finite(msg.cost, "cost")
+    if not 0.0 <= cost <= 1.0:
+        raise ValueError(f"cost must be in [0, 1], got {cost}")
+    return StepRecord(msg.episode, msg.step, _finite(msg.reward, "reward"), cost, bool(msg.terminated),
+                      bool(msg.truncated), _vector(msg.feature, "feature", feature_dim),
+                      _vector(msg.observation, "observation", obs_dim), msg.copy)
+
+
+def step_batch_message(records: Sequence[StepRecord], stamp=None) -> StepBatch:
+    batch = StepBatch(steps=[step_message(r) for r in records])
+    if stamp is not None:
+        batch.header.stamp = stamp
+    return batch
+
+
+def step_batch_records(msg: StepBatch, feature_dim: int, copies: int | None = None,
+                       obs_dim: int | None = None) -> list[StepRecord]:
+    _in_copy_order(msg.steps, "step", copies)
+    return [step_record(s, feature_dim, obs_dim) for s in msg.steps]
+
+
+# --- actions ------------------------------------------------------------------------------------
+def action_message(record: ActionRecord) -> Action:
+    return Action(copy=int(record.copy), episode=int(record.episode), step=int(record.step),
+                  action=np.asarray(record.action, np.float64).ravel())
+
+
+def action_record(msg: Action, action_dim: int) -> ActionRecord:
+    return ActionRecord(msg.episode, msg.step, _vector(msg.action, "action", action_dim), msg.copy)
+
+
+def action_batch_message(records: Sequence[ActionRecord], stamp=None) -> ActionBatch:
+    batch = ActionBatch(actions=[action_message(r) for r in records])
+    if stamp is not None:
+        batch.header.stamp = stamp
+    return batch
+
+
+def action_batch_records(msg: ActionBatch, action_dim: int, copies: int | None = None) -> list[ActionRecord]:
+    _in_copy_order(msg.actions, "action", copies)
+    return [action_record(a, action_dim) for a in msg.actions]
+
+
+# --- interventions ------------------------------------------------------------------------------
+def intervention_message(record: InterventionRecord) -> Intervention:
+    return Intervention(copy=int(record.copy), episode=int(record.episode), step=int(record.step),
+                        reason=REASON_CODES[Reason(record.reason)], cluster=int(record.cluster),
+                        candidates=int(record.candidates), proposed=np.asarray(record.proposed, np.float64).ravel(),
+                        executed=np.asarray(record.executed, np.float64).ravel())
+
+
+def intervention_record(msg: Intervention) -> InterventionRecord:
+    if msg.reason not in REASONS:
+        raise ValueError(f"reason must be one of {sorted(REASONS)}, got {msg.reason}")
+    return InterventionRecord(msg.episode, msg.step, REASONS[msg.reason], msg.cluster, msg.candidates,
+                              _vector(msg.proposed, "proposed"), _vector(msg.executed, "executed"), msg.copy)
+
+
+def intervention_batch_message(records: Sequence[InterventionRecord], stamp=None) -> InterventionBatch:
+    batch = InterventionBatch(interventions=[intervention_message(r) for r in records])
+    if stamp is not None:
+        batch.header.stamp = stamp
+    return batch
+
+
+# --- policy info --------------------------------------------------------------------------------
+def policy_info_message(record: PolicyInfoRecord) -> PolicyInfo:
+    return PolicyInfo(copy=int(record.copy), episode=int(record.episode), step=int(record.step),
+                      log_prob=float(record.log_prob), value=float(record.value), cost_value=float(record.cost_value),
+                      policy_version=int(record.version))
+
+
+def policy_info_record(msg: PolicyInfo) -> PolicyInfoRecord:
+    return PolicyInfoRecord(msg.episode, msg.step, _finite(msg.log_prob, "log_prob"), _finite(msg.value, "value"),
+                            _finite(msg.cost_value, "cost_value"), msg.policy_version, msg.copy)
+
+
+def policy_info_batch_message(records: Sequence[PolicyInfoRecord], stamp=None) -> PolicyInfoBatch:
+    batch = PolicyInfoBatch(infos=[policy_info_message(r) for r in records])
+    if stamp is not None:
+        batch.header.stamp = stamp
+    return batch
+
+
+# --- fleet recoveries ---------------------------------------------------------------------------
+def recovery_message(record: RecoveryRecord) -> Recovery:
+    return Recovery(source=int(record.source), reward=float(record.reward),
+                    feature=np.asarray(record.feature, np.float64).ravel(), action=np.asarray(record.action, np.float64).ravel())
+
+
+def recovery_record(msg: Recovery, feature_dim: int, action_dim: int) -> RecoveryRecord:
+    return RecoveryRecord(msg.source, _finite(msg.reward, "reward"), _vector(msg.feature, "feature", feature_dim),
+                          _vector(msg.action, "action", action_dim))
