@@ -1,8 +1,10 @@
 # Parameters of the shield node (ros2 run safeplan_shield shield_node --ros-args --params-file ...).
 # Defaults mirror safeplan_shield.shield.ShieldConfig; docs/interfaces.md explains each.
-shield_node:
+# "/**" matches the node in any namespace (e.g. /robot0/shield_node); a "shield_node:" key
+# would only match the node at the root namespace and be silently ignored under /robot0.
+/**:
   ros__parameters:
-    danger_threshold: 0.5     # c_hat
+    danger_threshold: 0.5     # c_hat, (0, 1]
     cluster_rule: sqrt        # sqrt | pow_1_10 | cbrt | pow_8_10 | brute_force
     action_bins: 10
     refit_rows: 256
@@ -21,3 +23,7 @@ shield_node:
     action_high: [1.0]
     buffer_path: ""
     save_every_episodes: 10
+    copies: 1                 # interleaved task copies K on the step topic (the sim node's copies)
+    fleet_topic: ""           # e.g. /fleet/recoveries to share recoveries with other shields ("" = off)
+    diagnostics_period: 1.0   # seconds between /diagnostics reports (0 = off)
+    hardware_id: ""           # "" = the node's namespace (robot0), or "safeplan" at the root

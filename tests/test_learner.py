@@ -87,10 +87,16 @@ def test_learner_node_rejects_bad_parameters_and_keeps_the_old_value(tmp_path):
     try:
         node = LearnerNode(context=context, parameter_overrides=[Parameter("out", value=str(tmp_path / "learner")),
                                                                  Parameter("episode_folders", value=[str(tmp_path)])])
-        for name, value, reason in (("poll_period", -1.0, "poll_period must be a float > 0"), ("algo", "ppo", "read-only")):
+        for name, value, reason in (("poll_period", -1.0, "Parameter poll_period out of range Min: 0.0, Max: inf"),
+                                    ("poll_period", 0.0, "poll_period must be a float > 0"), ("algo", "ppo", "read-only")):
             result = node.set_parameters([Parameter(name, value=value)])[0]
             assert not result.successful and reason in result.reason
         assert node.get_parameter("poll_period").value == 0.2
+        ranges = node.describe_parameters(["poll_period", "steps_per_epoch", "total_steps"])
+        poll = ranges[0].floating_point_range[0]
+        assert (poll.from_value, poll.to_value) == (0.0, float("inf"))
+        assert [(d.integer_range[0].from_value, d.integer_range[0].to_value) for d in ranges[1:]] == [(1, 2**63 - 1),
+                                                                                                   (0, 2**63 - 1)]
         assert (tmp_path / "learner/checkpoints/epoch_0000.pt").is_file()  # the initial weights, for the policy nodes
         node.destroy_node()
     finally:

@@ -1,8 +1,9 @@
 import numpy as np
 
 from safeplan_shield import DiscreteActions, SafetyShield, ShieldConfig
-from safeplan_shield.session import ShieldSession
-from safeplan_shield.wire import ActionRecord, StepRecord, pack_action, pack_step, unpack_action, unpack_step
+from safeplan_shield.session import DROP_CAUSES, ShieldSession
+from safeplan_shield.wire import (ActionRecord, RecoveryRecord, StepRecord, pack_action, pack_recovery, pack_step,
+                                  unpack_action, unpack_step)
 
 
 def step(episode, index, cost, reward=0.0, feature=(0.0, 0.0), terminated=False, truncated=False):
@@ -15,6 +16,11 @@ def act(episode, index, action):
 
 def new_session():
     return ShieldSession(SafetyShield(2, DiscreteActions(3)))
+
+
+def drops(malformed_step=0, malformed_action=0, stale_action=0, duplicate_action=0, rejected_fleet=0):
+    return {"malformed_step": malformed_step, "malformed_action": malformed_action, "stale_action": stale_action,
+            "duplicate_action": duplicate_action, "rejected_fleet": rejected_fleet}
 
 
 def test_a_recovery_is_stored_with_the_next_steps_reward():
@@ -35,11 +41,11 @@ def test_stale_duplicate_and_malformed_actions_are_dropped_and_counted():
     assert session.on_action(act(0, 0, 7)) is None  # outside Discrete(3)
     assert session.on_action(act(0, 0, 1)) is not None
     assert session.on_action(act(0, 0, 0)) is None  # second answer to the same step
-    assert session.dropped == {"stale": 0, "duplicate": 1, "malformed": 1} and set(session.early) == {(0, 1), (1, 0)}
+    assert session.dropped == drops(duplicate_action=1, malformed_action=1) and set(session.early) == {(0, 1), (1, 0)}
     session.on_step(step(0, 1, cost=0.9))
     assert session.take_early_action().step == 1
     assert session.on_action(act(0, 0, 1)) is None  # an older step: stale
-    assert session.dropped == {"stale": 1, "duplicate": 1, "malformed": 1}
+    assert session.dropped == drops(stale_action=1, duplicate_action=1, malformed_action=1)
 
 
 def test_episode_end_rebuilds_and_the_final_step_takes_no_action():
@@ -84,7 +90,7 @@ def test_an_action_that_overtakes_its_step_is_held_and_answered_when_the_step_ar
     assert executed.action_row.tolist() == [2.0] and executed.proposed.tolist() == [2.0]
     assert session.on_action(act(0, 1, 1)) is None  # ahead again: held
     session.on_step(step(0, 1, cost=0.1))
-    assert session.take_early_action().step == 1 and session.dropped == {"stale": 0, "duplicate": 0, "malformed": 0}
+    assert session.take_early_action().step == 1 and session.dropped == drops()
 
 
 def test_held_actions_are_bounded_and_outdated_ones_count_as_stale():
@@ -92,10 +98,10 @@ def test_held_actions_are_bounded_and_outdated_ones_count_as_stale():
     session.on_step(step(0, 0, cost=0.1))
     for index in range(1, 1 + session.MAX_EARLY + 3):
         session.on_action(act(0, index, 1))
-    assert len(session.early) == session.MAX_EARLY and session.dropped["stale"] == 3
+    assert len(session.early) == session.MAX_EARLY and session.dropped["stale_action"] == 3
     session.on_step(step(1, 0, cost=0.1))  # a new episode: every held action of episode 0 is outdated
     assert session.take_early_action() is None and not session.early
-    assert session.dropped["stale"] == 3 + session.MAX_EARLY
+    assert session.dropped["stale_action"] == 3 + session.MAX_EARLY
 
 
 def test_interleaved_copies_are_paired_per_stream():
@@ -110,7 +116,7 @@ def test_interleaved_copies_are_paired_per_stream():
     recovery = session.last_recovery
     assert recovery.feature.tolist() == [1.0, 0.0] and recovery.action.tolist() == [2.0] and recovery.reward == 2.5
     session.on_step(step(3, 0, cost=0.1))  # copy 1 moved on to episode 3: episode 1 was cut off
-    assert session.episodes_finished == 1 and session.dropped == {"stale": 0, "duplicate": 0, "malformed": 0}
+    assert session.episodes_finished == 1 and session.dropped == drops()
 
 
 def test_shared_recoveries_enter_the_buffer_and_bad_ones_are_refused():
@@ -168,3 +174,58 @@ def test_flush_ends_every_stream_and_asks_for_a_rebuild():
     session.flush()  # shutdown: the episode in progress is cut off
     assert [r.reward for r in session.last_stored] == [4.0] and session.rebuild_if_pending()
     assert shield.n_clusters == 1
+
+
+def test_raw_inputs_are_counted_by_cause_and_reported():
+    session = new_session()
+    assert tuple(session.dropped) == DROP_CAUSES
+    assert session.report() == (False, "ok", {
+        "decisions": 0, "interventions": 0, "released": 0, "buffer_size": 0, "episodes": 0, "held_actions": 0,
+        "fleet_received": 0, **{f"dropped_{cause}": 0 for cause in DROP_CAUSES}})
+    assert not session.on_step_data(pack_step(step(0, 0, cost=0.9, feature=(1.0, 0.0))))
+    for bad in ([0.0, 1.0], [0.5, 0, 0, 0, 0, 0, 0, 0]):  # too short; a fractional episode id
+        try:
+            session.on_step_data(bad)
+        except ValueError:
+            continue
+        raise AssertionError(f"{bad} was accepted")
+    assert session.on_action_data([0, 0]) is None and session.on_action_data([0, 0, 9]) is None
+    assert session.on_action_data([0, 0, float("nan")]) is None
+    assert session.on_action_data(pack_action(act(0, 0, 2))).action_row.tolist() == [2.0]
+    assert session.on_action_data(pack_action(act(0, 0, 1))) is None  # duplicate
+    assert session.on_action_data(pack_action(act(0, 5, 1))) is None  # ahead: held, not dropped
+    assert session.on_step_data(pack_step(step(0, 1, cost=0.1, reward=2.0, terminated=True)))  # recovery, episode end
+    assert session.on_action_data(pack_action(act(0, 0, 1))) is None  # stale
+    own, other = RecoveryRecord(7, 1.0, np.zeros(2), np.array([1.0])), RecoveryRecord(8, 1.5, np.ones(2), np.array([0.0]))
+    assert not session.on_fleet_data(pack_recovery(own), own_source=7)  # ours: skipped, not counted
+    assert session.on_fleet_data(pack_recovery(other), own_source=7)
+    try:
+        session.on_fleet_data([8.0, 1.0, 0.0], own_source=7)
+    except ValueError:
+        pass
+    else:
+        raise AssertionError("a short fleet tuple was accepted")
+    assert session.dropped == drops(malformed_step=2, malformed_action=3, stale_action=1, duplicate_action=1,
+                                    rejected_fleet=1)
+    warn, message, counts = session.report()
+    assert warn and message == ("8 input(s) dropped since the last report (in all: malformed_step 2, malformed_action 3, "
+                                "stale_action 1, duplicate_action 1, rejected_fleet 1)")
+    assert counts == {"decisions": 1, "interventions": 0, "released": 0, "buffer_size": 2, "episodes": 1,
+                      "held_actions": 1, "fleet_received": 1, "dropped_malformed_step": 2, "dropped_malformed_action": 3,
+                      "dropped_stale_action": 1, "dropped_duplicate_action": 1, "dropped_rejected_fleet": 1}
+    assert session.report()[:2] == (False, "ok")  # nothing new since
+    session.on_step_data(pack_step(step(1, 0, cost=0.1)))
+    assert session.take_early_action() is None  # the held (0, 5) belongs to an episode that is over: stale
+    assert session.report()[:2] == (True, "1 input(s) dropped since the last report (in all: malformed_step 2, "
+                                          "malformed_action 3, stale_action 2, duplicate_action 1, rejected_fleet 1)")
+
+
+def test_interventions_count_replacements_only():
+    session = new_session()
+    session.on_step(step(0, 0, cost=0.9))
+    session.on_action(act(0, 0, 2))
+    session.on_step(step(0, 1, cost=0.1, reward=1.0, terminated=True))
+    session.on_step(step(1, 0, cost=0.9))
+    assert session.on_action(act(1, 0, 0)).decision.reason.value == "replaced"
+    counts = session.report()[2]
+    assert (counts["decisions"], counts["interventions"], counts["released"], counts["episodes"]) == (2, 1, 0, 1)

@@ -1,15 +1,21 @@
 """The shield node over rclpy, in-process (DDS on localhost, per-run domain: see conftest)."""
 import json
+import math
+import re
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 rclpy = pytest.importorskip("rclpy")
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from std_msgs.msg import Float64MultiArray, String  # noqa: E402
 
+from safeplan_shield.node_util import diagnostic_array  # noqa: E402
 from safeplan_shield.shield_node import ShieldNode  # noqa: E402
 from safeplan_shield.wire import StepRecord, pack_step  # noqa: E402
 
@@ -25,9 +31,9 @@ def ros_context():
 class Harness:
     """A peer node that plays sim and policy, plus an executor spinning both."""
 
-    def __init__(self, context, shield):
+    def __init__(self, context, shield, namespace=None):
         self.shield = shield
-        self.peer = rclpy.create_node("peer", context=context)
+        self.peer = rclpy.create_node("peer", context=context, namespace=namespace)
         self.executor = SingleThreadedExecutor(context=context)
         self.executor.add_node(shield)
         self.executor.add_node(self.peer)
@@ -93,7 +99,8 @@ def test_malformed_and_stale_actions_never_reach_the_output(ros_context):
         harness.send_action([0, 0, 1])
         harness.spin_until(lambda: harness.executed)
         assert harness.executed == [[0.0, 0.0, 1.0]]
-        assert harness.shield.session.dropped == {"stale": 0, "duplicate": 0, "malformed": 4}
+        assert harness.shield.session.dropped == {"malformed_step": 0, "malformed_action": 4, "stale_action": 0,
+                                                  "duplicate_action": 0, "rejected_fleet": 0}
         assert set(harness.shield.session.early) == {(0, 3)}  # a future step's action is held, never applied
     finally:
         harness.close()
@@ -102,27 +109,30 @@ def test_malformed_and_stale_actions_never_reach_the_output(ros_context):
 def test_bad_parameter_values_are_rejected_and_the_old_value_kept(ros_context):
     node = make_node(ros_context)
     try:
-        for name, value, reason in (("danger_threshold", 1.5, "danger_threshold must be in"),
-                                    ("save_every_episodes", -1, "save_every_episodes"),
+        for name, value, reason in (("danger_threshold", 1.5, "Parameter danger_threshold out of range"),  # rclpy's range
+                                    ("danger_threshold", 0.0, "danger_threshold must be in (0, 1]"),  # the open end
+                                    ("save_every_episodes", -1, "Parameter save_every_episodes out of range"),
                                     ("cluster_rule", "sqrt", "read-only")):
             result = node.set_parameters([Parameter(name, value=value)])[0]
             assert not result.successful and reason in result.reason
         assert node.get_parameter("danger_threshold").value == 0.5
         assert node.set_parameters([Parameter("danger_threshold", value=0.7)])[0].successful
         assert node.shield.config.danger_threshold == 0.7
+        assert node.set_parameters([Parameter("save_every_episodes", value=5)])[0].successful  # a run-time parameter
+        assert node.get_parameter("save_every_episodes").value == 5
     finally:
         node.destroy_node()
 
 
 @pytest.mark.parametrize("name, value, reason", [
     ("match_tolerance", 0.0, "match_tolerance must be a finite number in (0, 1]"),
-    ("match_tolerance", 1.5, "match_tolerance must be a finite number in (0, 1]"),
+    ("match_tolerance", 1.5, "Parameter match_tolerance out of range Min: 0.0, Max: 1.0, value: 1.5"),
     ("match_tolerance", float("nan"), "match_tolerance"),
     ("action_match", "nearest", "action_match must be one of grid, distance"),
-    ("release_after", -1, "release_after must be an integer >= 0"),
+    ("release_after", -1, "Parameter release_after out of range. Min: 0"),
     ("release_after", 2.0, "Wrong parameter type"),
     ("release_prob", 1.0, "release_prob must be a finite number in [0, 1)"),
-    ("release_prob", -0.5, "release_prob must be a finite number in [0, 1)"),
+    ("release_prob", -0.5, "Parameter release_prob out of range Min: 0.0, Max: 1.0, value: -0.5"),
     ("rank_horizon", 3, "read-only")])
 def test_bad_values_of_the_new_parameters_are_rejected(ros_context, name, value, reason):
     node = make_node(ros_context)
@@ -195,16 +205,171 @@ def test_two_shields_share_their_recoveries_on_the_fleet_topic(ros_context):
         harness.send_action([0, 0, 2])
         harness.spin_until(lambda: harness.executed)
         harness.send_step(0, 1, cost=0.1, reward=1.5)  # a recovery: stored in A, published to the fleet
-        harness.spin_until(lambda: b.fleet_received == 1)
+        harness.spin_until(lambda: b.session.fleet_received == 1)
         stored = b.shield.buffer.view()
         assert stored.actions.tolist() == [[2.0]] and stored.rewards.tolist() == [1.5] and len(a.shield.buffer) == 1
-        assert a.fleet_received == 0  # A skipped its own tuple
+        assert a.session.fleet_received == 0  # A skipped its own tuple
         bad = harness.peer.create_publisher(Float64MultiArray, "/fleet/recoveries", 10)
         harness.spin_until(lambda: bad.get_subscription_count() == 2)
         bad.publish(Float64MultiArray(data=[1.0, 0.0, 0.0]))  # too short for feature_dim 2 + 1 action
-        harness.spin_until(lambda: b.fleet_rejected == 1)
+        harness.spin_until(lambda: b.session.dropped["rejected_fleet"] == 1)
         assert len(b.shield.buffer) == 1
     finally:
         harness.executor.remove_node(b)
         b.destroy_node()
         harness.close()
+
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIELD_YAML = ROOT / "config" / "shield.yaml"
+
+
+def node_from_args(args):
+    """A shield node in a context initialised from command-line args, as ``shield_node --ros-args ...`` gets."""
+    context = rclpy.Context()
+    rclpy.init(args=["shield_node", "--ros-args", *args], context=context)
+    return context, ShieldNode(context=context)
+
+
+def declared(node):
+    """The node's own parameters (not rclpy's use_sim_time, start_type_description_service)."""
+    return set(node.list_parameters([], 0).names) - {"use_sim_time", "start_type_description_service"}
+
+
+def test_shield_yaml_applies_under_a_namespace(tmp_path):
+    """The /** key reaches /robot0/shield_node: every value of the file, and a non-default threshold."""
+    data = yaml.safe_load(SHIELD_YAML.read_text())
+    assert list(data) == ["/**"] and list(data["/**"]) == ["ros__parameters"]
+    values = data["/**"]["ros__parameters"]
+    context, node = node_from_args(["-r", "__ns:=/robot0", "--params-file", str(SHIELD_YAML)])
+    try:
+        assert node.get_fully_qualified_name() == "/robot0/shield_node"
+        assert {name: node.get_parameter(name).value for name in values} == values
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    values.update(danger_threshold=0.8, feature_dim=2)
+    changed = tmp_path / "shield.yaml"
+    changed.write_text(yaml.safe_dump(data))
+    context, node = node_from_args(["-r", "__ns:=/robot0", "--params-file", str(changed)])
+    try:
+        assert node.get_parameter("danger_threshold").value == 0.8 and node.shield.config.danger_threshold == 0.8
+        assert node.shield.feature_dim == 2
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def test_a_node_name_key_would_be_ignored_under_a_namespace(tmp_path):
+    """Why the file uses /**: the old ``shield_node:`` key does not match /robot0/shield_node."""
+    old = tmp_path / "old.yaml"
+    old.write_text(yaml.safe_dump({"shield_node": {"ros__parameters": {"danger_threshold": 0.8}}}))
+    context, node = node_from_args(["-r", "__ns:=/robot0", "--params-file", str(old)])
+    try:
+        assert node.get_parameter("danger_threshold").value == 0.5
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def test_shield_yaml_and_the_docs_list_every_declared_parameter(ros_context):
+    node = make_node(ros_context)
+    try:
+        names = declared(node)
+    finally:
+        node.destroy_node()
+    assert set(yaml.safe_load(SHIELD_YAML.read_text())["/**"]["ros__parameters"]) == names
+    docs = (ROOT / "docs" / "interfaces.md").read_text()
+    table = docs.split("## shield_node")[1].split("### Parameters")[1].split("\n## ")[0]
+    rows = re.findall(r"^\| ([a-z_, ]+) \| (?:double|int|string|double\[\])", table, re.M)
+    assert {name for row in rows for name in row.split(", ")} == names
+
+
+def test_descriptors_carry_the_validated_ranges(ros_context):
+    node = make_node(ros_context)
+    try:
+        def floats(name):
+            r = node.describe_parameter(name).floating_point_range
+            return [(x.from_value, x.to_value, x.step) for x in r]
+
+        def ints(name):
+            r = node.describe_parameter(name).integer_range
+            return [(x.from_value, x.to_value, x.step) for x in r]
+
+        assert floats("danger_threshold") == [(0.0, 1.0, 0.0)] and floats("match_tolerance") == [(0.0, 1.0, 0.0)]
+        assert floats("release_prob") == [(0.0, 1.0, 0.0)] and floats("diagnostics_period") == [(0.0, math.inf, 0.0)]
+        assert node.describe_parameter("danger_threshold").additional_constraints == "(0, 1]: 0 is refused"
+        assert node.describe_parameter("release_prob").additional_constraints == "[0, 1): 1 is refused"
+        for name in ("action_bins", "refit_rows", "refresh_rows", "max_iter", "rank_horizon", "feature_dim", "n_actions",
+                     "copies"):
+            assert ints(name) == [(1, 2**63 - 1, 0)], name
+        assert ints("release_after") == [(0, 2**63 - 1, 0)] and ints("save_every_episodes") == [(0, 2**63 - 1, 0)]
+        assert ints("seed") == [] and floats("seed") == []
+    finally:
+        node.destroy_node()
+
+
+def test_a_start_up_value_outside_a_range_is_one_value_error(ros_context):
+    with pytest.raises(ValueError) as error:
+        make_node(ros_context, feature_dim=0)
+    assert str(error.value) == ("Invalid parameter value (0) for parameter. Reason: Parameter feature_dim out of range. "
+                                "Min: 1, Max: 9223372036854775807, value: 0: feature_dim")
+
+
+def test_diagnostics_count_every_dropped_input_by_cause(ros_context):
+    shield = ShieldNode(context=ros_context, namespace="robot0", parameter_overrides=[Parameter(k, value=v) for k, v in {
+        "feature_dim": 2, "n_actions": 3, "fleet_topic": "/fleet/recoveries", "diagnostics_period": 0.05}.items()])
+    harness = Harness(ros_context, shield, namespace="robot0")
+    reports = []
+    harness.peer.create_subscription(DiagnosticArray, "/diagnostics", reports.append, 10)
+    fleet = harness.peer.create_publisher(Float64MultiArray, "/fleet/recoveries", 10)
+    dropped = shield.session.dropped
+    try:
+        harness.spin_until(lambda: fleet.get_subscription_count() == 1 and reports)
+        harness.send_step(0, 0, cost=0.9)
+        harness.step_pub.publish(Float64MultiArray(data=[0.0, 1.0]))  # too short for a step
+        harness.spin_until(lambda: dropped["malformed_step"] == 1)
+        harness.send_action([0, 0])  # too short
+        harness.send_action([0, 0, 7])  # outside Discrete(3)
+        harness.spin_until(lambda: dropped["malformed_action"] == 2)
+        harness.send_action([0, 0, 1])
+        harness.send_action([0, 0, 2])  # a second answer to step 0
+        harness.spin_until(lambda: dropped["duplicate_action"] == 1)
+        harness.send_step(0, 1, cost=0.1, reward=1.0)  # a recovery: D holds 1
+        harness.send_action([0, 0, 1])  # step 0 is over
+        harness.spin_until(lambda: dropped["stale_action"] == 1)
+        fleet.publish(Float64MultiArray(data=[1.0, 0.0, 0.0]))  # too short for feature_dim 2 + 1 action
+        harness.spin_until(lambda: dropped["rejected_fleet"] == 1)
+
+        def final():  # the first report that counts the last drop
+            return next((i for i, r in enumerate(reports) if ("dropped_rejected_fleet", "1") in
+                         {(kv.key, kv.value) for kv in r.status[0].values}), None)
+
+        harness.spin_until(lambda: final() is not None and len(reports) > final() + 1)  # and the report after it
+    finally:
+        harness.close()
+    counts = [{kv.key: kv.value for kv in r.status[0].values} for r in reports]
+    final = final()
+    assert counts[final] == {"decisions": "1", "interventions": "0", "released": "0", "buffer_size": "1", "episodes": "0",
+                             "held_actions": "0", "fleet_received": "0", "dropped_malformed_step": "1",
+                             "dropped_malformed_action": "2", "dropped_stale_action": "1", "dropped_duplicate_action": "1",
+                             "dropped_rejected_fleet": "1"}
+    status = reports[final].status[0]
+    assert (status.name, status.hardware_id, status.level) == ("/robot0/shield_node: shield", "robot0", DiagnosticStatus.WARN)
+    assert status.message.endswith("(in all: malformed_step 1, malformed_action 2, stale_action 1, duplicate_action 1, "
+                                   "rejected_fleet 1)")
+    quiet = reports[final + 1].status[0]
+    assert (quiet.level, quiet.message) == (DiagnosticStatus.OK, "ok")
+    assert abs(reports[final].header.stamp.sec - time.time()) < 60  # stamped with the node's (system) clock
+    assert reports[0].status[0].level == DiagnosticStatus.OK
+
+
+def test_hardware_id_parameter_names_the_diagnostics_hardware(ros_context):
+    node = make_node(ros_context, hardware_id="base_1", diagnostics_period=0.0)  # 0: no timer
+    try:
+        array = diagnostic_array(node, "x", False, "ok", {})
+        assert array.status[0].hardware_id == "base_1"
+        assert node.set_parameters([Parameter("hardware_id", value="")])[0].successful
+        assert diagnostic_array(node, "x", False, "ok", {}).status[0].hardware_id == "safeplan"  # root namespace
+    finally:
+        node.destroy_node()

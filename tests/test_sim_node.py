@@ -4,7 +4,7 @@ import time
 import pytest
 
 rclpy = pytest.importorskip("rclpy")
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from std_msgs.msg import Float64MultiArray  # noqa: E402
@@ -76,16 +76,36 @@ def test_a_missing_action_gets_the_safe_default_and_a_diagnostic(graph):
     peer.create_publisher(Float64MultiArray, "executed_action", 10)  # an action source that never answers
     spin_until(lambda: len(steps) >= 3 and diagnostics)
     assert node.sim.defaults_applied >= 2
-    assert diagnostics[0].status[0].name == "sim_node: safe default action"
+    status = diagnostics[0].status[0]
+    assert (status.name, status.hardware_id, status.level) == ("/sim_node: safe default action", "safeplan", DiagnosticStatus.WARN)
+    assert [kv.key for kv in status.values] == ["defaults_applied", "dropped_stale", "dropped_malformed"]
+    assert abs(diagnostics[0].header.stamp.sec - time.time()) < 60  # stamped with the node's (system) clock
 
 
 def test_bad_action_timeout_is_rejected_and_the_old_value_kept(graph):
     context, add, _ = graph
     node = add(sim(context, task="goal_nav"))
     result = node.set_parameters([Parameter("action_timeout", value=-1.0)])[0]
-    assert not result.successful and "action_timeout must be a float > 0" in result.reason
+    assert not result.successful and "Parameter action_timeout out of range Min: 0.0, Max: inf" in result.reason
     assert node.get_parameter("action_timeout").value == 0.5
     assert not node.set_parameters([Parameter("task", value="pen")])[0].successful  # read-only
+    result = node.set_parameters([Parameter("action_timeout", value=0.0)])[0]  # the open end of [0, inf]
+    assert not result.successful and "action_timeout must be a float > 0" in result.reason
+
+
+def test_sim_descriptors_carry_their_ranges_and_bad_start_up_values_stop_it(graph):
+    import math
+    context, add, _ = graph
+    node = add(sim(context, task="goal_nav", hardware_id="base_1"))
+    ranges = {name: [(r.from_value, r.to_value) for r in (d.integer_range or d.floating_point_range)]
+              for name, d in zip(node._parameters, node.describe_parameters(list(node._parameters)))}
+    assert ranges["copies"] == [(1, 2**63 - 1)] and ranges["min_subscribers"] == [(0, 2**63 - 1)]
+    assert ranges["start_delay"] == [(0.0, math.inf)] and ranges["action_timeout"] == [(0.0, math.inf)]
+    assert ranges["seed"] == [] and node.describe_parameter("action_timeout").additional_constraints == "> 0: 0 is refused"
+    for name, value, message in (("action_timeout", 0.0, "action_timeout must be a float > 0"),
+                                 ("copies", 0, "Parameter copies out of range")):
+        with pytest.raises(ValueError, match=message):
+            sim(context, task="goal_nav", **{name: value})
 
 
 def test_recorder_node_writes_one_mcap_per_episode_from_a_live_sim(graph, tmp_path):
@@ -103,3 +123,5 @@ def test_recorder_node_writes_one_mcap_per_episode_from_a_live_sim(graph, tmp_pa
     steps = [m for m in messages if m.topic == "/step"]
     assert [int(m.data.data[1]) for m in steps] == [0, 1, 2, 3, 4] and steps[-1].data.data[5] == 1.0
     assert metadata["custom_data"]["task"] == "goal_nav"
+    copies = recorder.describe_parameter("copies").integer_range[0]
+    assert (copies.from_value, copies.to_value) == (1, 2**63 - 1)

@@ -23,5 +23,6 @@ setup(
     license="Apache-2.0",
     entry_points={"console_scripts": [
         "shield_node = safeplan_shield.shield_node:main",
+        "cmd_vel_shield = safeplan_shield.cmd_vel_node:main",
     ]},
 )

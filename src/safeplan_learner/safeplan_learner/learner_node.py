@@ -16,11 +16,12 @@ import os
 import sys
 from pathlib import Path
 
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from std_msgs.msg import String
 
 from safeplan_shield.node_main import run_node
+from safeplan_shield.node_util import declare
 
 from .algorithms import TrainConfig, resolve
 from .learner import GRAPH_ALGOS, RolloutLearner, take_epoch
@@ -34,18 +35,20 @@ LEARNER_METRICS = METRICS + ["off_policy_steps", "default_actions", "update_s"]
 class LearnerNode(Node):
     def __init__(self, **node_options):
         super().__init__("learner_node", **node_options)
-        for name, default, text in (
-                ("task", "goal_nav", "task short name or id"), ("algo", "ppo_buffer", f"one of {', '.join(GRAPH_ALGOS)}"),
-                ("seed", 0, "run seed"), ("out", "learner", "run folder: checkpoints, metrics.csv, progress.json"),
-                ("episode_folders", ["episodes"], "folders the recorders write episode files into"),
-                ("steps_per_epoch", TrainConfig.steps_per_epoch, "env steps per update (whole episodes)"),
-                ("total_steps", 0, "stop after the update reaching this many steps (0 = run until stopped)")):
-            self.declare_parameter(name, default, ParameterDescriptor(description=text, read_only=True))
-        self.declare_parameter("poll_period", 0.2, ParameterDescriptor(description="seconds between folder scans"))
+        for name, default, text, limits in (
+                ("task", "goal_nav", "task short name or id", None),
+                ("algo", "ppo_buffer", f"one of {', '.join(GRAPH_ALGOS)}", None),
+                ("seed", 0, "run seed", None), ("out", "learner", "run folder: checkpoints, metrics.csv, progress.json", None),
+                ("episode_folders", ["episodes"], "folders the recorders write episode files into", None),
+                ("steps_per_epoch", TrainConfig.steps_per_epoch, "env steps per update (whole episodes)", (1, None)),
+                ("total_steps", 0, "stop after the update reaching this many steps (0 = run until stopped)", (0, None))):
+            declare(self, name, default, text, True, limits)  # the ranges refuse steps_per_epoch < 1, total_steps < 0
+        declare(self, "poll_period", 0.2, "seconds between folder scans, > 0", False, (0.0, None), "> 0: 0 is refused")
+        refused = self._on_set_parameters([self.get_parameter("poll_period")])
+        if not refused.successful:
+            raise ValueError(refused.reason)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         value = lambda name: self.get_parameter(name).value  # noqa: E731
-        if value("steps_per_epoch") < 1 or value("total_steps") < 0:
-            raise ValueError("steps_per_epoch must be >= 1 and total_steps >= 0")
         run = resolve(value("algo"), {"train.steps_per_epoch": value("steps_per_epoch"), "train.n_envs": 1})
         self.out = Path(value("out"))
         self.learner = RolloutLearner(value("task"), run, value("seed"), self.out)

@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import sys
 
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray, String
 
 from safeplan_shield.node_main import run_node
+from safeplan_shield.node_util import declare
 from safeplan_shield.wire import QUEUE_DEPTH, unpack_step
 
 from .policy_runner import PolicyRunner
@@ -29,7 +29,7 @@ class PolicyNode(Node):
         super().__init__("policy_node", **node_options)
         for name, default, text in (("task", "goal_nav", "task short name or id"), ("seed", 0, "sampling seed"),
                                     ("checkpoint", "", "checkpoint.pt to start from ('' = fresh weights)")):
-            self.declare_parameter(name, default, ParameterDescriptor(description=text, read_only=True))
+            declare(self, name, default, text, True)
         self.runner = PolicyRunner(self.get_parameter("task").value, self.get_parameter("seed").value)
         if self.get_parameter("checkpoint").value:
             self.runner.load(self.get_parameter("checkpoint").value)

@@ -13,7 +13,8 @@ from .trainer import CHECKPOINT, METRICS, METRICS_FILE, Trainer, read_metrics, w
 
 def train(task: str, algo: str, steps: int, seed: int, out, resume: bool = False, overrides: dict | None = None,
           quiet: bool = False) -> dict:
-    """Train ``algo`` on ``task`` for ``steps`` env steps; returns a summary. Raises ValueError on bad input."""
+    """Train ``algo`` on ``task`` for ``steps`` env steps, rounded up to whole epochs (one line on stderr says
+    so when it rounds); returns a summary. Raises ValueError on bad input."""
     import safeplan_sim
     task = safeplan_sim.short_name(task)
     run = resolve(algo, overrides)
@@ -30,10 +31,13 @@ def train(task: str, algo: str, steps: int, seed: int, out, resume: bool = False
     if resume:
         trainer.load()
         rows = read_metrics(out / METRICS_FILE)[:trainer.epoch]  # drop rows written after the checkpoint
-    epochs = math.ceil(steps / (trainer.steps_per_env * run.train.n_envs))
+    epoch_steps = trainer.steps_per_env * run.train.n_envs
+    epochs, planned = plan_epochs(steps, epoch_steps)
+    if planned != steps:
+        print(rounding_note(steps, epoch_steps), file=sys.stderr)
     writer = _tensorboard(out)
     interrupted = False
-    bar = tqdm(total=epochs * trainer.steps_per_env * run.train.n_envs, initial=trainer.env_steps, unit="step",
+    bar = tqdm(total=planned, initial=trainer.env_steps, unit="step",
                disable=quiet, dynamic_ncols=True, desc=f"{algo} on {task}")
     try:
         while trainer.epoch < epochs:
@@ -57,10 +61,24 @@ def train(task: str, algo: str, steps: int, seed: int, out, resume: bool = False
             writer.close()
         trainer.close()
     last = rows[-1] if rows else {}
-    return {"task": task, "algo": algo, "seed": seed, "epochs": trainer.epoch, "env_steps": trainer.env_steps,
+    return {"task": task, "algo": algo, "seed": seed, "requested_steps": steps, "planned_steps": planned,
+            "epochs": trainer.epoch, "env_steps": trainer.env_steps,
             "cumulative_failures": trainer.cumulative_failures, "final_return": last.get("return_mean"),
             "interventions": sum(int(float(r["interventions"])) for r in rows), "buffer_size": last.get("buffer_size", 0),
             "out": str(out), "interrupted": interrupted}
+
+
+def plan_epochs(steps: int, epoch_steps: int) -> tuple[int, int]:
+    """Training runs whole epochs: (epochs covering ``steps`` env steps, the env steps they take)."""
+    epochs = math.ceil(steps / epoch_steps)
+    return epochs, epochs * epoch_steps
+
+
+def rounding_note(steps: int, epoch_steps: int) -> str:
+    """The one line ``safeplan train`` prints when --steps is not a whole number of epochs."""
+    epochs, planned = plan_epochs(steps, epoch_steps)
+    return (f"safeplan train: --steps {steps} rounds up to whole epochs of {epoch_steps} env steps: "
+            f"{epochs} epoch{'s' if epochs != 1 else ''}, {planned} env steps")
 
 
 def _tensorboard(out: Path):

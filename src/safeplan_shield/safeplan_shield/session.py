@@ -7,6 +7,9 @@ One shield can serve K interleaved copies of a task (the sim node's ``copies``):
 runs episodes k, k + K, k + 2K, ..., so a record belongs to stream ``episode % K``, which is
 also the shield's stream (``decide``/``record``/``end_stream``). Every stream pairs its own
 steps and actions; all streams share one safety buffer D.
+
+Every input that is dropped is counted by cause (``dropped``, keys ``DROP_CAUSES``);
+``report()`` sums up the counts the node publishes on /diagnostics.
 """
 from __future__ import annotations
 
@@ -15,7 +18,12 @@ from typing import NamedTuple
 import numpy as np
 
 from .shield import SafetyShield, ShieldDecision
-from .wire import ActionRecord, StepRecord
+from .wire import ActionRecord, StepRecord, unpack_action, unpack_recovery, unpack_step
+
+# Why an input was dropped: a step or action vector that does not unpack (or a NaN / out-of-space
+# action), an action for an older or finished step (or pushed out of the early-action hold), a
+# second action for one step, and a fleet recovery that does not fit this shield's D.
+DROP_CAUSES = ("malformed_step", "malformed_action", "stale_action", "duplicate_action", "rejected_fleet")
 
 
 class Executed(NamedTuple):
@@ -43,7 +51,7 @@ class _Stream:
 
 
 class ShieldSession:
-    """K streams of steps. Counts every dropped input by reason in ``dropped``."""
+    """K streams of steps. Counts every dropped input by cause in ``dropped``."""
 
     MAX_EARLY_PER_STREAM = 16
 
@@ -53,7 +61,9 @@ class ShieldSession:
         self.shield, self.copies = shield, int(copies)
         self.streams = [_Stream() for _ in range(self.copies)]
         self.episodes_finished = 0
-        self.dropped = {"stale": 0, "duplicate": 0, "malformed": 0}
+        self.dropped = dict.fromkeys(DROP_CAUSES, 0)
+        self.fleet_received = 0  # recoveries of other shields stored in D
+        self._reported_drops = 0  # sum(dropped) at the last report()
         self.early: dict[tuple[int, int], ActionRecord] = {}  # actions that overtook their step record
         self.last_stored: list[Recovery] = []  # the tuples the last on_step (or flush) put in D
         self._last_stream = 0
@@ -95,6 +105,39 @@ class ShieldSession:
             return True
         return False
 
+    def on_step_data(self, data) -> bool:
+        """``on_step`` for a step vector (wire layout). A malformed one is counted as
+        ``malformed_step`` and its ValueError raised again, for the caller to log."""
+        try:
+            return self.on_step(unpack_step(data, self.shield.feature_dim))
+        except ValueError:
+            self.dropped["malformed_step"] += 1
+            raise
+
+    def on_action_data(self, data) -> Executed | None:
+        """``on_action`` for an action vector (wire layout); a malformed one is counted and dropped."""
+        try:
+            record = unpack_action(data, self.shield.action_space.dim)
+        except ValueError:
+            self.dropped["malformed_action"] += 1
+            return None
+        return self.on_action(record)
+
+    def on_fleet_data(self, data, own_source: int) -> bool:
+        """Store another shield's recovery vector (wire layout); False for one of ours (source
+        ``own_source``, already in D). A malformed one is counted as ``rejected_fleet`` and its
+        ValueError raised again."""
+        try:
+            record = unpack_recovery(data, self.shield.feature_dim, self.shield.action_space.dim)
+            if record.source == own_source:
+                return False
+            self.add_shared(record.feature, record.action, record.reward)
+        except ValueError:
+            self.dropped["rejected_fleet"] += 1
+            raise
+        self.fleet_received += 1
+        return True
+
     def on_action(self, record: ActionRecord) -> Executed | None:
         """Filter a_t for its stream's current step (lines 8-10). Returns None when dropped or held.
 
@@ -108,18 +151,18 @@ class ShieldSession:
             self.early[(record.episode, record.step)] = record
             while len(self.early) > self.MAX_EARLY:
                 self.early.pop(min(self.early))
-                self.dropped["stale"] += 1
+                self.dropped["stale_action"] += 1
             return None
         if (record.episode, record.step) != (current.episode, current.step) or current.terminated or current.truncated:
-            self.dropped["stale"] += 1
+            self.dropped["stale_action"] += 1
             return None
         if stream.executed is not None:
-            self.dropped["duplicate"] += 1
+            self.dropped["duplicate_action"] += 1
             return None
         try:
             decision = self.shield.decide(record.action, current.feature, current.cost, record.episode % self.copies)
         except ValueError:
-            self.dropped["malformed"] += 1
+            self.dropped["malformed_action"] += 1
             return None
         row = np.atleast_1d(np.asarray(decision.action, dtype=np.float64))
         stream.executed = Executed(record.episode, record.step, row, decision, np.asarray(record.action, dtype=np.float64))
@@ -131,13 +174,29 @@ class ShieldSession:
         key = (current.episode, current.step)
         for old in [k for k in self.early if k[0] % self.copies == self._last_stream and k < key]:
             del self.early[old]
-            self.dropped["stale"] += 1
+            self.dropped["stale_action"] += 1
         record = self.early.pop(key, None)
         return None if record is None else self.on_action(record)
 
     def add_shared(self, feature, action, reward) -> None:
         """Store a recovery another shield found (fleet memory); ValueError when malformed."""
         self.shield.buffer.add(feature, action, reward)
+
+    def report(self) -> tuple[bool, str, dict[str, int]]:
+        """(warn, message, counts) for a diagnostics report: warn when inputs were dropped since
+        the previous report. Counts: decisions and their outcomes, D, episodes, held actions,
+        fleet tuples received and ``dropped_<cause>`` for every cause."""
+        decisions = self.shield.counts
+        counts = {"decisions": sum(decisions.values()), "interventions": decisions["replaced"],
+                  "released": decisions["released"], "buffer_size": len(self.shield.buffer),
+                  "episodes": self.episodes_finished, "held_actions": len(self.early),
+                  "fleet_received": self.fleet_received, **{f"dropped_{c}": n for c, n in self.dropped.items()}}
+        new = sum(self.dropped.values()) - self._reported_drops
+        self._reported_drops += new
+        if not new:
+            return False, "ok", counts
+        causes = ", ".join(f"{c} {n}" for c, n in self.dropped.items() if n)
+        return True, f"{new} input(s) dropped since the last report (in all: {causes})", counts
 
     def rebuild_if_pending(self) -> bool:
         """Line 17 for every episode that ended since the last call, in one rebuild."""

@@ -69,6 +69,13 @@ class ShieldConfig:
 
 ACTION_MATCHES = ("grid", "distance")
 
+# Closed bounds (low, high; None = unbounded) of the numeric fields, as validate() checks them.
+# The shield node's parameter ranges are built from these. A ROS range is closed, so the open
+# ends stay validate()'s: danger_threshold and match_tolerance refuse 0, release_prob refuses 1.
+CONFIG_LIMITS = {"danger_threshold": (0.0, 1.0), "match_tolerance": (0.0, 1.0), "release_prob": (0.0, 1.0),
+                 "action_bins": (1, None), "refit_rows": (1, None), "refresh_rows": (1, None), "max_iter": (1, None),
+                 "release_after": (0, None), "rank_horizon": (1, None)}
+
 
 def release_draw(seed: int, feature: np.ndarray, proposed: np.ndarray) -> float:
     """A uniform number in [0, 1) determined by (seed, the (d,) feature, the (action_dim,) proposal)."""

@@ -2,7 +2,9 @@
 
 Subscribes ``step`` and ``proposed_action``; publishes ``executed_action`` and
 ``intervention``. With ``fleet_topic`` set, every recovery stored in D is also published
-there, and recoveries other shields publish there are stored too (fleet memory). Topics remap with ``--ros-args -r step:=/my/step``. Layouts and
+there, and recoveries other shields publish there are stored too (fleet memory). Every
+``diagnostics_period`` seconds it reports its counts (decisions, D, dropped inputs by cause)
+on ``/diagnostics``. Topics remap with ``--ros-args -r step:=/my/step``. Layouts and
 parameters: docs/interfaces.md.
 """
 from __future__ import annotations
@@ -13,15 +15,17 @@ import sys
 from dataclasses import fields
 from pathlib import Path
 
-from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 
 from .actions import DiscreteActions, GridActions
 from .node_main import run_node
+from .node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
 from .session import ShieldSession
-from .shield import SafetyShield, ShieldConfig
-from .wire import QUEUE_DEPTH, ActionRecord, RecoveryRecord, pack_action, pack_recovery, unpack_action, unpack_recovery, unpack_step
+from .shield import CONFIG_LIMITS, SafetyShield, ShieldConfig
+from .wire import QUEUE_DEPTH, ActionRecord, RecoveryRecord, pack_action, pack_recovery
 
 _DEFAULTS = ShieldConfig()
 _HELP = {f.name: f.name.replace("_", " ") for f in fields(ShieldConfig)}
@@ -32,6 +36,9 @@ _HELP.update(danger_threshold="c_hat: the state is dangerous when cost >= this (
              release_after="after this many replacements in a row in one danger visit, execute the next proposal (0 = off)",
              rank_horizon="score a recovery by its reward plus the next H-1 rewards of its stream (1 = paper)",
              release_prob="probability that a replacement executes the proposal instead, [0, 1) (0 = off)")
+# The open ends of closed ROS ranges, refused by ShieldConfig.validate().
+_OPEN_ENDS = {"danger_threshold": "(0, 1]: 0 is refused", "match_tolerance": "(0, 1]: 0 is refused",
+              "release_prob": "[0, 1): 1 is refused"}
 # Parameters fixed at start-up: they shape the buffer itself (rank_horizon: what a stored score means).
 _STRUCTURAL = ("feature_dim", "action_kind", "n_actions", "action_low", "action_high", "action_bins", "cluster_rule",
                "refit_rows", "refresh_rows", "max_iter", "seed", "rank_horizon", "buffer_path", "copies", "fleet_topic")
@@ -51,11 +58,14 @@ class ShieldNode(Node):
         self._intervention_pub = self.create_publisher(String, "intervention", QUEUE_DEPTH)
         self.create_subscription(Float64MultiArray, "step", self._on_step, QUEUE_DEPTH)
         self.create_subscription(Float64MultiArray, "proposed_action", self._on_action, QUEUE_DEPTH)
-        self.fleet_id, self.fleet_received, self.fleet_rejected = random.getrandbits(48), 0, 0
+        self.fleet_id = random.getrandbits(48)
         self._fleet_pub = None
         if self._value("fleet_topic"):
             self._fleet_pub = self.create_publisher(Float64MultiArray, self._value("fleet_topic"), QUEUE_DEPTH)
             self.create_subscription(Float64MultiArray, self._value("fleet_topic"), self._on_fleet, QUEUE_DEPTH)
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_DEPTH)
+        if self._value("diagnostics_period") > 0:
+            self.create_timer(self._value("diagnostics_period"), self.publish_diagnostics)
         self.get_logger().info(f"shield ready: feature_dim={self.shield.feature_dim}, actions {self.shield.action_space.describe()}, "
                                f"{len(self.shield.buffer)} stored recoveries")
 
@@ -65,20 +75,21 @@ class ShieldNode(Node):
 
     # -- parameters ---------------------------------------------------------------
     def _declare_parameters(self) -> None:
-        def declare(name, default, description, read_only=False):
-            self.declare_parameter(name, default, ParameterDescriptor(description=description, read_only=read_only))
-
         for field in fields(ShieldConfig):
-            declare(field.name, getattr(_DEFAULTS, field.name), _HELP[field.name], field.name in _STRUCTURAL)
-        declare("feature_dim", 64, "size of the safety feature b(s)", True)
-        declare("action_kind", "discrete", "discrete or continuous", True)
-        declare("n_actions", 5, "number of discrete actions", True)
-        declare("action_low", [-1.0], "continuous action lower bounds", True)
-        declare("action_high", [1.0], "continuous action upper bounds", True)
-        declare("buffer_path", "", "safety buffer file, loaded at start and saved on shutdown ('' = none)", True)
-        declare("save_every_episodes", 10, "also save the buffer every N episodes (0 = only on shutdown)")
-        declare("copies", 1, "interleaved task copies K on the step topic (the sim node's copies)", True)
-        declare("fleet_topic", "", "topic to share recoveries with other shields ('' = off)", True)
+            declare(self, field.name, getattr(_DEFAULTS, field.name), _HELP[field.name], field.name in _STRUCTURAL,
+                    CONFIG_LIMITS.get(field.name), _OPEN_ENDS.get(field.name, ""))
+        declare(self, "feature_dim", 64, "size of the safety feature b(s)", True, (1, None))
+        declare(self, "action_kind", "discrete", "discrete or continuous", True)
+        declare(self, "n_actions", 5, "number of discrete actions", True, (1, None))
+        declare(self, "action_low", [-1.0], "continuous action lower bounds", True)
+        declare(self, "action_high", [1.0], "continuous action upper bounds", True)
+        declare(self, "buffer_path", "", "safety buffer file, loaded at start and saved on shutdown ('' = none)", True)
+        declare(self, "save_every_episodes", 10, "also save the buffer every N episodes (0 = only on shutdown)",
+                False, (0, None))
+        declare(self, "copies", 1, "interleaved task copies K on the step topic (the sim node's copies)", True, (1, None))
+        declare(self, "fleet_topic", "", "topic to share recoveries with other shields ('' = off)", True)
+        declare(self, "diagnostics_period", 1.0, "seconds between /diagnostics reports (0 = off)", True, (0.0, None))
+        declare(self, "hardware_id", "", "hardware_id of the /diagnostics status ('' = the namespace, or 'safeplan')")
 
     def _value(self, name):
         return self.get_parameter(name).value
@@ -90,11 +101,8 @@ class ShieldNode(Node):
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         overrides = {p.name: p.value for p in parameters if p.name in {f.name for f in fields(ShieldConfig)}}
-        try:
+        try:  # types and ranges (save_every_episodes >= 0, ...) are rclpy's checks, before this one
             config = self._config(overrides)
-            for p in parameters:
-                if p.name == "save_every_episodes" and (p.type_ != ParameterType.PARAMETER_INTEGER or p.value < 0):
-                    raise ValueError(f"save_every_episodes must be an integer >= 0, got {p.value!r}")
         except (ValueError, TypeError) as error:
             return SetParametersResult(successful=False, reason=str(error))
         if hasattr(self, "session"):
@@ -127,10 +135,8 @@ class ShieldNode(Node):
     # -- callbacks --------------------------------------------------------------------
     def _on_step(self, msg: Float64MultiArray) -> None:
         try:
-            step = unpack_step(msg.data, self.shield.feature_dim)
-            ended = self.session.on_step(step)
+            ended = self.session.on_step_data(msg.data)
         except ValueError as error:
-            self.session.dropped["malformed"] += 1
             self.get_logger().warning(f"dropped malformed step: {error}")
             return
         for recovery in self.session.last_stored if self._fleet_pub is not None else ():
@@ -144,26 +150,20 @@ class ShieldNode(Node):
             self._publish(early)
 
     def _on_action(self, msg: Float64MultiArray) -> None:
-        try:
-            record = unpack_action(msg.data, self.shield.action_space.dim)
-        except ValueError:
-            self.session.dropped["malformed"] += 1
-            return
-        executed = self.session.on_action(record)
+        executed = self.session.on_action_data(msg.data)  # dropped ones are counted there
         if executed is not None:
             self._publish(executed)
 
     def _on_fleet(self, msg: Float64MultiArray) -> None:
         try:
-            record = unpack_recovery(msg.data, self.shield.feature_dim, self.shield.action_space.dim)
-            if record.source == self.fleet_id:
-                return  # our own tuple, already in D
-            self.session.add_shared(record.feature, record.action, record.reward)
+            self.session.on_fleet_data(msg.data, self.fleet_id)
         except ValueError as error:
-            self.fleet_rejected += 1
             self.get_logger().warning(f"dropped malformed fleet recovery: {error}")
-            return
-        self.fleet_received += 1
+
+    def publish_diagnostics(self) -> None:
+        warn, message, counts = self.session.report()
+        name = f"{self.get_fully_qualified_name()}: shield"
+        self._diagnostics_pub.publish(diagnostic_array(self, name, warn, message, counts))
 
     def _publish(self, executed) -> None:
         self._executed_pub.publish(Float64MultiArray(data=pack_action(ActionRecord(executed.episode, executed.step, executed.action_row)).tolist()))

@@ -8,12 +8,11 @@ from __future__ import annotations
 
 import sys
 
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 
-
 from safeplan_shield.node_main import run_node
+from safeplan_shield.node_util import declare
 from safeplan_shield.wire import QUEUE_DEPTH
 
 from .recorder import TOPIC_TYPES, EpisodeRecorder
@@ -22,11 +21,11 @@ from .recorder import TOPIC_TYPES, EpisodeRecorder
 class RecorderNode(Node):
     def __init__(self, **node_options):
         super().__init__("recorder_node", **node_options)
-        self.declare_parameter("folder", "episodes", ParameterDescriptor(description="output folder", read_only=True))
-        for name, default, text in (("task", "", "task name stored in each file"),
-                                    ("seed", 0, "the sim's seed, stored so `safeplan replay --verify` can re-simulate"),
-                                    ("copies", 1, "the sim's copies K, stored with the seed")):
-            self.declare_parameter(name, default, ParameterDescriptor(description=text, read_only=True))
+        declare(self, "folder", "episodes", "output folder", True)
+        for name, default, text, limits in (("task", "", "task name stored in each file", None),
+                                            ("seed", 0, "the sim's seed, stored so `safeplan replay --verify` can re-simulate", None),
+                                            ("copies", 1, "the sim's copies K, stored with the seed", (1, None))):
+            declare(self, name, default, text, True, limits)
         topics = {name: self.resolve_topic_name(name) for name in TOPIC_TYPES}
         custom = {name: self.get_parameter(name).value for name in ("task", "seed", "copies")}
         self.recorder = EpisodeRecorder(self.get_parameter("folder").value, {topics[n]: t for n, t in TOPIC_TYPES.items()},

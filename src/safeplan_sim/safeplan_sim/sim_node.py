@@ -15,13 +15,14 @@ from __future__ import annotations
 import sys
 import time
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 from safeplan_shield.node_main import run_node
+from safeplan_shield.node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
 from safeplan_shield.wire import QUEUE_DEPTH, pack_step, unpack_action
 
 from .lockstep import LockstepSim
@@ -30,19 +31,24 @@ from .lockstep import LockstepSim
 class SimNode(Node):
     def __init__(self, **node_options):
         super().__init__("sim_node", **node_options)
-        for name, default, text, read_only in (
-                ("task", "goal_nav", "task short name or id", True), ("seed", 0, "run seed", True),
-                ("copies", 1, "vectorised copies K", True),
-                ("min_subscribers", 1, "step subscribers to wait for before the first episode", True),
-                ("start_topics", [""], "also wait for these subscriber counts, 'topic=N' each ('' = none)", True),
-                ("start_delay", 0.0, "seconds to wait once everything is discovered", True),
-                ("action_timeout", 0.5, "seconds to wait for an action before the safe default", False)):
-            self.declare_parameter(name, default, ParameterDescriptor(description=text, read_only=read_only))
+        for name, default, text, read_only, limits in (
+                ("task", "goal_nav", "task short name or id", True, None), ("seed", 0, "run seed", True, None),
+                ("copies", 1, "vectorised copies K", True, (1, None)),
+                ("min_subscribers", 1, "step subscribers to wait for before the first episode", True, (0, None)),
+                ("start_topics", [""], "also wait for these subscriber counts, 'topic=N' each ('' = none)", True, None),
+                ("start_delay", 0.0, "seconds to wait once everything is discovered", True, (0.0, None)),
+                ("action_timeout", 0.5, "seconds to wait for an action before the safe default, > 0", False, (0.0, None)),
+                ("hardware_id", "", "hardware_id of /diagnostics statuses ('' = the namespace, or 'safeplan')", False,
+                 None)):
+            declare(self, name, default, text, read_only, limits, "> 0: 0 is refused" if name == "action_timeout" else "")
+        refused = self._on_set_parameters([self.get_parameter("action_timeout")])
+        if not refused.successful:
+            raise ValueError(refused.reason)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.sim = LockstepSim(self.get_parameter("task").value, self.get_parameter("copies").value,
                                self.get_parameter("seed").value)
         self._step_pub = self.create_publisher(Float64MultiArray, "step", QUEUE_DEPTH)
-        self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._diagnostics = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_DEPTH)
         self._action_sub = self.create_subscription(Float64MultiArray, "executed_action", self._on_action, QUEUE_DEPTH)
         self.create_service(Trigger, "~/reset", self._on_reset)
         self._published_at = [None] * self.sim.copies
@@ -86,11 +92,10 @@ class SimNode(Node):
                 self._report_default(k)
 
     def _report_default(self, k: int) -> None:
-        status = DiagnosticStatus(level=DiagnosticStatus.WARN, name="sim_node: safe default action",
-                                  message=f"no valid action for copy {k} in time; applied the safe default",
-                                  values=[KeyValue(key="defaults_applied", value=str(self.sim.defaults_applied)),
-                                          KeyValue(key="dropped", value=str(self.sim.dropped))])
-        self._diagnostics.publish(DiagnosticArray(status=[status]))
+        self._diagnostics.publish(diagnostic_array(
+            self, f"{self.get_fully_qualified_name()}: safe default action", True,
+            f"no valid action for copy {k} in time; applied the safe default",
+            {"defaults_applied": self.sim.defaults_applied, **{f"dropped_{c}": n for c, n in self.sim.dropped.items()}}))
 
     def _on_action(self, msg: Float64MultiArray) -> None:
         try:

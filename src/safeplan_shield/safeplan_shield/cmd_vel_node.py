@@ -1,0 +1,174 @@
+"""ROS 2 cmd_vel shield node: thin glue over twist_filter.TwistFilter (no shield logic here).
+
+Subscribes geometry_msgs/Twist on ``cmd_vel_in`` and the state on ``step`` (the step layout,
+docs/interfaces.md); publishes the filtered Twist on ``cmd_vel_out``, the shield's report on
+``intervention`` (std_msgs/String JSON, as shield_node) and its health on ``/diagnostics``.
+Put it between teleop or a Nav2 controller and the base with
+``--ros-args -r cmd_vel_in:=/cmd_vel_teleop -r cmd_vel_out:=/cmd_vel``.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import fields
+from pathlib import Path
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import Twist
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray, String
+
+from .clustering import CLUSTER_RULES
+from .node_main import run_node
+from .node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
+from .shield import ACTION_MATCHES, CONFIG_LIMITS, SafetyShield, ShieldConfig
+from .twist_filter import GridMapping, TableMapping, TwistFilter, check_timeout
+from .wire import QUEUE_DEPTH
+
+CMD_VEL_DEPTH = 10  # the usual cmd_vel QoS (teleop_twist_keyboard, Nav2): reliable, volatile, keep last 10
+DIAGNOSTIC_PERIOD = 1.0  # s between /diagnostics reports (also one at every change of level)
+STALE_MESSAGE = "state stale: publishing zero velocity"
+
+# Every ShieldConfig field as a parameter: description, read-only. Ranges: shield.CONFIG_LIMITS.
+# Read-only fields shape the buffer itself; the others apply from the next Twist.
+SHIELD_PARAMETERS = {
+    "danger_threshold": ("c_hat: the state is dangerous when cost >= this, (0, 1]", False),
+    "cluster_rule": ("k-means cluster count rule: " + ", ".join(CLUSTER_RULES), True),
+    "action_bins": ("grid buckets per field (twist_mapping grid)", True),
+    "refit_rows": ("up to this many tuples, every rebuild is a full k-means fit", True),
+    "refresh_rows": ("above it, older tuples are re-assigned per rebuild", True),
+    "max_iter": ("Lloyd iterations of a full k-means fit", True),
+    "seed": ("k-means initialisation", True),
+    "action_match": ("continuous 'a_t in A': " + " or ".join(ACTION_MATCHES), False),
+    "match_tolerance": ("distance matching: normalised RMS distance to a candidate, (0, 1]", False),
+    "release_after": ("execute the proposal after this many replacements in a row (0 = off)", False),
+    "rank_horizon": ("score a recovery by its reward plus the next H-1 rewards (1 = paper)", True),
+    "release_prob": ("probability that a replacement executes the proposal instead, [0, 1)", False),
+}
+_OPEN_ENDS = {"danger_threshold": "(0, 1]: 0 is refused", "match_tolerance": "(0, 1]: 0 is refused",
+              "release_prob": "[0, 1): 1 is refused", "state_timeout": "(0, 3600]: 0 is refused"}
+NODE_PARAMETERS = {  # name: (default, description, (low, high) or None, read-only)
+    "state_timeout": (0.5, "s: a state older than this is stale and every Twist becomes zero", (0.0, 3600.0), False),
+    "twist_mapping": ("table", "Twist <-> action: table (navigation moves) or grid (linear.x, angular.z box)", None, True),
+    "feature_dim": (64, "size of the safety feature b(s) in the step layout", (1, None), True),
+    "drive_speed": (1.0, "table: m/s of forward and backward (navigation tasks: 1.0)", (0.0, None), True),
+    "turn_rate": (3.0, "table: rad/s of turn left and right (navigation tasks: 3.0)", (0.0, None), True),
+    "linear_min": (-1.0, "grid: lower bound of linear.x (m/s)", None, True),
+    "linear_max": (1.0, "grid: upper bound of linear.x (m/s)", None, True),
+    "angular_min": (-3.0, "grid: lower bound of angular.z (rad/s)", None, True),
+    "angular_max": (3.0, "grid: upper bound of angular.z (rad/s)", None, True),
+    "buffer_path": ("", "safety buffer file loaded at start ('' = start empty)", None, True),
+    "hardware_id": ("", "hardware_id of the /diagnostics status ('' = the namespace, or 'safeplan')", None, False),
+}
+
+
+def shield_config_of(node: Node, overrides=None) -> ShieldConfig:
+    """The validated ShieldConfig of the node's parameters, with ``overrides`` {name: value} applied."""
+    values = {f.name: node.get_parameter(f.name).value for f in fields(ShieldConfig)}
+    values.update({k: v for k, v in (overrides or {}).items() if k in values})
+    return ShieldConfig(**values).validate()
+
+
+class CmdVelShieldNode(Node):
+    def __init__(self, **node_options):
+        super().__init__("cmd_vel_shield", **node_options)
+        defaults = ShieldConfig()
+        for field in fields(ShieldConfig):  # a start-up value rclpy refuses is a one-line ValueError (declare)
+            description, read_only = SHIELD_PARAMETERS[field.name]
+            declare(self, field.name, getattr(defaults, field.name), description, read_only,
+                    CONFIG_LIMITS.get(field.name), _OPEN_ENDS.get(field.name, ""))
+        for name, (default, description, limits, read_only) in NODE_PARAMETERS.items():
+            declare(self, name, default, description, read_only, limits, _OPEN_ENDS.get(name, ""))
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.filter = self._build_filter()
+        self._load_buffer()
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)  # staleness must not follow wall-clock jumps
+        self._out_pub = self.create_publisher(Twist, "cmd_vel_out", CMD_VEL_DEPTH)
+        self._intervention_pub = self.create_publisher(String, "intervention", QUEUE_DEPTH)
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_DEPTH)
+        self.create_subscription(Twist, "cmd_vel_in", self._on_twist, CMD_VEL_DEPTH)
+        self.create_subscription(Float64MultiArray, "step", self._on_state, QUEUE_DEPTH)
+        self._level = None  # the level last reported on /diagnostics
+        self.create_timer(DIAGNOSTIC_PERIOD, self._report)
+        self.get_logger().info(f"cmd_vel shield ready: {self._value('twist_mapping')} mapping, actions "
+                               f"{self.shield.action_space.describe()}, {len(self.shield.buffer)} stored recoveries")
+
+    @property
+    def shield(self) -> SafetyShield:
+        return self.filter.shield
+
+    def _value(self, name):
+        return self.get_parameter(name).value
+
+    def _now(self) -> float:
+        return self._steady.now().nanoseconds * 1e-9
+
+    # -- set-up ---------------------------------------------------------------------
+    def _build_filter(self) -> TwistFilter:
+        kind, config = self._value("twist_mapping"), shield_config_of(self)
+        if kind == "table":
+            mapping = TableMapping.navigation(self._value("drive_speed"), self._value("turn_rate"))
+        elif kind == "grid":
+            mapping = GridMapping((self._value("linear_min"), self._value("angular_min")),
+                                  (self._value("linear_max"), self._value("angular_max")), config.action_bins)
+        else:
+            raise ValueError(f"twist_mapping must be 'table' or 'grid', got {kind!r}")
+        shield = SafetyShield(self._value("feature_dim"), mapping.action_space, config)
+        return TwistFilter(shield, mapping, check_timeout(self._value("state_timeout")))
+
+    def _load_buffer(self) -> None:
+        path = self._value("buffer_path")
+        if not path:
+            return
+        if not Path(path).is_file():
+            raise ValueError(f"buffer_path {path} is not a file")
+        self.shield.load(path)  # BufferFileError (one line, exit 2 in main) when unreadable
+        self.get_logger().info(f"loaded {len(self.shield.buffer)} recoveries from {path}")
+
+    def _on_set_parameters(self, parameters) -> SetParametersResult:
+        values = {p.name: p.value for p in parameters}
+        try:
+            config = shield_config_of(self, values)
+            timeout = check_timeout(values.get("state_timeout", self._value("state_timeout")))
+        except (ValueError, TypeError) as error:
+            return SetParametersResult(successful=False, reason=str(error))
+        if hasattr(self, "filter"):  # read-only parameters cannot change after start, so only these can
+            self.shield.config, self.filter.state_timeout = config, timeout
+        return SetParametersResult(successful=True)
+
+    # -- callbacks ------------------------------------------------------------------
+    def _on_state(self, msg: Float64MultiArray) -> None:
+        cause = self.filter.on_state(msg.data, self._now())
+        if cause is not None:
+            self.get_logger().warning(f"refused state ({cause})", throttle_duration_sec=5.0)
+
+    def _on_twist(self, msg: Twist) -> None:
+        twist = [msg.linear.x, msg.linear.y, msg.linear.z, msg.angular.x, msg.angular.y, msg.angular.z]
+        answer = self.filter.on_twist(twist, self._now())
+        out = Twist()
+        (out.linear.x, out.linear.y, out.linear.z, out.angular.x, out.angular.y, out.angular.z) = answer.twist.tolist()
+        self._out_pub.publish(out)
+        if answer.decision is not None:
+            self._intervention_pub.publish(String(data=json.dumps(self.filter.report(answer))))
+        if (DiagnosticStatus.WARN if self.filter.is_stale(self._now()) else DiagnosticStatus.OK) != self._level:
+            self._report()  # a change of level is reported at once
+
+    def _report(self) -> None:
+        now = self._now()
+        stale = self.filter.is_stale(now)
+        age = "none" if self.filter.received_at is None else f"{now - self.filter.received_at:.3f}"
+        values = {"state_age_s": age, **self.filter.counts, **self.shield.counts, "buffer_size": len(self.shield.buffer),
+                  **{f"refused_{cause}": n for cause, n in self.filter.refused.items()}}
+        self._level = DiagnosticStatus.WARN if stale else DiagnosticStatus.OK
+        self._diagnostics_pub.publish(diagnostic_array(self, f"{self.get_fully_qualified_name()}: cmd_vel filter", stale,
+                                                       STALE_MESSAGE if stale else "state fresh: filtering", values))
+
+
+def main(args=None) -> int:
+    return run_node(CmdVelShieldNode, "cmd_vel_shield", args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

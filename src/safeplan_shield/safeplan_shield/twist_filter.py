@@ -1,0 +1,230 @@
+"""cmd_vel mode, pure core (no rclpy): filter velocity commands through the safety shield.
+
+A geometry_msgs/Twist is handled as a (6,) float vector
+``[linear.x, linear.y, linear.z, angular.x, angular.y, angular.z]``. Only linear.x and
+angular.z (a planar robot's drive and turn) map into the shield's action space:
+
+* ``GridMapping``: the action is the 2-vector (linear.x, angular.z) in a GridActions box.
+* ``TableMapping``: the action is the index of a table of discrete moves; a Twist maps to
+  the nearest move (see ``TableMapping.action_of``), a move maps back to its Twist exactly.
+
+``TwistFilter`` keeps the latest state (the ``step`` layout of wire.py: b_t, c_t, r_{t-1})
+and its receive time, and answers each Twist: zero when the state is stale, unchanged
+when c_t < c_hat, else what ``SafetyShield.decide`` says (Algorithm 1, lines 8-10). The
+shield only ever changes a command by replacing it: a kept proposal goes out exactly as
+it came. Recoveries are recorded when the next state arrives (lines 12-13), and a
+terminated or truncated state ends the episode (line 17). Times are float seconds,
+passed in by the caller.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from .actions import DiscreteActions, GridActions
+from .buffer import is_dangerous
+from .shield import Reason, SafetyShield, ShieldDecision
+from .wire import STEP_HEADER, StepRecord, unpack_step
+
+LINEAR_X, ANGULAR_Z = 0, 5  # indices of the mapped fields in a (6,) twist
+# The navigation tasks' moves in (drive, turn) units, in their action order (safeplan_sim.navigation.ACTIONS).
+NAV_MOVES = ((0.0, 0.0), (1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))
+NAV_MOVE_NAMES = ("stop", "forward", "backward", "turn_left", "turn_right")
+REFUSAL_CAUSES = ("twist_shape", "twist_non_finite", "feature_size", "state_header", "state_non_finite",
+                  "cost_range", "state_order")
+_FLOAT32_MAX = float(np.finfo(np.float32).max)  # the shield keeps b_t as float32
+
+
+class TableMapping:
+    """Discrete moves: action k <-> ``table[k]`` = (linear.x, angular.z); table shape (n, 2)."""
+
+    def __init__(self, table):
+        table = np.asarray(table, dtype=np.float64)
+        if table.ndim != 2 or table.shape[1] != 2 or table.shape[0] < 1:
+            raise ValueError(f"twist table must have shape (n, 2) with n >= 1, got {table.shape}")
+        if not np.isfinite(table).all():
+            raise ValueError("twist table entries must be finite")
+        if len(np.unique(table, axis=0)) != len(table):
+            raise ValueError("twist table entries must be distinct")
+        self.table = table
+        self.action_space = DiscreteActions(len(table))
+        scale = np.abs(table).max(axis=0)
+        self._scale = np.where(scale > 0, scale, 1.0)  # (2,) per-field unit: the largest |value| in the table
+        self._unit = table / self._scale  # (n, 2) the moves in those units
+        self._half_sq = 0.5 * np.einsum("ij,ij->i", self._unit, self._unit)  # (n,)
+
+    @classmethod
+    def navigation(cls, drive_speed: float = 1.0, turn_rate: float = 3.0) -> "TableMapping":
+        """The navigation tasks' 5 moves (stop, forward, backward, turn left, turn right) at these speeds."""
+        if not (np.isfinite(drive_speed) and np.isfinite(turn_rate) and drive_speed > 0 and turn_rate > 0):
+            raise ValueError(f"drive_speed and turn_rate must be finite and > 0, got {drive_speed} and {turn_rate}")
+        return cls(np.array(NAV_MOVES) * [drive_speed, turn_rate])
+
+    def action_of(self, linear_x: float, angular_z: float) -> np.ndarray:
+        """(1,) index of the nearest move: Euclidean distance after dividing each field by the
+        table's largest |value| in it (so m/s and rad/s weigh alike); ties go to the lower index."""
+        # argmin_e |e - q|^2 = argmin_e (|e|^2 / 2 - e.q) / m for any m > 0; m = max(|q|, 1) keeps it finite
+        m = max(abs(linear_x), abs(angular_z), 1.0)
+        query = np.array([linear_x / m, angular_z / m]) / self._scale
+        return np.array([float(np.argmin(self._half_sq / m - self._unit @ query))])
+
+    def twist_of(self, action) -> tuple[float, float]:
+        """An action in the space (int or (1,)) -> its move's (linear.x, angular.z), exactly."""
+        row = self.table[int(self.action_space.validate(action)[0])]
+        return float(row[0]), float(row[1])
+
+
+class GridMapping:
+    """Continuous: the action is (linear.x, angular.z) in the box low..high, ``bins`` grid buckets per field.
+
+    Values outside the box are valid actions too; they fall in the edge buckets (GridActions).
+    """
+
+    def __init__(self, low=(-1.0, -3.0), high=(1.0, 3.0), bins: int = 10):
+        self.action_space = GridActions(tuple(low), tuple(high), int(bins))
+        if self.action_space.dim != 2:
+            raise ValueError(f"grid twist mapping needs 2 bounds (linear.x, angular.z), got {self.action_space.dim}")
+
+    def action_of(self, linear_x: float, angular_z: float) -> np.ndarray:
+        return np.array([linear_x, angular_z], dtype=np.float64)
+
+    def twist_of(self, action) -> tuple[float, float]:
+        row = self.action_space.validate(action)
+        return float(row[0]), float(row[1])
+
+
+TwistMapping = TableMapping | GridMapping
+
+
+class Filtered(NamedTuple):
+    """The answer to one Twist. ``decision`` and ``proposed`` are None when stale or refused."""
+
+    twist: np.ndarray  # (6,) the Twist to publish
+    status: str  # "stale", "refused", "safe" (c_t < c_hat, passed through) or "shielded" (decide was asked)
+    decision: ShieldDecision | None
+    proposed: np.ndarray | None  # (action_dim,) the Twist as an action
+    executed: np.ndarray  # (action_dim,) the published Twist as an action
+    refused: str | None = None  # the cause, one of REFUSAL_CAUSES
+
+    @property
+    def stale(self) -> bool:
+        return self.status == "stale"
+
+
+class TwistFilter:
+    """One shield stream (stream 0) driven by Twists and states.
+
+    ``refused`` counts refused inputs by cause (they never reach the shield); ``counts``
+    counts answers by status (the shield's own ``counts`` break "shielded" down by reason).
+    ``last_stored``: the (feature, action, score) tuples the last accepted state put in D.
+    """
+
+    def __init__(self, shield: SafetyShield, mapping: TwistMapping, state_timeout: float = 0.5):
+        if mapping.action_space != shield.action_space:
+            raise ValueError(f"mapping space {mapping.action_space.describe()} differs from the shield's "
+                             f"{shield.action_space.describe()}")
+        self.shield, self.mapping = shield, mapping
+        self.state_timeout = check_timeout(state_timeout)
+        self.state: StepRecord | None = None  # latest accepted state s_t
+        self.received_at: float | None = None
+        self.refused = dict.fromkeys(REFUSAL_CAUSES, 0)
+        self.counts = {"stale": 0, "safe": 0, "shielded": 0, "refused": 0}
+        self.episodes_finished = 0
+        self.last_stored: list = []
+        self._executed: np.ndarray | None = None  # action of the last Twist published since the latest state
+        self._ended = False  # the latest state was final: no transition starts from it
+        self._zero = mapping.action_of(0.0, 0.0)
+
+    # -- state ----------------------------------------------------------------------
+    def is_stale(self, now: float) -> bool:
+        """No state yet, or its age now - received_at is outside [0, state_timeout] (the edge is fresh)."""
+        return self.received_at is None or not 0.0 <= now - self.received_at <= self.state_timeout
+
+    def on_state(self, data, now: float) -> str | None:
+        """Take s_{t+1} as a step-layout vector (6 + feature_dim + obs_dim,). Returns the refusal cause or None.
+
+        Records (b_t, a_t, r_t, c_t, c_{t+1}) when it follows the latest state by one step of
+        the same episode and a Twist was published in between (a_t: the last one published);
+        a new episode id ends the old episode if it never ended; a final state ends its own.
+        """
+        data = np.asarray(data, dtype=np.float64)
+        if data.ndim != 1 or data.size < STEP_HEADER + self.shield.feature_dim:
+            return self._refuse("feature_size")
+        try:
+            step = unpack_step(data, self.shield.feature_dim)
+        except ValueError:
+            return self._refuse("state_header")
+        if not (np.isfinite([step.reward, step.cost]).all() and (np.abs(step.feature) <= _FLOAT32_MAX).all()):
+            return self._refuse("state_non_finite")
+        if not 0.0 <= step.cost <= 1.0:
+            return self._refuse("cost_range")
+        previous = self.state
+        if previous is not None and step.episode == previous.episode and step.step <= previous.step:
+            return self._refuse("state_order")
+        self.last_stored = []
+        if previous is not None and not self._ended:
+            if step.episode != previous.episode:
+                self._end_episode()  # cut off without a final state
+            elif step.step == previous.step + 1 and self._executed is not None:
+                self.shield.record(previous.feature, self._executed, step.reward, previous.cost, step.cost)
+                self.last_stored = list(self.shield.last_stored)
+        self.state, self.received_at, self._executed, self._ended = step, float(now), None, False
+        if step.terminated or step.truncated:
+            self._end_episode()
+            self._ended = True
+        return None
+
+    def _end_episode(self) -> None:
+        self.shield.end_episode(0)
+        self.last_stored += list(self.shield.last_stored)
+        self.episodes_finished += 1
+
+    # -- twists ---------------------------------------------------------------------
+    def on_twist(self, twist, now: float) -> Filtered:
+        """Answer one (6,) Twist received at ``now``; the answer's twist is always finite."""
+        twist = np.asarray(twist, dtype=np.float64)
+        cause = "twist_shape" if twist.shape != (6,) else "twist_non_finite" if not np.isfinite(twist).all() else None
+        if cause is not None:
+            self._refuse(cause)
+            return self._answer(np.zeros(6), "refused", None, None, self._zero, cause)
+        if self.is_stale(now):
+            return self._answer(np.zeros(6), "stale", None, None, self._zero)
+        proposed = self.mapping.action_of(twist[LINEAR_X], twist[ANGULAR_Z])
+        state = self.state
+        if not is_dangerous(state.cost, self.shield.config.danger_threshold):
+            decision = ShieldDecision(self._natural(proposed), Reason.NOT_IN_DANGER, -1, 0)
+            return self._answer(twist.copy(), "safe", decision, proposed, proposed)
+        decision = self.shield.decide(proposed, state.feature, state.cost)
+        if not decision.intervened:
+            return self._answer(twist.copy(), "shielded", decision, proposed, proposed)
+        executed = np.atleast_1d(np.asarray(decision.action, dtype=np.float64))
+        out = np.zeros(6)
+        out[LINEAR_X], out[ANGULAR_Z] = self.mapping.twist_of(decision.action)
+        return self._answer(out, "shielded", decision, proposed, executed)
+
+    def _answer(self, twist, status, decision, proposed, executed, cause=None) -> Filtered:
+        self.counts[status] += 1
+        self._executed = executed
+        return Filtered(twist, status, decision, proposed, executed, cause)
+
+    def _refuse(self, cause: str) -> str:
+        self.refused[cause] += 1
+        return cause
+
+    def _natural(self, row: np.ndarray):
+        return int(row[0]) if isinstance(self.shield.action_space, DiscreteActions) else row.copy()
+
+    def report(self, filtered: Filtered) -> dict:
+        """The shield node's ``intervention`` JSON object for an answer that has a decision."""
+        decision = filtered.decision
+        return {"episode": self.state.episode, "step": self.state.step, "reason": decision.reason.value,
+                "cluster": decision.cluster, "candidates": decision.candidates,
+                "proposed": filtered.proposed.tolist(), "executed": filtered.executed.tolist()}
+
+
+def check_timeout(value) -> float:
+    """state_timeout as a float, or ValueError: a finite number of seconds > 0."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not (np.isfinite(value) and value > 0):
+        raise ValueError(f"state_timeout must be a finite number of seconds > 0, got {value!r}")
+    return float(value)

@@ -1,0 +1,179 @@
+"""The cmd_vel shield node over rclpy, in-process, with its input really remapped (DDS on localhost: see conftest)."""
+import json
+import time
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
+from geometry_msgs.msg import Twist  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from std_msgs.msg import Float64MultiArray, String  # noqa: E402
+
+from safeplan_shield import DiscreteActions, SafetyShield  # noqa: E402
+from safeplan_shield.cmd_vel_node import SHIELD_PARAMETERS, STALE_MESSAGE, CmdVelShieldNode, main  # noqa: E402
+from safeplan_shield.shield import ShieldConfig  # noqa: E402
+from safeplan_shield.wire import StepRecord, pack_step  # noqa: E402
+
+FEATURE = [0.5, -0.5]
+BACKWARD = 2
+TELEOP = "/teleop/cmd_vel"  # the node's cmd_vel_in is remapped here; the peer publishes nowhere else
+
+
+@pytest.fixture
+def ros_context():
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    yield context
+    rclpy.try_shutdown(context=context)
+
+
+@pytest.fixture
+def backward_buffer(tmp_path):
+    """A saved buffer whose only recovery, at FEATURE, is backward (navigation action 2)."""
+    shield = SafetyShield(2, DiscreteActions(5))
+    shield.buffer.add(FEATURE, BACKWARD, 1.0)
+    shield.end_episode()
+    return str(shield.save(tmp_path / "buffer.npz"))
+
+
+def make_node(context, **parameters):
+    parameters = {"feature_dim": 2, **parameters}
+    return CmdVelShieldNode(context=context, cli_args=["--ros-args", "-r", f"cmd_vel_in:={TELEOP}"],
+                            parameter_overrides=[Parameter(k, value=v) for k, v in parameters.items()])
+
+
+class Harness:
+    """A peer node playing teleop (a plain Twist publisher) and the state source, plus an executor spinning both."""
+
+    def __init__(self, context, node):
+        self.node = node
+        self.peer = rclpy.create_node("teleop_peer", context=context)
+        self.executor = SingleThreadedExecutor(context=context)
+        self.executor.add_node(node)
+        self.executor.add_node(self.peer)
+        self.twist_pub = self.peer.create_publisher(Twist, TELEOP, 10)
+        self.step_pub = self.peer.create_publisher(Float64MultiArray, "step", 10)
+        self.out, self.diagnostics, self.stamps, self.interventions = [], [], [], []
+        self.peer.create_subscription(Twist, "cmd_vel_out", lambda m: self.out.append(
+            [m.linear.x, m.linear.y, m.linear.z, m.angular.x, m.angular.y, m.angular.z]), 10)
+        self.peer.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
+        self.peer.create_subscription(String, "intervention", lambda m: self.interventions.append(json.loads(m.data)), 10)
+        self.spin_until(lambda: self.twist_pub.get_subscription_count() and self.step_pub.get_subscription_count()
+                        and node._out_pub.get_subscription_count() and node._diagnostics_pub.get_subscription_count()
+                        and node._intervention_pub.get_subscription_count())
+
+    def _on_diagnostics(self, msg):
+        ours = [s for s in msg.status if s.name.startswith(self.node.get_fully_qualified_name())]
+        self.diagnostics += ours
+        self.stamps += [msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9] * len(ours)
+
+    def spin_until(self, condition, timeout=10.0):
+        deadline = time.monotonic() + timeout
+        while not condition():
+            assert time.monotonic() < deadline, "timed out waiting on the ROS graph"
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def send_state(self, step, cost, reward=0.0):
+        record = StepRecord(0, step, reward, cost, False, False, np.array(FEATURE), np.zeros(3))
+        self.step_pub.publish(Float64MultiArray(data=pack_step(record).tolist()))
+        self.spin_until(lambda: self.node.filter.state is not None and self.node.filter.state.step == step)
+
+    def send_twist(self, linear_x, angular_z=0.0):
+        """Publish one Twist and return the Twist the node published for it, as [lx, ly, lz, ax, ay, az]."""
+        count = len(self.out)
+        msg = Twist()
+        msg.linear.x, msg.angular.z = float(linear_x), float(angular_z)
+        self.twist_pub.publish(msg)
+        self.spin_until(lambda: len(self.out) > count)
+        return self.out[-1]
+
+    def close(self):
+        self.executor.shutdown()
+        self.peer.destroy_node()
+        self.node.destroy_node()
+
+
+def test_a_safe_state_passes_the_twist_and_a_dangerous_one_gets_the_stored_recovery(ros_context, backward_buffer):
+    harness = Harness(ros_context, make_node(ros_context, buffer_path=backward_buffer, state_timeout=60.0))
+    try:
+        assert harness.peer.count_subscribers("/cmd_vel_in") == 0  # the input really is remapped
+        harness.send_state(0, cost=0.1)
+        assert harness.send_twist(1.0) == [1.0, 0, 0, 0, 0, 0]
+        harness.send_state(1, cost=0.9)
+        assert harness.send_twist(1.0) == [-1.0, 0, 0, 0, 0, 0]  # forward became the stored backward move
+        assert harness.send_twist(-1.0, 0.2) == [-1.0, 0, 0, 0, 0, 0.2]  # backward is in A: kept, exactly as sent
+        harness.spin_until(lambda: len(harness.interventions) == 3)
+        assert [i["reason"] for i in harness.interventions] == ["not_in_danger", "replaced", "proposed_kept"]
+        assert harness.interventions[1] == {"episode": 0, "step": 1, "reason": "replaced", "cluster": 0,
+                                            "candidates": 1, "proposed": [1.0], "executed": [2.0]}
+    finally:
+        harness.close()
+
+
+def test_no_state_or_a_stale_state_gives_zero_velocity_and_a_warning(ros_context):
+    harness = Harness(ros_context, make_node(ros_context, state_timeout=0.2))
+    try:
+        assert harness.send_twist(0.5, 1.0) == [0.0] * 6  # no state yet
+        harness.spin_until(lambda: harness.diagnostics)
+        warning = harness.diagnostics[-1]
+        assert (warning.level, warning.message) == (DiagnosticStatus.WARN, STALE_MESSAGE)
+        assert {kv.key: kv.value for kv in warning.values}["state_age_s"] == "none"
+        harness.step_pub.publish(Float64MultiArray(data=pack_step(StepRecord(
+            0, 0, 0.0, 1.5, False, False, np.array(FEATURE), np.zeros(0))).tolist()))  # cost outside [0, 1]: refused
+        harness.spin_until(lambda: harness.node.filter.refused["cost_range"] == 1)
+        assert harness.node.filter.state is None
+        harness.send_state(0, cost=0.1)
+        time.sleep(0.3)  # the state ages past state_timeout
+        assert harness.send_twist(0.5, 1.0) == [0.0] * 6
+        assert harness.node.filter.counts["stale"] == 2
+        harness.spin_until(lambda: harness.diagnostics[-1].level == DiagnosticStatus.WARN
+                           and {kv.key: kv.value for kv in harness.diagnostics[-1].values}["stale"] == "2")
+        assert {kv.key: kv.value for kv in harness.diagnostics[-1].values}["refused_cost_range"] == "1"
+        assert harness.node.set_parameters([Parameter("state_timeout", value=60.0)])[0].successful
+        assert harness.send_twist(0.5, 1.0) == [0.5, 0, 0, 0, 0, 1.0]  # fresh again: passed through
+        harness.spin_until(lambda: harness.diagnostics[-1].level == DiagnosticStatus.OK)
+        status = harness.diagnostics[-1]
+        assert (status.name, status.hardware_id) == ("/cmd_vel_shield: cmd_vel filter", "safeplan")  # root namespace
+        assert harness.stamps[-1] > 0
+    finally:
+        harness.close()
+
+
+def test_parameters_have_descriptors_and_bad_values_are_refused(ros_context):
+    node = make_node(ros_context)
+    try:
+        assert set(SHIELD_PARAMETERS) == {f.name for f in ShieldConfig.__dataclass_fields__.values()}
+        timeout = node.describe_parameter("state_timeout")
+        assert timeout.description and timeout.floating_point_range[0].to_value == 3600.0
+        assert node.describe_parameter("feature_dim").integer_range[0].from_value == 1 and node.describe_parameter("feature_dim").read_only
+        for name, value, reason in (("state_timeout", 0.0, "state_timeout must be"), ("state_timeout", 1e6, "out of range"),
+                                    ("danger_threshold", 1.5, "out of range"), ("danger_threshold", 0.0, "danger_threshold"),
+                                    ("twist_mapping", "grid", "read-only"), ("state_timeout", 1, "Wrong parameter type")):
+            result = node.set_parameters([Parameter(name, value=value)])[0]
+            assert not result.successful and reason in result.reason, (name, value, result.reason)
+        assert node.get_parameter("state_timeout").value == 0.5 and node.filter.state_timeout == 0.5
+        assert node.set_parameters([Parameter("danger_threshold", value=0.7)])[0].successful
+        assert node.shield.config.danger_threshold == 0.7
+    finally:
+        node.destroy_node()
+
+
+def test_grid_mapping_builds_a_box_of_the_limits(ros_context):
+    node = make_node(ros_context, twist_mapping="grid", linear_max=0.5, angular_min=-2.0, action_bins=4)
+    try:
+        assert node.shield.action_space.to_dict() == {"kind": "grid", "low": [-1.0, -2.0], "high": [0.5, 3.0], "bins": 4}
+    finally:
+        node.destroy_node()
+    with pytest.raises(ValueError, match="twist_mapping must be"):
+        make_node(ros_context, twist_mapping="polar")
+
+
+@pytest.mark.parametrize("argument, message", [("state_timeout:=-1.0", "state_timeout"),
+                                               ("buffer_path:=/nonexistent/buffer.npz", "buffer_path")])
+def test_a_bad_start_up_value_is_one_line_and_exit_2(capsys, argument, message):
+    assert main(["cmd_vel_shield", "--ros-args", "-p", "feature_dim:=2", "-p", argument]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("cmd_vel_shield: ") and message in err and "\n" not in err

@@ -1,0 +1,194 @@
+"""cmd_vel mode core (twist_filter.py): mappings, staleness, filtering, refusals, recoveries. No rclpy."""
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from safeplan_shield import DiscreteActions, GridActions, Reason, SafetyShield, ShieldConfig
+from safeplan_shield.twist_filter import NAV_MOVE_NAMES, NAV_MOVES, REFUSAL_CAUSES, GridMapping, TableMapping, TwistFilter
+from safeplan_shield.wire import StepRecord, pack_step
+
+STOP, FORWARD, BACKWARD, LEFT, RIGHT = range(5)
+FEATURE = np.array([0.5, -0.5])
+
+
+def twist(linear_x=0.0, angular_z=0.0):
+    return np.array([linear_x, 0.0, 0.0, 0.0, 0.0, angular_z])
+
+
+def state(episode=0, step=0, cost=0.0, reward=0.0, terminated=False, feature=FEATURE):
+    return pack_step(StepRecord(episode, step, reward, cost, terminated, False, np.asarray(feature, float), np.zeros(3)))
+
+
+def table_filter(recoveries=(), timeout=0.5):
+    """A table-mapped filter (navigation moves at 1 m/s, 3 rad/s); ``recoveries``: (feature, action, reward) in D."""
+    mapping = TableMapping.navigation(1.0, 3.0)
+    shield = SafetyShield(2, mapping.action_space, ShieldConfig(cluster_rule="brute_force"))
+    for feature, action, reward in recoveries:
+        shield.buffer.add(feature, action, reward)
+    shield.end_episode()
+    return TwistFilter(shield, mapping, timeout)
+
+
+def test_the_table_is_the_navigation_tasks_moves_in_their_action_order():
+    navigation = pytest.importorskip("safeplan_sim.navigation")
+    assert np.array_equal(NAV_MOVES, navigation.ACTIONS) and NAV_MOVE_NAMES == navigation.ACTION_NAMES
+    assert TableMapping.navigation(1.0, 3.0).table.tolist() == [[0, 0], [1, 0], [-1, 0], [0, 3], [0, -3]]
+
+
+def test_table_mapping_round_trips_every_move_exactly():
+    mapping = TableMapping.navigation(0.26, 1.82)
+    assert mapping.action_space == DiscreteActions(5)
+    for k, (v, w) in enumerate(mapping.table):
+        assert mapping.twist_of(k) == (v, w)
+        assert mapping.action_of(*mapping.twist_of(k)).tolist() == [k]
+
+
+@pytest.mark.parametrize("v, w, nearest", [
+    (0.9, 0.2, FORWARD), (-0.6, 0.0, BACKWARD), (0.1, 2.0, LEFT), (0.2, -2.0, RIGHT), (-0.4, 0.0, STOP),  # 1 m/s weighs like 3 rad/s
+    (5.0, 0.0, FORWARD), (1e308, -1e308, FORWARD), (0.5, 0.0, STOP)])  # out of the table's range; a tie goes to the lower index
+def test_a_twist_maps_to_the_nearest_move(v, w, nearest):
+    assert TableMapping.navigation(1.0, 3.0).action_of(v, w).tolist() == [nearest]
+
+
+def test_grid_mapping_round_trips_the_two_vector():
+    mapping = GridMapping((-1.0, -3.0), (1.0, 3.0), bins=4)
+    assert mapping.action_space == GridActions((-1.0, -3.0), (1.0, 3.0), 4)
+    for v, w in ((0.3, -2.5), (1.0, 3.0), (-7.0, 0.0)):
+        assert mapping.action_of(v, w).tolist() == [v, w] and mapping.twist_of(mapping.action_of(v, w)) == (v, w)
+
+
+@pytest.mark.parametrize("table", [[[0, 0], [0, 0]], [[0, np.nan]], np.zeros((0, 2)), [[1, 2, 3]]])
+def test_bad_tables_are_refused(table):
+    with pytest.raises(ValueError, match="twist table"):
+        TableMapping(table)
+
+
+def test_no_state_and_a_stale_state_give_a_zero_twist_with_the_timeout_itself_still_fresh():
+    f = table_filter(timeout=0.5)
+    answer = f.on_twist(twist(1.0), now=3.0)
+    assert answer.stale and answer.twist.tolist() == [0.0] * 6 and answer.decision is None
+    assert f.on_state(state(cost=0.0), now=10.0) is None
+    assert f.on_twist(twist(1.0), now=10.5).twist.tolist() == twist(1.0).tolist()  # age exactly 0.5: fresh
+    late = f.on_twist(twist(1.0), now=np.nextafter(10.5, 11.0))
+    assert late.stale and late.twist.tolist() == [0.0] * 6
+    assert f.on_twist(twist(1.0), now=9.0).stale  # a receive time in the future is not trusted either
+    assert f.counts == {"stale": 3, "safe": 1, "shielded": 0, "refused": 0}
+
+
+def test_in_danger_a_forward_twist_becomes_the_only_recovery_and_backward_is_kept():
+    f = table_filter(recoveries=[(FEATURE, BACKWARD, 1.0)])
+    f.on_state(state(cost=0.8), now=0.0)
+    replaced = f.on_twist(twist(1.0, 0.0), now=0.1)
+    assert replaced.twist.tolist() == twist(-1.0).tolist()
+    assert replaced.decision.reason is Reason.REPLACED and replaced.decision.action == BACKWARD
+    assert f.report(replaced) == {"episode": 0, "step": 0, "reason": "replaced", "cluster": 0, "candidates": 1,
+                                  "proposed": [1.0], "executed": [2.0]}
+    kept = f.on_twist(twist(-0.9, 0.1), now=0.2)  # nearest move: backward, which A holds: sent exactly as it came
+    assert kept.decision.reason is Reason.PROPOSED_KEPT and kept.twist.tolist() == twist(-0.9, 0.1).tolist()
+
+
+def test_a_safe_state_passes_every_twist_through_unchanged_and_never_asks_the_shield():
+    f = table_filter(recoveries=[(FEATURE, BACKWARD, 1.0)])
+    f.on_state(state(cost=0.49), now=0.0)
+    odd = np.array([0.7, 0.1, -0.2, 0.3, 0.4, 1.1])
+    answer = f.on_twist(odd, now=0.0)
+    assert answer.status == "safe" and answer.twist.tolist() == odd.tolist()
+    assert answer.decision.reason is Reason.NOT_IN_DANGER and answer.executed.tolist() == [FORWARD]
+    assert sum(f.shield.counts.values()) == 0
+
+
+def test_refused_inputs_are_counted_by_cause_and_never_reach_the_shield():
+    f = table_filter(recoveries=[(FEATURE, BACKWARD, 1.0)])
+    assert f.on_state(state(cost=0.9), now=0.0) is None
+    assert f.on_state(state(step=1, cost=1.5), now=0.1) == "cost_range"
+    assert f.on_state(state(step=1, cost=0.9)[:8], now=0.1) is None  # header and b_t, no observation
+    assert f.on_state(state(step=2, cost=0.9)[:7], now=0.2) == "feature_size"  # b_t cut short
+    assert f.on_state(state(step=2, feature=[np.nan, 0.0]), now=0.2) == "state_non_finite"
+    assert f.on_state(state(step=2, feature=[1e39, 0.0]), now=0.2) == "state_non_finite"  # inf as float32
+    assert f.on_state(np.r_[-1.0, state(step=2)[1:]], now=0.2) == "state_header"
+    assert f.on_state(state(step=1, cost=0.1), now=0.2) == "state_order"  # step 1 again
+    nan = f.on_twist(twist(np.nan), now=0.2)
+    assert nan.status == "refused" and nan.refused == "twist_non_finite" and nan.twist.tolist() == [0.0] * 6
+    assert f.on_twist(np.zeros(3), now=0.2).refused == "twist_shape"
+    assert f.refused == {**dict.fromkeys(REFUSAL_CAUSES, 0), "cost_range": 1, "feature_size": 1, "state_non_finite": 2,
+                         "state_header": 1, "state_order": 1, "twist_non_finite": 1, "twist_shape": 1}
+    assert sum(f.shield.counts.values()) == 0 and len(f.shield.buffer) == 1
+    assert (f.state.step, f.received_at) == (1, 0.1)  # the last accepted state is kept, aging
+
+
+def test_a_recovery_is_stored_with_the_executed_action_and_used_after_the_episode():
+    f = table_filter()
+    f.on_state(state(cost=0.9, feature=[1.0, 1.0]), now=0.0)
+    proposed = f.on_twist(twist(0.0, -2.5), now=0.01)  # D empty: no candidate, the turn right goes out
+    assert proposed.decision.reason is Reason.NO_CANDIDATE and proposed.executed.tolist() == [RIGHT]
+    f.on_state(state(step=1, cost=0.2, reward=0.75, feature=[0.0, 0.0]), now=0.05)  # c 0.9 -> 0.2: a recovery
+    stored = f.shield.buffer.view()
+    assert stored.features.tolist() == [[1.0, 1.0]] and stored.actions.tolist() == [[RIGHT]] and stored.rewards.tolist() == [0.75]
+    assert [a.tolist() for _, a, _ in f.last_stored] == [[RIGHT]]
+    f.on_state(state(step=2, cost=0.9, terminated=True), now=0.1)  # no Twist since step 1: nothing to record
+    assert len(f.shield.buffer) == 1 and f.episodes_finished == 1
+    f.on_state(state(episode=1, cost=0.9, feature=[1.0, 1.0]), now=0.2)
+    assert f.on_twist(twist(1.0), now=0.3).twist.tolist() == twist(0.0, -3.0).tolist()  # the clusters were rebuilt
+
+
+def test_a_new_episode_id_ends_an_episode_that_never_ended():
+    f = table_filter()
+    f.on_state(state(episode=4, step=7, cost=0.1), now=0.0)
+    f.on_state(state(episode=5, step=0, cost=0.1), now=0.1)
+    assert f.episodes_finished == 1
+
+
+def test_grid_mapping_replaces_with_the_stored_two_vector():
+    mapping = GridMapping((-1.0, -3.0), (1.0, 3.0), bins=10)
+    shield = SafetyShield(2, mapping.action_space, ShieldConfig(cluster_rule="brute_force"))
+    shield.buffer.add(FEATURE, [-0.5, 1.5], 1.0)
+    shield.end_episode()
+    f = TwistFilter(shield, mapping)
+    f.on_state(state(cost=0.7), now=0.0)
+    assert f.on_twist(twist(0.8, 0.0), now=0.0).twist.tolist() == twist(-0.5, 1.5).tolist()
+    assert f.on_twist(twist(-0.45, 1.4), now=0.0).decision.reason is Reason.PROPOSED_KEPT  # same grid bucket
+
+
+@pytest.mark.parametrize("timeout", [0.0, -1.0, float("nan"), float("inf"), True, "0.5"])
+def test_a_bad_state_timeout_is_refused(timeout):
+    with pytest.raises(ValueError, match="state_timeout"):
+        table_filter(timeout=timeout)
+
+
+def test_a_mapping_of_another_space_is_refused():
+    shield = SafetyShield(2, DiscreteActions(3))
+    with pytest.raises(ValueError, match="differs"):
+        TwistFilter(shield, TableMapping.navigation())
+
+
+finite = st.floats(allow_nan=False, allow_infinity=False)
+anything = st.floats(allow_nan=True, allow_infinity=True)
+
+
+@settings(max_examples=200, deadline=None)
+@given(v=finite, w=finite, speed=st.floats(0.01, 10.0), rate=st.floats(0.01, 10.0))
+def test_any_finite_twist_maps_to_a_table_entry(v, w, speed, rate):
+    mapping = TableMapping.navigation(speed, rate)
+    (k,) = mapping.action_of(v, w)
+    assert k in range(5) and mapping.twist_of(k) in [tuple(row) for row in mapping.table.tolist()]
+
+
+@settings(max_examples=200, deadline=None)
+@given(v=st.floats(-100, 100), w=st.floats(-100, 100))
+def test_the_chosen_move_is_the_nearest_in_table_units(v, w):
+    mapping = TableMapping.navigation(1.0, 3.0)
+    distances = np.linalg.norm((mapping.table - [v, w]) / [1.0, 3.0], axis=1)
+    (k,) = mapping.action_of(v, w)
+    assert distances[int(k)] <= distances.min() * (1 + 1e-12) + 1e-300
+
+
+@settings(max_examples=200, deadline=None)
+@given(values=st.lists(anything, min_size=6, max_size=6), cost=st.floats(0.0, 1.0), now=st.floats(0.0, 1.0))
+def test_the_published_twist_is_always_finite(values, cost, now):
+    f = table_filter(recoveries=[(FEATURE, BACKWARD, 1.0)])
+    f.on_state(state(cost=cost), now=0.0)
+    answer = f.on_twist(values, now=now)
+    assert answer.twist.shape == (6,) and np.isfinite(answer.twist).all()
+    allowed = ([0.0] * 6,) if answer.status in ("refused", "stale") else (values, twist(-1.0).tolist())
+    assert answer.twist.tolist() in allowed
