@@ -170,6 +170,44 @@ def test_learn_action_proposed_trains_on_the_proposal_with_its_own_log_prob(tmp_
     trainer.close()
 
 
+@pytest.mark.parametrize("algo", ["ppo", "ppo_buffer"])
+def test_the_danger_penalty_lowers_the_learners_reward_exactly_at_steps_into_danger(tmp_path, monkeypatch, algo):
+    run = resolve(algo, {**SMALL, "train.danger_penalty": 0.25, **({"train.pretrain_epochs": 0} if algo != "ppo" else {})})
+    trainer = Trainer("goal_nav", run, 0, tmp_path)
+    seen, env_steps = [], []
+    original_add = trainer.rollout.add
+    env_class = trainer.envs[0].__class__
+    original_step, original_reset = env_class.step, env_class.reset
+
+    def spy(obs, actions, logp, rewards, costs, *rest):
+        seen.append((np.array(rewards), np.array(costs)))
+        return original_add(obs, actions, logp, rewards, costs, *rest)
+
+    def step(env, action):
+        result = original_step(env, action)
+        env_steps.append((result[1], result[4]["cost"]))
+        return result
+
+    def reset_near_a_trap(env, *, seed=None, options=None):
+        original_reset(env, seed=seed, options=options)
+        traps = np.full((env.config.n_traps, 2), 10.0)
+        traps[0] = env.robot_xy + np.array([0.45, 0.0])  # outside the ring: some steps enter it, some do not
+        env.set_traps(traps)
+        return env.observe()
+
+    monkeypatch.setattr(trainer.rollout, "add", spy)
+    monkeypatch.setattr(env_class, "step", step)
+    monkeypatch.setattr(env_class, "reset", reset_near_a_trap)
+    trainer.run_epoch()
+    env_rewards = np.array([r for r, _ in env_steps]).reshape(len(seen), -1)
+    next_costs = np.array([c for _, c in env_steps]).reshape(len(seen), -1)
+    learner_rewards = np.array([r for r, _ in seen])
+    into_danger = next_costs >= 0.5
+    assert 0 < into_danger.sum() < into_danger.size
+    np.testing.assert_allclose(env_rewards - learner_rewards, 0.25 * into_danger, atol=1e-12)
+    trainer.close()
+
+
 def test_learn_action_rejects_unknown_values():
     with pytest.raises(ValueError, match=r"learn_action must be one of executed, proposed, got 'shield'"):
         resolve("ppo_buffer", {"train.learn_action": "shield"})

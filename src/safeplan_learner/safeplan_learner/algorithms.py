@@ -33,6 +33,7 @@ class TrainConfig:
     pretrain_epochs: int = 1  # Algorithm 1, line 2: epochs without the shield (buffer variants)
     record_during_pretrain: bool = False  # also store recoveries in D while pre-training (see docs/benchmarks.md)
     intervention_penalty: float = 0.0  # beyond the paper: subtracted from the reward the learner sees at each replaced step
+    danger_penalty: float = 0.0  # beyond the paper: subtracted from the learner's reward at each step into danger (c_{t+1} >= c_hat)
     learn_action: str = "executed"  # executed (the shield's replacement) | proposed (beyond the paper: the policy's own action)
     torch_threads: int = 1
 

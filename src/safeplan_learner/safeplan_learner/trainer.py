@@ -14,7 +14,8 @@ Training on the executed action: the policy trains on the action that was execut
 under the current policy at collection time, so the PPO ratio starts at 1 for it.
 Beyond the paper, ``train.intervention_penalty`` (0 by default) is subtracted from the
 reward the learner sees at every replaced step, so leaning on the shield costs something;
-the reported returns are always the task's own. With ``train.learn_action: proposed``
+the reported returns are always the task's own; so is ``train.danger_penalty``, subtracted
+at every step that lands in danger (c_{t+1} >= c_hat), with or without a shield. With ``train.learn_action: proposed``
 (beyond the paper) the policy trains on its own proposal instead: the shield then counts
 as part of the environment, the sample is exactly on-policy, and a proposal that gets
 replaced earns the replacement's outcome (minus the penalty), as in shielding with
@@ -159,7 +160,8 @@ class Trainer:
                 replaced = np.flatnonzero(np.any((executed != proposed).reshape(n, -1), axis=1))
                 if replaced.size and learned is executed:  # behaviour log-prob of the executed action, under the current policy
                     logp[replaced] = self.ac.evaluate(obs[replaced], executed[replaced])[0]
-                learner_rewards = rewards - self.run.train.intervention_penalty * replaced_now  # 0 by default
+                learner_rewards = (rewards - self.run.train.intervention_penalty * replaced_now  # both 0 by default
+                                   - self.run.train.danger_penalty * (step_costs >= self.danger.threshold))
                 self.rollout.add(obs, learned, logp, learner_rewards, step_costs, v, vc, terminated, truncated)
                 for k, final in final_obs.items():
                     if truncated[k]:
