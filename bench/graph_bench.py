@@ -5,7 +5,8 @@ Measures, in one run on this machine:
     one hop per process; a K=1 graph step is 3 sequential hops: step, proposed, executed);
   * the graph (sim, policy, shield, recorder processes as `safeplan graph` starts them,
     no learner, fresh policy weights) for each K in --copies, counted by a probe on
-    /robot0/step that also checks every episode's step indices (no gap, no repeat);
+    /robot0/step (StepBatch: K env steps per message, copies checked in order) that also
+    checks every episode's step indices (no gap, no repeat);
   * the in-process trainer's collection rate (ppo_buffer, same network, update skipped) with
     n_envs = K.
 Targets (issue 5): K=1 >= 70% of the 3-hop ring limit; K=16 >= 50% of in-process.
@@ -27,7 +28,7 @@ import time
 from pathlib import Path
 
 import rclpy
-from std_msgs.msg import Float64MultiArray
+from safeplan_interfaces.msg import StepBatch
 
 from safeplan_learner.algorithms import resolve
 from safeplan_learner.graph import GraphRunner, plan_graph
@@ -40,6 +41,7 @@ HERE = Path(__file__).resolve().parent
 
 
 def ring_limit(hops: int, seconds: float, size: int) -> float:
+    """Laps/s of a ring of ``hops`` processes forwarding a one-copy StepBatch of ``size`` floats."""
     topics = [f"/ring{hops}_{i}" for i in range(hops)]
     nodes = [subprocess.Popen([sys.executable, str(HERE / "ring_node.py"), f"ring{hops}_{i}", topics[i - 1], topics[i]])
              for i in range(1, hops)]
@@ -57,21 +59,25 @@ def ring_limit(hops: int, seconds: float, size: int) -> float:
 
 
 class StepProbe:
-    """Counts /robot0/step records and checks each episode's indices run 0, 1, 2, ... with no gap or repeat."""
+    """Counts the env steps of /robot0/step batches and checks each episode's indices run 0, 1, 2, ...
+    with no gap or repeat, and each batch holds the K copies in order."""
 
-    def __init__(self, node, topic="/robot0/step"):
-        self.count, self.gaps, self.repeats, self.last = 0, 0, 0, {}
-        node.create_subscription(Float64MultiArray, topic, self._on_step, 1000)
+    def __init__(self, node, copies: int, topic="/robot0/step"):
+        self.copies, self.count, self.gaps, self.repeats, self.bad_batches, self.last = copies, 0, 0, 0, 0, {}
+        node.create_subscription(StepBatch, topic, self._on_step, 1000)
 
     def _on_step(self, msg) -> None:
-        episode, step = int(msg.data[0]), int(msg.data[1])
-        previous = self.last.get(episode, -1)
-        if step <= previous:
-            self.repeats += 1
-        elif step != previous + 1:
-            self.gaps += 1
-        self.last[episode] = step
-        self.count += 1
+        if [s.copy for s in msg.steps] != list(range(self.copies)):
+            self.bad_batches += 1
+        for entry in msg.steps:
+            episode, step = int(entry.episode), int(entry.step)
+            previous = self.last.get(episode, -1)
+            if step <= previous:
+                self.repeats += 1
+            elif step != previous + 1:
+                self.gaps += 1
+            self.last[episode] = step
+            self.count += 1
 
 
 def graph_run(copies: int, seconds: float, warmup: float, task: str, soak_steps: int = 0) -> dict:
@@ -82,7 +88,7 @@ def graph_run(copies: int, seconds: float, warmup: float, task: str, soak_steps:
     plan[-1].parameters["min_subscribers"] += 1  # the sim also waits for this probe, so it sees every step 0
     runner = GraphRunner(plan, out)
     node = rclpy.create_node(f"graph_probe_{copies}")
-    probe = StepProbe(node)
+    probe = StepProbe(node, copies)
     try:
         for process in runner.nodes:
             runner.start(process)
@@ -123,7 +129,7 @@ def graph_run(copies: int, seconds: float, warmup: float, task: str, soak_steps:
                 else:
                     bad.append(str(error))
     return {"copies": copies, "steps": steps, "seconds": round(elapsed, 2), "steps_per_s": round(steps / elapsed, 1),
-            "gaps": probe.gaps, "repeats": probe.repeats, "episode_files": len(files), "bad_files": bad, "cut_at_shutdown": cut_at_shutdown,
+            "gaps": probe.gaps, "repeats": probe.repeats, "bad_batches": probe.bad_batches, "episode_files": len(files), "bad_files": bad, "cut_at_shutdown": cut_at_shutdown,
             "default_actions": defaults, "exit_codes": codes}
 
 
@@ -151,13 +157,13 @@ def main(argv=None) -> int:
     try:
         if args.soak:
             result = graph_run(1, 0, args.warmup, args.task, args.soak)
-            ok = result["gaps"] == result["repeats"] == 0 and not result["bad_files"]
+            ok = result["gaps"] == result["repeats"] == result["bad_batches"] == 0 and not result["bad_files"]
             print(f"soak K=1: {result['steps']} steps in {result['seconds']} s ({result['steps_per_s']}/s), "
                   f"gaps {result['gaps']}, repeats {result['repeats']}, {result['episode_files']} files, "
                   f"{len(result['bad_files'])} bad, {result['default_actions']} safe defaults -> {'PASS' if ok else 'FAIL'}")
             print(json.dumps({"bench": "graph_soak", **result, "pass": ok}))
             return 0
-        ping_pong, ring3 = ring_limit(2, args.seconds / 2, 170), ring_limit(3, args.seconds / 2, 170)
+        ping_pong, ring3 = ring_limit(2, args.seconds / 2, 101), ring_limit(3, args.seconds / 2, 101)
         rows = []
         for copies in args.copies:
             graph = graph_run(copies, args.seconds, args.warmup, args.task)

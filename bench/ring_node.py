@@ -2,8 +2,9 @@
 
     python bench/ring_node.py NAME IN_TOPIC OUT_TOPIC [--start SECONDS --size FLOATS]
 
-Forwards every Float64MultiArray from IN_TOPIC to OUT_TOPIC. The starter (``--start``)
-injects one message once the ring is connected, counts laps for SECONDS and prints
+Forwards every safeplan_interfaces StepBatch from IN_TOPIC to OUT_TOPIC. The starter
+(``--start``) injects one message once the ring is connected (a one-copy StepBatch with
+SIZE floats: 66 of b_t and the rest observation for the default, goal_nav's 66 + 35), counts laps for SECONDS and prints
 ``laps_per_s=<x>``.
 """
 import argparse
@@ -11,7 +12,7 @@ import time
 
 import rclpy
 from rclpy.node import Node
-from std_msgs.msg import Float64MultiArray
+from safeplan_interfaces.msg import Step, StepBatch
 
 from safeplan_shield.ros_env import keep_dds_local
 
@@ -22,15 +23,15 @@ def main() -> None:
     parser.add_argument("inbound")
     parser.add_argument("outbound")
     parser.add_argument("--start", type=float, default=0.0)
-    parser.add_argument("--size", type=int, default=100)
+    parser.add_argument("--size", type=int, default=101)
     parser.add_argument("--hops", type=int, default=2)
     args = parser.parse_args()
     keep_dds_local()
     rclpy.init()
     node = Node(args.name)
-    publisher = node.create_publisher(Float64MultiArray, args.outbound, 10)
+    publisher = node.create_publisher(StepBatch, args.outbound, 10)
     laps = [0]
-    node.create_subscription(Float64MultiArray, args.inbound, lambda m: (laps.__setitem__(0, laps[0] + 1), publisher.publish(m)), 10)
+    node.create_subscription(StepBatch, args.inbound, lambda m: (laps.__setitem__(0, laps[0] + 1), publisher.publish(m)), 10)
     from safeplan_shield.node_main import make_executor
     executor = make_executor()
     executor.add_node(node)
@@ -46,7 +47,8 @@ def main() -> None:
         executor.spin_once(timeout_sec=0.05)
         assert time.monotonic() < deadline, "ring did not connect"
     time.sleep(1.0)  # let the rest of the ring match
-    publisher.publish(Float64MultiArray(data=[0.0] * args.size))
+    feature = min(66, args.size)
+    publisher.publish(StepBatch(steps=[Step(copy=0, feature=[0.0] * feature, observation=[0.0] * (args.size - feature))]))
     executor.spin_once(timeout_sec=5)
     laps[0], started = 0, time.monotonic()
     while time.monotonic() - started < args.start:

@@ -16,6 +16,8 @@
     release_after: 0          # beyond the paper: replacements in a row before a proposal is let through (0 = off)
     rank_horizon: 1           # beyond the paper: score recoveries by r_t + ... + r_{t+H-1} (1 = paper)
     release_prob: 0.0         # beyond the paper: chance a replacement lets the proposal through, [0, 1) (0 = off)
+    feature_low: -1000.0      # b_t entries below this are refused (set the task's range: navigation -1.0)
+    feature_high: 1000.0      # b_t entries above this are refused (navigation 1.0; egg 10 x force_limit)
     feature_dim: 64
     action_kind: discrete     # discrete | continuous
     n_actions: 5

@@ -1,26 +1,34 @@
-"""Record episodes the way the node graph does, without ROS: LockstepSim -> EpisodeRecorder."""
-import json
+"""Record episodes the way the node graph does, without a ROS graph: LockstepSim -> batches -> EpisodeRecorder.
 
+Each vectorised step becomes the batches the live topics carry (StepBatch, ActionBatch,
+InterventionBatch, PolicyInfoBatch, built with safeplan_shield.messages); each batch is
+split by copy and each copy's message serialised with rclpy, exactly as the recorder node
+does, then handed to the core with its (copy, episode, step).
+"""
 import numpy as np
 from rclpy.serialization import serialize_message
-from std_msgs.msg import Float64MultiArray, String
 
-from safeplan_shield.wire import ActionRecord, pack_step
-from safeplan_sim.lockstep import LockstepSim
+from safeplan_shield import messages as m
+from safeplan_shield.shield import Reason
+from safeplan_sim.lockstep import LockstepSim, is_final
 from safeplan_sim.recorder import EpisodeRecorder
 
 
-def cdr(values) -> bytes:
-    return serialize_message(Float64MultiArray(data=[float(v) for v in values]))
+def store(recorder, topic, items, now, steps=False):
+    for item in items:  # what RecorderNode's callback does with one batch
+        recorder.add(topic, item.copy, item.episode, item.step, serialize_message(item), now,
+                     steps and (item.terminated or item.truncated))
 
 
 def record_episodes(folder, task="goal_nav", seed=3, episodes=1, max_steps=None, policy=None, skip_action_at=(),
-                    max_episode_steps=None):
-    """Run ``episodes`` episodes of copy 0 with ``policy(t) -> action`` (default: cycle 0..4), recording
-    step, executed_action, policy_info and intervention as the recorder node would (raw CDR)."""
+                    max_episode_steps=None, copies=1, recorder=None):
+    """Run until ``episodes`` episodes have ended (over all copies) with ``policy(t) -> action`` (default:
+    cycle 0..4), recording step, proposed/executed action, policy_info and intervention (replaced at
+    steps 3, 10, 17, ...) as the recorder node would. ``skip_action_at``: step indices whose executed
+    batch never comes (the sim's safe default runs). Returns the finished files, sorted."""
     overrides = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
-    sim = LockstepSim(task, 1, seed, overrides)
-    recorder = EpisodeRecorder(folder, custom_data={"task": task, "seed": seed, "copies": 1}, grace_ns=0)
+    sim = LockstepSim(task, copies, seed, overrides)
+    recorder = recorder or EpisodeRecorder(folder, custom_data={"task": task, "seed": seed, "copies": copies}, grace_ns=0)
     policy = policy or (lambda t: t % 5)
     clock = [0]
 
@@ -28,27 +36,28 @@ def record_episodes(folder, task="goal_nav", seed=3, episodes=1, max_steps=None,
         clock[0] += 1_000_000
         return clock[0]
 
-    record = sim.reset()[0]
-    done = 0
-    while done < episodes:
-        recorder.add_array_cdr("/step", cdr(pack_step(record)), tick())
-        if record.terminated or record.truncated:
-            done += 1
-            record = sim.current[0]  # the next episode's first record
-            continue
-        if max_steps is not None and record.step >= max_steps:
+    batch, done = sim.reset(), 0
+    while True:
+        store(recorder, "/step", m.step_batch_message(batch).steps, tick(), steps=True)
+        done += sum(is_final(r) for r in batch)
+        if done >= episodes or (max_steps is not None and batch[0].step >= max_steps):
             break
-        action = np.atleast_1d(np.asarray(policy(record.step), dtype=np.float64))
-        recorder.add_array_cdr("/policy_info", cdr([record.episode, record.step, -1.6, 0.0, 0.0, 0]), tick())
-        if record.step in skip_action_at:
-            records = sim.apply_default(0)
-        else:
-            recorder.add_array_cdr("/executed_action", cdr([record.episode, record.step, *action]), tick())
-            if record.step % 7 == 3:
-                text = json.dumps({"episode": record.episode, "step": record.step, "reason": "replaced"})
-                recorder.add_text_cdr("/intervention", serialize_message(String(data=text)), tick())
-            records = sim.apply(ActionRecord(record.episode, record.step, action))
-        record = records[0]
+        actions = [m.ActionRecord(r.episode, r.step, np.atleast_1d(np.asarray(policy(r.step), dtype=np.float64)), r.copy)
+                   for r in batch]
+        store(recorder, "/policy_info", m.policy_info_batch_message(
+            [m.PolicyInfoRecord(r.episode, r.step, -1.6, 0.0, 0.0, 0, r.copy) for r in batch]).infos, tick())
+        store(recorder, "/proposed_action", m.action_batch_message(actions).actions, tick())
+        if batch[0].step in skip_action_at:
+            batch = sim.apply_default()
+            continue
+        store(recorder, "/executed_action", m.action_batch_message(actions).actions, tick())
+        reasons = [Reason.REPLACED if r.step % 7 == 3 else Reason.NOT_IN_DANGER for r in batch]
+        store(recorder, "/intervention", m.intervention_batch_message(
+            [m.InterventionRecord(r.episode, r.step, reason, 0 if reason is Reason.REPLACED else -1,
+                                  2 if reason is Reason.REPLACED else 0, a.action, a.action, r.copy)
+             for r, a, reason in zip(batch, actions, reasons)]).interventions, tick())
+        batch = sim.apply(actions)
+        assert batch is not None, sim.dropped
     recorder.close_all()
     sim.close()
     return sorted(recorder.finished)

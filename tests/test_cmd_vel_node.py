@@ -1,5 +1,5 @@
 """The cmd_vel shield node over rclpy, in-process, with its input really remapped (DDS on localhost: see conftest)."""
-import json
+import dataclasses
 import time
 
 import numpy as np
@@ -10,12 +10,12 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from geometry_msgs.msg import Twist  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
-from std_msgs.msg import Float64MultiArray, String  # noqa: E402
+from safeplan_interfaces.msg import InterventionBatch, StepBatch  # noqa: E402
 
 from safeplan_shield import DiscreteActions, SafetyShield  # noqa: E402
 from safeplan_shield.cmd_vel_node import SHIELD_PARAMETERS, STALE_MESSAGE, CmdVelShieldNode, main  # noqa: E402
 from safeplan_shield.shield import ShieldConfig  # noqa: E402
-from safeplan_shield.wire import StepRecord, pack_step  # noqa: E402
+from safeplan_shield.messages import StepRecord, intervention_record, step_batch_message  # noqa: E402
 
 FEATURE = [0.5, -0.5]
 BACKWARD = 2
@@ -55,15 +55,23 @@ class Harness:
         self.executor.add_node(node)
         self.executor.add_node(self.peer)
         self.twist_pub = self.peer.create_publisher(Twist, TELEOP, 10)
-        self.step_pub = self.peer.create_publisher(Float64MultiArray, "step", 10)
+        self.step_pub = self.peer.create_publisher(StepBatch, "step", 10)
         self.out, self.diagnostics, self.stamps, self.interventions = [], [], [], []
         self.peer.create_subscription(Twist, "cmd_vel_out", lambda m: self.out.append(
             [m.linear.x, m.linear.y, m.linear.z, m.angular.x, m.angular.y, m.angular.z]), 10)
         self.peer.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
-        self.peer.create_subscription(String, "intervention", lambda m: self.interventions.append(json.loads(m.data)), 10)
+        self.peer.create_subscription(InterventionBatch, "intervention", self._on_intervention, 10)
         self.spin_until(lambda: self.twist_pub.get_subscription_count() and self.step_pub.get_subscription_count()
                         and node._out_pub.get_subscription_count() and node._diagnostics_pub.get_subscription_count()
                         and node._intervention_pub.get_subscription_count())
+
+    def _on_intervention(self, msg):
+        for entry in msg.interventions:
+            record = intervention_record(entry)
+            self.interventions.append({"copy": record.copy, "episode": record.episode, "step": record.step,
+                                       "reason": record.reason.value, "cluster": record.cluster,
+                                       "candidates": record.candidates, "proposed": record.proposed.tolist(),
+                                       "executed": record.executed.tolist()})
 
     def _on_diagnostics(self, msg):
         ours = [s for s in msg.status if s.name.startswith(self.node.get_fully_qualified_name())]
@@ -76,9 +84,12 @@ class Harness:
             assert time.monotonic() < deadline, "timed out waiting on the ROS graph"
             self.executor.spin_once(timeout_sec=0.05)
 
-    def send_state(self, step, cost, reward=0.0):
-        record = StepRecord(0, step, reward, cost, False, False, np.array(FEATURE), np.zeros(3))
-        self.step_pub.publish(Float64MultiArray(data=pack_step(record).tolist()))
+    def send_state(self, step, cost, reward=0.0, copies=1, other_cost=0.0):
+        """A StepBatch of ``copies`` copies: the node's copy (its ``copy`` parameter) gets ``cost``, the others ``other_cost``."""
+        mine = self.node.get_parameter("copy").value
+        records = [StepRecord(k, step, reward, cost if k == mine else other_cost, False, False, np.array(FEATURE),
+                              np.zeros(3), k) for k in range(copies)]
+        self.step_pub.publish(step_batch_message(records))
         self.spin_until(lambda: self.node.filter.state is not None and self.node.filter.state.step == step)
 
     def send_twist(self, linear_x, angular_z=0.0):
@@ -107,7 +118,7 @@ def test_a_safe_state_passes_the_twist_and_a_dangerous_one_gets_the_stored_recov
         assert harness.send_twist(-1.0, 0.2) == [-1.0, 0, 0, 0, 0, 0.2]  # backward is in A: kept, exactly as sent
         harness.spin_until(lambda: len(harness.interventions) == 3)
         assert [i["reason"] for i in harness.interventions] == ["not_in_danger", "replaced", "proposed_kept"]
-        assert harness.interventions[1] == {"episode": 0, "step": 1, "reason": "replaced", "cluster": 0,
+        assert harness.interventions[1] == {"copy": 0, "episode": 0, "step": 1, "reason": "replaced", "cluster": 0,
                                             "candidates": 1, "proposed": [1.0], "executed": [2.0]}
     finally:
         harness.close()
@@ -121,8 +132,8 @@ def test_no_state_or_a_stale_state_gives_zero_velocity_and_a_warning(ros_context
         warning = harness.diagnostics[-1]
         assert (warning.level, warning.message) == (DiagnosticStatus.WARN, STALE_MESSAGE)
         assert {kv.key: kv.value for kv in warning.values}["state_age_s"] == "none"
-        harness.step_pub.publish(Float64MultiArray(data=pack_step(StepRecord(
-            0, 0, 0.0, 1.5, False, False, np.array(FEATURE), np.zeros(0))).tolist()))  # cost outside [0, 1]: refused
+        harness.step_pub.publish(step_batch_message([StepRecord(
+            0, 0, 0.0, 1.5, False, False, np.array(FEATURE), np.zeros(0))]))  # cost outside [0, 1]: refused
         harness.spin_until(lambda: harness.node.filter.refused["cost_range"] == 1)
         assert harness.node.filter.state is None
         harness.send_state(0, cost=0.1)
@@ -145,7 +156,7 @@ def test_no_state_or_a_stale_state_gives_zero_velocity_and_a_warning(ros_context
 def test_parameters_have_descriptors_and_bad_values_are_refused(ros_context):
     node = make_node(ros_context)
     try:
-        assert set(SHIELD_PARAMETERS) == {f.name for f in ShieldConfig.__dataclass_fields__.values()}
+        assert set(SHIELD_PARAMETERS) == {f.name for f in dataclasses.fields(ShieldConfig)}
         timeout = node.describe_parameter("state_timeout")
         assert timeout.description and timeout.floating_point_range[0].to_value == 3600.0
         assert node.describe_parameter("feature_dim").integer_range[0].from_value == 1 and node.describe_parameter("feature_dim").read_only
@@ -177,3 +188,19 @@ def test_a_bad_start_up_value_is_one_line_and_exit_2(capsys, argument, message):
     assert main(["cmd_vel_shield", "--ros-args", "-p", "feature_dim:=2", "-p", argument]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("cmd_vel_shield: ") and message in err and "\n" not in err
+
+
+def test_the_node_takes_its_state_from_its_copy_of_the_step_batch(ros_context, backward_buffer):
+    harness = Harness(ros_context, make_node(ros_context, buffer_path=backward_buffer, state_timeout=60.0, copy=2))
+    try:
+        harness.send_state(0, cost=0.9, copies=4, other_cost=0.1)  # only copy 2 is in danger
+        assert harness.node.filter.state.copy == 2 and harness.node.filter.state.cost == 0.9
+        assert harness.send_twist(1.0) == [-1.0, 0, 0, 0, 0, 0]  # replaced: copy 2's state was used
+        harness.spin_until(lambda: harness.interventions)
+        assert [(i["copy"], i["reason"]) for i in harness.interventions] == [(2, "replaced")]
+        harness.step_pub.publish(step_batch_message([StepRecord(0, 1, 0.0, 0.1, False, False, np.array(FEATURE),
+                                                                np.zeros(3), 0)]))  # one copy only: no entry 2
+        harness.spin_until(lambda: harness.node.filter.refused["batch_copy"] == 1)
+        assert harness.node.filter.state.step == 0
+    finally:
+        harness.close()

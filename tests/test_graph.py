@@ -37,7 +37,7 @@ def test_one_episode_through_the_whole_graph(tmp_path):
     assert processes_mentioning(str(out)) == []  # no orphans
     assert (out / "learner/checkpoints/epoch_0001.pt").is_file() and (out / "robot0/shield_buffer.npz").is_file()
     first = out / "robot0/episodes/episode_000000.mcap"
-    episode = load_episode(first, 64, np.zeros(1))
+    episode = load_episode(first, 66, np.zeros(1))  # goal_nav: b(s) has 66 values
     assert episode.length == 500 and episode.truncated and episode.defaults == 0
     assert (episode.versions == 0).all()  # acted on by the initial weights the learner wrote
     topics = {m.topic for m in read_recording(first).messages}
@@ -93,3 +93,62 @@ def test_bad_graph_requests_are_refused_before_anything_starts(tmp_path):
     with pytest.raises(ValueError, match="is not empty"):
         run_graph("goal_nav", "ppo", 100, 0, tmp_path / "busy", quiet=True)
     assert (tmp_path / "busy" / "keep.txt").read_text() == "mine"
+
+
+def test_a_k4_episode_on_batched_messages_through_sim_policy_and_shield_nodes():
+    """In-process sim (K=4), policy and shield nodes: every StepBatch holds the 4 copies in order and
+    every executed ActionBatch answers the StepBatch before it, entry by entry, across an episode end."""
+    rclpy = pytest.importorskip("rclpy")
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from safeplan_interfaces.msg import ActionBatch, InterventionBatch, StepBatch
+
+    from safeplan_learner.policy_node import PolicyNode
+    from safeplan_shield.shield_node import ShieldNode
+    from safeplan_sim.sim_node import SimNode
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    executor = SingleThreadedExecutor(context=context)
+    params = lambda **kw: [Parameter(k, value=v) for k, v in kw.items()]  # noqa: E731
+    nodes = [SimNode(context=context, parameter_overrides=params(task="goal_nav", copies=4, action_timeout=30.0,
+                                                                min_subscribers=3)),
+             ShieldNode(context=context, parameter_overrides=params(feature_dim=66, n_actions=5, copies=4)),
+             PolicyNode(context=context, parameter_overrides=params(task="goal_nav"))]
+    tap = rclpy.create_node("tap", context=context)
+    events = []  # ("step" | "executed" | "intervention", keys) in arrival order
+    tap.create_subscription(StepBatch, "step", lambda m: events.append(
+        ("step", [(s.copy, s.episode, s.step, s.terminated or s.truncated) for s in m.steps])), 1000)
+    tap.create_subscription(ActionBatch, "executed_action", lambda m: events.append(
+        ("executed", [(a.copy, a.episode, a.step) for a in m.actions])), 1000)
+    tap.create_subscription(InterventionBatch, "intervention", lambda m: events.append(
+        ("intervention", [(i.copy, i.episode, i.step) for i in m.interventions])), 1000)
+    sim = nodes[0].sim
+    for env in sim.envs:
+        env.config.max_episode_steps = 12
+    for node in (*nodes, tap):
+        executor.add_node(node)
+    try:
+        deadline = time.monotonic() + 60
+        while not (sim.started and min(r.episode for r in sim.current) >= 4 and sim.current[0].step >= 3):
+            assert time.monotonic() < deadline, "the K=4 loop did not run an episode in every copy"
+            executor.spin_once(timeout_sec=0.02)
+        for _ in range(20):  # let the tap catch up
+            executor.spin_once(timeout_sec=0.01)
+        assert sim.defaults_applied == 0 and sim.dropped == {"malformed": 0, "stale": 0, "duplicate": 0}
+        assert nodes[1].session.dropped == dict.fromkeys(nodes[1].session.dropped, 0) and nodes[2].malformed == 0
+        steps = [keys for kind, keys in events if kind == "step"]
+        executed = [keys for kind, keys in events if kind == "executed"]
+        assert len(steps) >= 16 and all([c for c, *_ in keys] == [0, 1, 2, 3] for keys in steps)
+        assert [(c, e, t) for c, e, t, _ in steps[0]] == [(k, k, 0) for k in range(4)]
+        answered = [[(c, e, t) for c, e, t, _ in keys] for keys in steps]
+        assert executed == answered[:len(executed)] and len(executed) >= len(steps) - 1  # batch k answers batch k
+        final = next(i for i, keys in enumerate(steps) if any(f for *_, f in keys))
+        assert [(c, e, t) for c, e, t, _ in steps[final]] == [(k, k, 12) for k in range(4)]  # every copy ends at step 12
+        assert [(c, e, t) for c, e, t, _ in steps[final + 1]] == [(k, 4 + k, 0) for k in range(4)]  # next episodes
+        interventions = [keys for kind, keys in events if kind == "intervention"]
+        assert interventions[final] == [] and interventions[0] == answered[0]  # final records are not decided
+    finally:
+        executor.shutdown()
+        for node in (*nodes, tap):
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)

@@ -7,14 +7,14 @@ from episode_helpers import record_episodes
 from safeplan_learner.algorithms import resolve
 from safeplan_learner.learner import RolloutLearner, take_epoch
 from safeplan_learner.policy_runner import PolicyRunner
-from safeplan_learner.rollouts import load_episode
+from safeplan_learner.rollouts import finished_episode_files, load_episode
+from safeplan_sim.mcap_io import STEP, EpisodeWriter, StepData, decode_step
 from safeplan_sim.replay import read_recording
-from safeplan_sim.mcap_io import EpisodeWriter, float_array
 
 
 def test_an_episode_file_becomes_aligned_training_arrays(tmp_path):
     [path] = record_episodes(tmp_path, max_episode_steps=12, skip_action_at=(5,))
-    episode = load_episode(path, 64, np.zeros(1))
+    episode = load_episode(path, 66, np.zeros(1))
     assert episode.length == 12 and episode.truncated and not episode.terminated and not episode.failure
     expected = [t % 5 for t in range(12)]
     expected[5] = 0  # no executed action recorded: the sim's safe default (stop) ran
@@ -23,25 +23,47 @@ def test_an_episode_file_becomes_aligned_training_arrays(tmp_path):
     assert episode.versions.tolist() == [0] * 12
     steps = [m for m in read_recording(path).messages if m.topic.endswith("step")]
     assert len(steps) == 13  # s_0 .. s_12: rewards and costs come from the record after each action
-    from safeplan_shield.wire import unpack_step
-    from safeplan_sim.mcap_io import cdr_float_array
-    records = [unpack_step(cdr_float_array(m.cdr), 64) for m in steps]
+    records = [decode_step(m.cdr) for m in steps]
     assert episode.rewards.tolist() == [r.reward for r in records[1:]]
     assert episode.costs.tolist() == [r.cost for r in records[1:]]
     assert np.array_equal(episode.obs[3], records[3].obs) and np.array_equal(episode.final_obs, records[12].obs)
 
 
+def _step(t, final=False, episode=0):
+    return StepData(0, episode, t, 0.0, 0.0, final, False, np.zeros(64), np.zeros(1))
+
+
 def test_incomplete_or_gapped_episode_files_are_refused_by_name(tmp_path):
-    topics = {"/step": "std_msgs/msg/Float64MultiArray"}
+    topics = {"/step": STEP}
     with EpisodeWriter(tmp_path / "episode_000000.mcap", topics) as writer:
         for t in (0, 1, 3):
-            writer.write("/step", float_array([0, t, 0, 0, float(t == 3), 0] + [0.0] * 65), t)
+            writer.write("/step", _step(t, final=t == 3), t)
     with EpisodeWriter(tmp_path / "episode_000001.mcap", topics) as writer:
-        writer.write("/step", float_array([1, 0, 0, 0, 0, 0] + [0.0] * 65), 0)
+        writer.write("/step", _step(0, episode=1), 0)
+    with EpisodeWriter(tmp_path / "episode_000002.mcap", topics) as writer:
+        writer.write("/step", _step(0), 0)
+        writer.write("/step", _step(1, episode=5, final=True), 1)
     with pytest.raises(ValueError, match=r"episode_000000.mcap: step records are not contiguous.*\[2\]"):
         load_episode(tmp_path / "episode_000000.mcap", 64, np.zeros(1))
     with pytest.raises(ValueError, match="episode_000001.mcap: the episode has no final step"):
         load_episode(tmp_path / "episode_000001.mcap", 64, np.zeros(1))
+    with pytest.raises(ValueError, match="episode_000002.mcap: /step step 1 is for episode 5"):
+        load_episode(tmp_path / "episode_000002.mcap", 64, np.zeros(1))
+    with pytest.raises(ValueError, match="feature / observation have 64 / 1 values, expected 66"):
+        load_episode(tmp_path / "episode_000000.mcap", 66, np.zeros(1))
+
+
+def test_the_learner_skips_an_old_layout_file_with_one_warning_naming_it(tmp_path):
+    from test_mcap_io import write_old_layout
+    folder = tmp_path / "episodes"
+    [good] = record_episodes(folder, max_episode_steps=10)
+    old = write_old_layout(folder / "episode_000099.mcap")
+    learner = RolloutLearner("goal_nav", resolve("ppo_buffer", {"train.n_envs": 1}), 0, tmp_path / "learner")
+    warnings = []
+    episodes, skipped = learner.load_files(finished_episode_files([folder]), warnings.append)
+    assert [e.path for e in episodes] == [good] and skipped == [old]
+    assert len(warnings) == 1 and "\n" not in warnings[0]
+    assert warnings[0].startswith(f"skipped episode file: {old}: recorded in the old std_msgs/Float64MultiArray layout")
 
 
 def test_take_epoch_takes_the_oldest_whole_episodes_reaching_the_budget():

@@ -1,67 +1,108 @@
 import numpy as np
 import pytest
 
-from safeplan_shield.wire import ActionRecord
-from safeplan_sim.lockstep import LockstepSim
+from safeplan_shield.messages import ActionRecord
+from safeplan_sim.lockstep import DROP_CAUSES, LockstepSim
 
 
-def act(record, value):
-    return ActionRecord(record.episode, record.step, np.atleast_1d(np.asarray(value, dtype=np.float64)))
+def answer(batch, values):
+    """The answer to a step batch: entry k answers batch[k] with values[k]."""
+    return [ActionRecord(r.episode, r.step, np.atleast_1d(np.asarray(v, dtype=np.float64)), r.copy)
+            for r, v in zip(batch, values)]
 
 
-def test_copies_step_in_lockstep_with_unique_episode_ids():
+def drops(malformed=0, stale=0, duplicate=0):
+    return {"malformed": malformed, "stale": stale, "duplicate": duplicate}
+
+
+def test_copies_step_in_lockstep_with_unique_episode_ids_and_copy_order():
     sim = LockstepSim("goal_nav", copies=2, seed=1)
     first = sim.reset()
-    assert [(r.episode, r.step) for r in first] == [(0, 0), (1, 0)]
-    (nxt,) = sim.apply(act(first[1], 1))
-    assert (nxt.episode, nxt.step) == (1, 1) and sim.current[0] is first[0]
-    assert nxt.feature.shape == (66,) and nxt.obs.shape == (35,)
+    assert [(r.copy, r.episode, r.step) for r in first] == [(0, 0, 0), (1, 1, 0)]
+    nxt = sim.apply(answer(first, [1, 1]))
+    assert [(r.copy, r.episode, r.step) for r in nxt] == [(0, 0, 1), (1, 1, 1)]
+    assert nxt[0].feature.shape == (66,) and nxt[0].obs.shape == (35,)
+    assert sim.batches_applied == 1 and sim.dropped == drops() and tuple(sim.dropped) == DROP_CAUSES
 
 
-def test_stale_duplicate_and_malformed_actions_never_reach_the_physics():
-    sim = LockstepSim("goal_nav", copies=1)
-    (record,) = sim.reset()
+def test_incomplete_out_of_order_stale_and_duplicate_batches_are_dropped_whole():
+    sim = LockstepSim("goal_nav", copies=3)
+    batch = sim.reset()
+    qpos = [env.data.qpos.copy() for env in sim.envs]
+    good = answer(batch, [1, 1, 1])
+    assert sim.apply(good[:2]) is None  # 2 of 3 entries
+    assert sim.apply([good[1], good[0], good[2]]) is None  # out of copy order
+    assert sim.apply(good + good[:1]) is None  # 4 entries
+    wrong_step = list(good)
+    wrong_step[2] = ActionRecord(2, 5, np.array([1.0]), 2)
+    assert sim.apply(wrong_step) is None  # copy 2 answers a step that is not its current one
+    assert sim.dropped == drops(malformed=3, stale=1)
+    for k, env in enumerate(sim.envs):
+        np.testing.assert_array_equal(env.data.qpos, qpos[k])
+    nxt = sim.apply(good)
+    assert [r.step for r in nxt] == [1, 1, 1]
+    assert sim.apply(good) is None  # the same answer again: a duplicate of the batch just applied
+    assert sim.apply(answer(nxt, [1, 1, 1])[:1] + good[1:]) is None  # mixes this batch and the last: stale
+    assert sim.dropped == drops(malformed=3, stale=2, duplicate=1) and sim.batches_applied == 1
+
+
+@pytest.mark.parametrize("bad", [[7.0], [1.5], [np.nan], [-1.0], [1.0, 2.0]])
+def test_one_malformed_entry_refuses_the_whole_batch_before_any_physics(bad):
+    sim = LockstepSim("goal_nav", copies=2)
+    batch = sim.reset()
     qpos = sim.envs[0].data.qpos.copy()
-    assert sim.apply(ActionRecord(0, 5, np.array([1.0]))) is None  # stale step
-    for bad in ([7.0], [1.5], [np.nan], [1.0, 2.0]):
-        assert sim.apply(ActionRecord(0, 0, np.array(bad))) is None
-    np.testing.assert_array_equal(sim.envs[0].data.qpos, qpos)
-    assert sim.apply(act(record, 1)) is not None
-    assert sim.apply(act(record, 1)) is None  # a second answer to step 0 is stale
-    assert sim.dropped == {"stale": 2, "malformed": 4}
+    entries = answer(batch, [1, 1])
+    entries[1] = entries[1]._replace(action=np.array(bad))
+    assert sim.apply(entries) is None
+    np.testing.assert_array_equal(sim.envs[0].data.qpos, qpos)  # copy 0's valid entry was not applied either
+    assert sim.dropped == drops(malformed=1) and [r.step for r in sim.current] == [0, 0]
 
 
-def test_the_safe_default_is_applied_and_counted_on_timeout():
-    sim = LockstepSim("goal_nav", copies=1)
-    sim.reset()
-    (record,) = sim.apply_default(0)
-    assert record.step == 1 and sim.defaults_applied == 1
+def test_the_safe_default_steps_every_copy_and_is_counted_once_per_batch():
+    sim = LockstepSim("goal_nav", copies=2)
+    first = sim.reset()
+    batch = sim.apply_default()
+    assert [(r.episode, r.step) for r in batch] == [(0, 1), (1, 1)] and sim.defaults_applied == 1
+    assert sim.apply(answer(first, [1, 1])) is None  # the answer came too late: it is the last batch's
+    assert sim.dropped == drops(duplicate=1)
 
 
-def test_an_episode_end_publishes_the_final_record_then_the_next_episode():
+def test_a_final_record_is_published_and_its_copy_resets_in_the_next_batch():
     sim = LockstepSim("goal_nav", copies=2, overrides={"max_episode_steps": 2})
-    records = sim.reset()
-    (mid,) = sim.apply(act(records[0], 0))
-    final, fresh = sim.apply(act(mid, 0))
-    assert final.truncated and not final.terminated and (final.episode, final.step) == (0, 2)
-    assert (fresh.episode, fresh.step) == (2, 0)  # copy 0's next episode
-    assert sim.apply(act(final, 0)) is None  # the final record takes no action
+    batch = sim.reset()
+    for _ in range(2):
+        batch = sim.apply(answer(batch, [0, 0]))
+    assert [(r.episode, r.step, r.truncated) for r in batch] == [(0, 2, True), (1, 2, True)]
+    fresh = sim.apply(answer(batch, [0, 0]))  # entries for final records are required but not applied
+    assert [(r.copy, r.episode, r.step, r.reward, r.truncated) for r in fresh] == [(0, 2, 0, 0.0, False), (1, 3, 0, 0.0, False)]
+
+
+def test_copies_that_end_at_different_steps_keep_the_batch_complete():
+    sim = LockstepSim("goal_nav", copies=2, overrides={"max_episode_steps": 3})
+    batch = sim.reset()
+    batch = sim.apply(answer(batch, [0, 0]))
+    sim.envs[1].config.max_episode_steps = 2  # copy 1 ends one step earlier
+    batch = sim.apply(answer(batch, [0, 0]))
+    assert [(r.episode, r.step, r.truncated) for r in batch] == [(0, 2, False), (1, 2, True)]
+    batch = sim.apply(answer(batch, [0, 9]))  # copy 1's entry is not applied: even an invalid value passes
+    assert [(r.episode, r.step, r.truncated) for r in batch] == [(0, 3, True), (3, 0, False)]
+    assert sim.dropped == drops()
 
 
 def test_same_seed_same_records():
     a, b = LockstepSim("survival_nav", seed=4), LockstepSim("survival_nav", seed=4)
-    ra, rb = a.reset()[0], b.reset()[0]
+    ra, rb = a.reset(), b.reset()
     for _ in range(10):
-        ra, rb = a.apply(act(ra, 1))[-1], b.apply(act(rb, 1))[-1]
-        np.testing.assert_array_equal(ra.obs, rb.obs)
+        ra, rb = a.apply(answer(ra, [1])), b.apply(answer(rb, [1]))
+        np.testing.assert_array_equal(ra[0].obs, rb[0].obs)
 
 
 def test_continuous_tasks_reject_bad_shapes_and_apply_finite_actions():
     sim = LockstepSim("fetch_push")
-    (record,) = sim.reset()
-    assert sim.apply(ActionRecord(0, 0, np.zeros(3))) is None
-    assert sim.apply(ActionRecord(0, 0, np.array([np.inf, 0, 0, 0]))) is None
-    assert sim.apply(ActionRecord(0, 0, np.array([0.5, 0, 0, 0])))[0].step == 1
-    assert sim.dropped["malformed"] == 2
+    batch = sim.reset()
+    assert sim.apply(answer(batch, [np.zeros(3)])) is None
+    assert sim.apply(answer(batch, [np.array([np.inf, 0, 0, 0])])) is None
+    assert sim.apply(answer(batch, [np.array([0.5, 0, 0, 0])]))[0].step == 1
+    assert sim.dropped == drops(malformed=2)
     with pytest.raises(ValueError, match="copies"):
         LockstepSim("goal_nav", copies=0)

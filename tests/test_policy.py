@@ -39,6 +39,60 @@ def test_numpy_acting_matches_the_torch_networks(task):
     assert all(np.array_equal(again.act(o)[0], r[0]) for o, r in zip(obs, rows))  # same seed, same actions
 
 
+@pytest.mark.parametrize("task", ["goal_nav", "fetch_push"])
+def test_a_batched_forward_pass_matches_the_torch_networks_and_one_at_a_time_acting(task):
+    runner = PolicyRunner(task, seed=7)
+    obs = np.random.default_rng(1).normal(size=(16, runner.obs_dim))
+    actions, logp, v, vc = runner.act_batch(obs)
+    assert actions.shape == (16, runner.action_dim) and logp.shape == v.shape == vc.shape == (16,)
+    t_logp, t_v, t_vc = runner.ac.evaluate(obs, actions[:, 0] if runner.discrete else actions)
+    assert np.allclose(logp, t_logp, atol=1e-4) and np.allclose(v, t_v, atol=1e-5) and np.allclose(vc, t_vc, atol=1e-5)
+    one = PolicyRunner(task, seed=7)
+    one.ac.load_state_dict(runner.ac.state_dict())
+    one.fast = type(runner.fast)(one.ac)
+    batched = PolicyRunner(task, seed=7)
+    batched.ac.load_state_dict(runner.ac.state_dict())
+    batched.fast = type(runner.fast)(batched.ac)
+    for o in obs[:5]:  # K = 1: the same random draws, so the same actions as act()
+        assert np.array_equal(batched.act_batch(o[None])[0][0], one.act(o)[0])
+    for bad, message in ((np.zeros((2, 3)), r"obs must have shape \(K, "), (np.full((1, runner.obs_dim), np.nan), "NaN")):
+        with pytest.raises(ValueError, match=message):
+            runner.act_batch(bad)
+
+
+def test_the_policy_node_answers_a_step_batch_with_one_batch_of_each(monkeypatch):
+    rclpy = pytest.importorskip("rclpy")
+    from rclpy.parameter import Parameter
+
+    from safeplan_learner.policy_node import PolicyNode
+    from safeplan_shield.messages import StepRecord, step_batch_message
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        node = PolicyNode(context=context, parameter_overrides=[Parameter("task", value="goal_nav")])
+        calls = []
+        act_batch = node.runner.act_batch
+        monkeypatch.setattr(node.runner, "act_batch", lambda obs: calls.append(len(obs)) or act_batch(obs))
+        monkeypatch.setattr(node.runner, "act", lambda obs: pytest.fail("acted one copy at a time"))
+        records = [StepRecord(10 + k, 3, 0.0, 0.2, k == 2, False, np.zeros(66), np.full(35, 0.1 * k), k) for k in range(4)]
+        actions, infos = node.answer(step_batch_message(records))
+        assert calls == [4]  # one forward pass for the 4 copies
+        assert [(a.copy, a.episode, a.step) for a in actions] == [(k, 10 + k, 3) for k in range(4)]  # the final copy too
+        assert [(i.copy, i.episode, i.step, i.version) for i in infos] == [(k, 10 + k, 3, 0) for k in range(4)]
+        assert all(a.action.shape == (1,) and 0 <= a.action[0] < 5 for a in actions)
+        swapped = step_batch_message([records[1], records[0]])
+        short = step_batch_message(records)
+        short.steps[3].observation = [0.0] * 34
+        for bad in (swapped, short, step_batch_message([])):
+            with pytest.raises(ValueError):
+                node.answer(bad)
+        node._on_step(swapped)
+        assert node.malformed == 1 and calls == [4]  # refused, never answered
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
 def test_runner_refuses_bad_checkpoints_and_keeps_its_weights(tmp_path):
     runner = PolicyRunner("goal_nav")
     before = {k: v.clone() for k, v in runner.ac.state_dict().items()}
@@ -72,7 +126,7 @@ def test_sim_shield_and_policy_nodes_run_a_closed_loop(tmp_path):
         while sim.current[0] is None or sim.current[0].step < 20:
             assert time.monotonic() < deadline, "the loop sim -> policy -> shield -> sim did not run"
             executor.spin_once(timeout_sec=0.02)
-        assert sim.defaults_applied == 0 and sim.dropped == {"stale": 0, "malformed": 0}
+        assert sim.defaults_applied == 0 and sim.dropped == {"malformed": 0, "stale": 0, "duplicate": 0}
     finally:
         executor.shutdown()
         for node in nodes:

@@ -3,11 +3,13 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from episode_helpers import record_episodes
 from safeplan_learner.replay_cli import main as replay
-from safeplan_sim.replay import read_recording, verify
+from safeplan_sim.mcap_io import ActionData, StepData, decode_action, decode_step, encode
+from safeplan_sim.replay import read_recording, validate, verify
 
 
 def test_a_recorded_episode_resimulates_with_zero_divergence(tmp_path):
@@ -20,10 +22,33 @@ def test_a_recorded_episode_resimulates_with_zero_divergence(tmp_path):
 def test_a_tampered_action_shows_up_as_divergence(tmp_path):
     [path] = record_episodes(tmp_path, seed=2, max_episode_steps=30)
     recording = read_recording(path)
-    from episode_helpers import cdr
-    messages = [m._replace(cdr=cdr([0, 4, 1.0])) if m.topic == "/executed_action" and m.cdr == cdr([0, 4, 4.0]) else m
+    tampered = encode(ActionData(0, 0, 4, np.array([1.0])))
+    messages = [m._replace(cdr=tampered) if m.topic == "/executed_action" and decode_action(m.cdr).step == 4 else m
                 for m in recording.messages]
     assert verify(recording._replace(messages=messages)).max_obs > 1e-6
+
+
+def test_an_old_layout_file_gives_one_line_errors_from_replay_and_verify(tmp_path, capsys):
+    from test_mcap_io import write_old_layout
+    old = write_old_layout(tmp_path / "episode_000000.mcap")
+    for args in ([str(old)], [str(old), "--verify"]):
+        assert replay(args) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"safeplan replay: {old}: recorded in the old std_msgs/Float64MultiArray layout")
+        assert "\n" not in err
+
+
+def test_a_record_that_does_not_validate_is_refused_naming_the_file(tmp_path, capsys):
+    [path] = record_episodes(tmp_path, max_episode_steps=5)
+    recording = read_recording(path)
+    bad = encode(StepData(0, 0, 9, 0.0, 2.0, False, False, np.zeros(66), np.zeros(35)))  # cost 2 is outside [0, 1]
+    messages = [m._replace(cdr=bad) if m.topic == "/step" and decode_step(m.cdr).step == 2 else m for m in recording.messages]
+    with pytest.raises(ValueError, match=rf"^{path}: /step at \d+ ns: step: cost must be in \[0, 1\], got 2.0$"):
+        validate(recording._replace(messages=messages))
+    unordered = [m for m in recording.messages if not (m.topic == "/step" and decode_step(m.cdr).step == 1)]
+    unordered.append(next(m for m in recording.messages if m.topic == "/step" and decode_step(m.cdr).step == 1))
+    with pytest.raises(ValueError, match="step records out of order"):
+        validate(recording._replace(messages=unordered))
 
 
 def test_a_file_killed_mid_write_replays_up_to_its_last_complete_chunk(tmp_path):

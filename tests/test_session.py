@@ -2,16 +2,25 @@ import numpy as np
 
 from safeplan_shield import DiscreteActions, SafetyShield, ShieldConfig
 from safeplan_shield.session import DROP_CAUSES, ShieldSession
-from safeplan_shield.wire import (ActionRecord, RecoveryRecord, StepRecord, pack_action, pack_recovery, pack_step,
-                                  unpack_action, unpack_step)
+from safeplan_interfaces.msg import Action, ActionBatch, Recovery, Step
+from safeplan_shield.messages import (ActionRecord, RecoveryRecord, StepRecord, action_batch_message, action_message,
+                                      recovery_message, step_batch_message, step_message)
 
 
-def step(episode, index, cost, reward=0.0, feature=(0.0, 0.0), terminated=False, truncated=False):
-    return StepRecord(episode, index, reward, cost, terminated, truncated, np.array(feature), np.zeros(0))
+def step(episode, index, cost, reward=0.0, feature=(0.0, 0.0), terminated=False, truncated=False, copies=1):
+    return StepRecord(episode, index, reward, cost, terminated, truncated, np.array(feature), np.zeros(0), episode % copies)
 
 
-def act(episode, index, action):
-    return ActionRecord(episode, index, np.array([float(action)]))
+def act(episode, index, action, copies=1):
+    return ActionRecord(episode, index, np.array([float(action)]), episode % copies)
+
+
+def step2(*args, **kwargs):
+    return step(*args, copies=2, **kwargs)
+
+
+def act2(*args, **kwargs):
+    return act(*args, copies=2, **kwargs)
 
 
 def new_session():
@@ -68,20 +77,6 @@ def test_an_episode_cut_off_without_a_final_step_still_rebuilds():
     assert session.episodes_finished == 1 and len(session.shield.buffer) == 1
 
 
-def test_wire_round_trip_and_malformed_layouts():
-    record = step(3, 7, cost=0.6, reward=-1.5, feature=(0.25, 0.5), truncated=True)
-    back = unpack_step(pack_step(record), 2)
-    assert (back.episode, back.step, back.reward, back.cost, back.terminated, back.truncated) == (3, 7, -1.5, 0.6, False, True)
-    assert back.feature.tolist() == [0.25, 0.5]
-    assert unpack_action(pack_action(act(2, 4, 1)), 1).step == 4
-    for bad, size in (([0, 1, 2], 2), ([0.5, 1, 2], 1), ([-1, 0, 0], 1)):
-        try:
-            unpack_action(bad, size)
-        except ValueError:
-            continue
-        raise AssertionError(f"{bad} was accepted")
-
-
 def test_an_action_that_overtakes_its_step_is_held_and_answered_when_the_step_arrives():
     session = new_session()
     assert session.on_action(act(0, 0, 2)) is None  # no step seen yet: held, not stale
@@ -106,16 +101,16 @@ def test_held_actions_are_bounded_and_outdated_ones_count_as_stale():
 
 def test_interleaved_copies_are_paired_per_stream():
     session = ShieldSession(SafetyShield(2, DiscreteActions(3)), copies=2)
-    session.on_step(step(0, 0, cost=0.9, feature=(1.0, 0.0)))
-    session.on_step(step(1, 0, cost=0.1, feature=(0.0, 1.0)))
-    assert session.on_action(act(1, 0, 0)).episode == 1  # copy 1 answered first
-    assert session.on_action(act(0, 0, 2)).episode == 0
-    session.on_step(step(1, 1, cost=0.1))
+    session.on_step(step2(0, 0, cost=0.9, feature=(1.0, 0.0)))
+    session.on_step(step2(1, 0, cost=0.1, feature=(0.0, 1.0)))
+    assert session.on_action(act2(1, 0, 0)).episode == 1  # copy 1 answered first
+    assert session.on_action(act2(0, 0, 2)).episode == 0
+    session.on_step(step2(1, 1, cost=0.1))
     assert session.last_recovery is None  # copy 1 was never in danger
-    session.on_step(step(0, 1, cost=0.0, reward=2.5))  # copy 0 recovered
+    session.on_step(step2(0, 1, cost=0.0, reward=2.5))  # copy 0 recovered
     recovery = session.last_recovery
     assert recovery.feature.tolist() == [1.0, 0.0] and recovery.action.tolist() == [2.0] and recovery.reward == 2.5
-    session.on_step(step(3, 0, cost=0.1))  # copy 1 moved on to episode 3: episode 1 was cut off
+    session.on_step(step2(3, 0, cost=0.1))  # copy 1 moved on to episode 3: episode 1 was cut off
     assert session.episodes_finished == 1 and session.dropped == drops()
 
 
@@ -135,10 +130,10 @@ def test_shared_recoveries_enter_the_buffer_and_bad_ones_are_refused():
 def test_deferred_rebuilds_coalesce_episodes_that_end_together():
     session = ShieldSession(SafetyShield(2, DiscreteActions(3)), copies=2, defer_rebuild=True)
     for episode in (0, 1):
-        session.on_step(step(episode, 0, cost=0.9, feature=(float(episode), 0.0)))
-        session.on_action(act(episode, 0, 2))
+        session.on_step(step2(episode, 0, cost=0.9, feature=(float(episode), 0.0)))
+        session.on_action(act2(episode, 0, 2))
     for episode in (0, 1):
-        assert session.on_step(step(episode, 1, cost=0.1, reward=1.0, terminated=True))
+        assert session.on_step(step2(episode, 1, cost=0.1, reward=1.0, terminated=True))
     assert session.episodes_finished == 2 and session.shield.n_clusters == 0  # not rebuilt yet
     assert session.rebuild_if_pending() and not session.rebuild_if_pending()
     assert session.rebuilds == 1 and session.shield.n_clusters == 1 and len(session.shield.buffer) == 2
@@ -147,30 +142,30 @@ def test_deferred_rebuilds_coalesce_episodes_that_end_together():
 def test_streams_follow_the_copy_and_their_episode_end_flushes_scores_for_the_fleet():
     shield = SafetyShield(2, DiscreteActions(3), ShieldConfig(rank_horizon=3, release_after=1))
     session = ShieldSession(shield, copies=2)
-    session.on_step(step(0, 0, cost=0.9, feature=(1.0, 0.0)))
-    session.on_step(step(1, 0, cost=0.9, feature=(0.0, 1.0)))
-    session.on_action(act(0, 0, 2))
-    session.on_action(act(1, 0, 1))
-    session.on_step(step(0, 1, cost=0.1, reward=1.0))  # copy 0 recovered: its tuple waits for 2 more rewards
+    session.on_step(step2(0, 0, cost=0.9, feature=(1.0, 0.0)))
+    session.on_step(step2(1, 0, cost=0.9, feature=(0.0, 1.0)))
+    session.on_action(act2(0, 0, 2))
+    session.on_action(act2(1, 0, 1))
+    session.on_step(step2(0, 1, cost=0.1, reward=1.0))  # copy 0 recovered: its tuple waits for 2 more rewards
     assert session.last_stored == [] and len(shield.buffer) == 0
-    session.on_action(act(0, 1, 0))
-    session.on_step(step(1, 1, cost=0.9, reward=50.0))  # copy 1 is still in danger: no reward reaches copy 0
-    session.on_step(step(0, 2, cost=0.1, reward=2.0, terminated=True))  # copy 0's episode ends: partial sum 1 + 2
+    session.on_action(act2(0, 1, 0))
+    session.on_step(step2(1, 1, cost=0.9, reward=50.0))  # copy 1 is still in danger: no reward reaches copy 0
+    session.on_step(step2(0, 2, cost=0.1, reward=2.0, terminated=True))  # copy 0's episode ends: partial sum 1 + 2
     recovery, = session.last_stored
     assert (recovery.feature.tolist(), recovery.action.tolist(), recovery.reward) == ([1.0, 0.0], [2.0], 3.0)
     assert shield.buffer.view().rewards.tolist() == [3.0] and session.shield.n_clusters == 1
-    # Stream 1 = episode % 2: its run of replacements is its own (release_after=1).
-    assert [session.on_action(act(1, 1, 0)).decision.reason.value] == ["replaced"]
-    session.on_step(step(1, 2, cost=0.9))
-    assert session.on_action(act(1, 2, 0)).decision.reason.value == "released"
+    # Stream 1 = copy 1: its run of replacements is its own (release_after=1).
+    assert [session.on_action(act2(1, 1, 0)).decision.reason.value] == ["replaced"]
+    session.on_step(step2(1, 2, cost=0.9))
+    assert session.on_action(act2(1, 2, 0)).decision.reason.value == "released"
 
 
 def test_flush_ends_every_stream_and_asks_for_a_rebuild():
     shield = SafetyShield(2, DiscreteActions(3), ShieldConfig(rank_horizon=5))
     session = ShieldSession(shield, copies=2, defer_rebuild=True)
-    session.on_step(step(1, 0, cost=0.9))
-    session.on_action(act(1, 0, 2))
-    session.on_step(step(1, 1, cost=0.1, reward=4.0))
+    session.on_step(step2(1, 0, cost=0.9))
+    session.on_action(act2(1, 0, 2))
+    session.on_step(step2(1, 1, cost=0.1, reward=4.0))
     session.flush()  # shutdown: the episode in progress is cut off
     assert [r.reward for r in session.last_stored] == [4.0] and session.rebuild_if_pending()
     assert shield.n_clusters == 1
@@ -181,26 +176,26 @@ def test_raw_inputs_are_counted_by_cause_and_reported():
     assert tuple(session.dropped) == DROP_CAUSES
     assert session.report() == (False, "ok", {
         "decisions": 0, "interventions": 0, "released": 0, "buffer_size": 0, "episodes": 0, "held_actions": 0,
-        "fleet_received": 0, **{f"dropped_{cause}": 0 for cause in DROP_CAUSES}})
-    assert not session.on_step_data(pack_step(step(0, 0, cost=0.9, feature=(1.0, 0.0))))
-    for bad in ([0.0, 1.0], [0.5, 0, 0, 0, 0, 0, 0, 0]):  # too short; a fractional episode id
+        "batches_answered": 0, "fleet_received": 0, **{f"dropped_{cause}": 0 for cause in DROP_CAUSES}})
+    assert not session.on_step_data(step_message(step(0, 0, cost=0.9, feature=(1.0, 0.0))))
+    for bad in (Step(feature=[0.0], cost=0.5), Step(copy=1, feature=[0.0, 0.0])):  # b_t too short; a copy not served
         try:
             session.on_step_data(bad)
         except ValueError:
             continue
         raise AssertionError(f"{bad} was accepted")
-    assert session.on_action_data([0, 0]) is None and session.on_action_data([0, 0, 9]) is None
-    assert session.on_action_data([0, 0, float("nan")]) is None
-    assert session.on_action_data(pack_action(act(0, 0, 2))).action_row.tolist() == [2.0]
-    assert session.on_action_data(pack_action(act(0, 0, 1))) is None  # duplicate
-    assert session.on_action_data(pack_action(act(0, 5, 1))) is None  # ahead: held, not dropped
-    assert session.on_step_data(pack_step(step(0, 1, cost=0.1, reward=2.0, terminated=True)))  # recovery, episode end
-    assert session.on_action_data(pack_action(act(0, 0, 1))) is None  # stale
+    assert session.on_action_data(Action(action=[])) is None and session.on_action_data(Action(action=[9.0])) is None
+    assert session.on_action_data(Action(action=[float("nan")])) is None
+    assert session.on_action_data(action_message(act(0, 0, 2))).action_row.tolist() == [2.0]
+    assert session.on_action_data(action_message(act(0, 0, 1))) is None  # duplicate
+    assert session.on_action_data(action_message(act(0, 5, 1))) is None  # ahead: held, not dropped
+    assert session.on_step_data(step_message(step(0, 1, cost=0.1, reward=2.0, terminated=True)))  # recovery, episode end
+    assert session.on_action_data(action_message(act(0, 0, 1))) is None  # stale
     own, other = RecoveryRecord(7, 1.0, np.zeros(2), np.array([1.0])), RecoveryRecord(8, 1.5, np.ones(2), np.array([0.0]))
-    assert not session.on_fleet_data(pack_recovery(own), own_source=7)  # ours: skipped, not counted
-    assert session.on_fleet_data(pack_recovery(other), own_source=7)
+    assert not session.on_fleet_data(recovery_message(own), own_source=7)  # ours: skipped, not counted
+    assert session.on_fleet_data(recovery_message(other), own_source=7)
     try:
-        session.on_fleet_data([8.0, 1.0, 0.0], own_source=7)
+        session.on_fleet_data(Recovery(source=8, reward=1.0, feature=[0.0], action=[0.0]), own_source=7)
     except ValueError:
         pass
     else:
@@ -211,10 +206,10 @@ def test_raw_inputs_are_counted_by_cause_and_reported():
     assert warn and message == ("8 input(s) dropped since the last report (in all: malformed_step 2, malformed_action 3, "
                                 "stale_action 1, duplicate_action 1, rejected_fleet 1)")
     assert counts == {"decisions": 1, "interventions": 0, "released": 0, "buffer_size": 2, "episodes": 1,
-                      "held_actions": 1, "fleet_received": 1, "dropped_malformed_step": 2, "dropped_malformed_action": 3,
+                      "held_actions": 1, "batches_answered": 0, "fleet_received": 1, "dropped_malformed_step": 2, "dropped_malformed_action": 3,
                       "dropped_stale_action": 1, "dropped_duplicate_action": 1, "dropped_rejected_fleet": 1}
     assert session.report()[:2] == (False, "ok")  # nothing new since
-    session.on_step_data(pack_step(step(1, 0, cost=0.1)))
+    session.on_step_data(step_message(step(1, 0, cost=0.1)))
     assert session.take_early_action() is None  # the held (0, 5) belongs to an episode that is over: stale
     assert session.report()[:2] == (True, "1 input(s) dropped since the last report (in all: malformed_step 2, "
                                           "malformed_action 3, stale_action 2, duplicate_action 1, rejected_fleet 1)")
@@ -229,3 +224,101 @@ def test_interventions_count_replacements_only():
     assert session.on_action(act(1, 0, 0)).decision.reason.value == "replaced"
     counts = session.report()[2]
     assert (counts["decisions"], counts["interventions"], counts["released"], counts["episodes"]) == (2, 1, 0, 1)
+
+
+# --- batches (StepBatch / ActionBatch) ---------------------------------------------------------
+def batch_session(copies=3):
+    return ShieldSession(SafetyShield(2, DiscreteActions(3)), copies=copies, defer_rebuild=True)
+
+
+def step_batch(records):
+    return step_batch_message(records)
+
+
+def answers(records, values):
+    return action_batch_message([ActionRecord(r.episode, r.step, np.array([float(v)]), r.copy)
+                                 for r, v in zip(records, values)])
+
+
+def keys(answer):
+    return [(e.copy, e.episode, e.step, e.action_row.tolist()) for e in answer]
+
+
+def test_a_batch_is_answered_once_every_copy_is_decided_in_copy_order():
+    session = batch_session()
+    records = [StepRecord(k, 0, 0.0, 0.1, False, False, np.zeros(2), np.zeros(0), k) for k in range(3)]
+    assert session.on_step_batch(step_batch(records)) == (False, None)
+    answer = session.on_action_batch(answers(records, [2, 0, 1]))
+    assert keys(answer) == [(0, 0, 0, [2.0]), (1, 1, 0, [0.0]), (2, 2, 0, [1.0])]
+    assert [e.decision.reason.value for e in answer] == ["not_in_danger"] * 3
+    assert session.on_action_batch(answers(records, [2, 0, 1])) is None  # the same batch again: 3 duplicates
+    assert session.dropped == drops(duplicate_action=3) and session.batches_answered == 1
+
+
+def test_one_malformed_entry_refuses_the_whole_action_batch_before_any_decision():
+    session = batch_session()
+    records = [StepRecord(k, 0, 0.0, 0.9, False, False, np.zeros(2), np.zeros(0), k) for k in range(3)]
+    session.on_step_batch(step_batch(records))
+    for values in ([0, 9, 1], [0, 1, float("nan")], [0.5, 1, 1]):  # outside Discrete(3); NaN; not an index
+        assert session.on_action_batch(answers(records, values)) is None
+    short = answers(records[:2], [0, 1])  # 2 of 3 copies
+    swapped = answers(records, [0, 1, 2])
+    swapped.actions[0].copy, swapped.actions[1].copy = 1, 0
+    assert session.on_action_batch(short) is None and session.on_action_batch(swapped) is None
+    assert session.dropped == drops(malformed_action=5)
+    assert session.shield.counts["no_candidate"] == 0 and all(s.executed is None for s in session.streams)
+    assert keys(session.on_action_batch(answers(records, [0, 1, 2]))) == [(0, 0, 0, [0.0]), (1, 1, 0, [1.0]), (2, 2, 0, [2.0])]
+
+
+def test_a_malformed_step_batch_is_counted_once_and_taken_by_no_copy():
+    session = batch_session()
+    records = [StepRecord(k, 0, 0.0, 0.1, False, False, np.zeros(2), np.zeros(0), k) for k in range(3)]
+    bad = step_batch(records)
+    bad.steps[2].cost = 1.5
+    for msg in (bad, step_batch(records[:2]), step_batch([records[1], records[0], records[2]])):
+        try:
+            session.on_step_batch(msg)
+        except ValueError:
+            continue
+        raise AssertionError("a malformed step batch was taken")
+    assert session.dropped == drops(malformed_step=3) and all(s.current is None for s in session.streams)
+
+
+def test_a_proposal_batch_that_overtakes_its_step_batch_is_held_and_answered_on_arrival():
+    session = batch_session(2)
+    first = [StepRecord(k, 0, 0.0, 0.1, False, False, np.zeros(2), np.zeros(0), k) for k in range(2)]
+    session.on_step_batch(step_batch(first))
+    session.on_action_batch(answers(first, [1, 1]))
+    second = [r._replace(step=1) for r in first]
+    assert session.on_action_batch(answers(second, [2, 0])) is None  # ahead of its steps: held
+    assert set(session.early) == {(0, 1), (1, 1)}
+    ended, answer = session.on_step_batch(step_batch(second))
+    assert not ended and keys(answer) == [(0, 0, 1, [2.0]), (1, 1, 1, [0.0])] and not session.early
+    assert session.dropped == drops() and session.batches_answered == 2
+
+
+def test_final_records_pass_their_entry_through_without_a_decision():
+    session = batch_session(2)
+    first = [StepRecord(k, 0, 0.0, 0.9, False, False, np.array([float(k), 0.0]), np.zeros(0), k) for k in range(2)]
+    session.on_step_batch(step_batch(first))
+    session.on_action_batch(answers(first, [2, 2]))
+    final = [StepRecord(0, 1, 1.0, 0.1, True, False, np.zeros(2), np.zeros(0), 0),
+             StepRecord(1, 1, 0.0, 0.9, False, False, np.zeros(2), np.zeros(0), 1)]
+    ended, answer = session.on_step_batch(step_batch(final))
+    assert ended and answer is None and session.episodes_finished == 1 and len(session.shield.buffer) == 1
+    assert [r.reward for r in session.last_stored] == [1.0]  # copy 0's recovery, for the fleet
+    answer = session.on_action_batch(answers(final, [1, 0]))
+    assert keys(answer) == [(0, 0, 1, [1.0]), (1, 1, 1, [0.0])]
+    assert answer[0].decision is None and answer[1].decision.reason.value == "no_candidate"
+    assert session.shield.counts["no_candidate"] == 3 and session.dropped == drops()  # D not rebuilt yet (deferred)
+
+
+def test_stale_entries_never_complete_a_batch():
+    session = batch_session(2)
+    first = [StepRecord(k, 0, 0.0, 0.1, False, False, np.zeros(2), np.zeros(0), k) for k in range(2)]
+    session.on_step_batch(step_batch(first))
+    second = [r._replace(step=1) for r in first]
+    session.on_step_batch(step_batch(second))  # the sim moved on (a safe default): batch 0 was never answered
+    assert session.on_action_batch(answers(first, [1, 1])) is None
+    assert session.dropped == drops(stale_action=2) and session.batches_answered == 0
+    assert keys(session.on_action_batch(answers(second, [0, 0]))) == [(0, 0, 1, [0.0]), (1, 1, 1, [0.0])]

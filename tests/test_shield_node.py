@@ -1,5 +1,4 @@
 """The shield node over rclpy, in-process (DDS on localhost, per-run domain: see conftest)."""
-import json
 import math
 import re
 import time
@@ -13,11 +12,11 @@ rclpy = pytest.importorskip("rclpy")
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
-from std_msgs.msg import Float64MultiArray, String  # noqa: E402
+from safeplan_interfaces.msg import Action, ActionBatch, InterventionBatch, Recovery, Step, StepBatch  # noqa: E402
 
 from safeplan_shield.node_util import diagnostic_array  # noqa: E402
 from safeplan_shield.shield_node import ShieldNode  # noqa: E402
-from safeplan_shield.wire import StepRecord, pack_step  # noqa: E402
+from safeplan_shield.messages import StepRecord, intervention_record, step_batch_message  # noqa: E402
 
 
 @pytest.fixture
@@ -37,13 +36,26 @@ class Harness:
         self.executor = SingleThreadedExecutor(context=context)
         self.executor.add_node(shield)
         self.executor.add_node(self.peer)
-        self.step_pub = self.peer.create_publisher(Float64MultiArray, "step", 10)
-        self.action_pub = self.peer.create_publisher(Float64MultiArray, "proposed_action", 10)
-        self.executed, self.interventions = [], []
-        self.peer.create_subscription(Float64MultiArray, "executed_action", lambda m: self.executed.append(list(m.data)), 10)
-        self.peer.create_subscription(String, "intervention", lambda m: self.interventions.append(json.loads(m.data)), 10)
+        self.step_pub = self.peer.create_publisher(StepBatch, "step", 10)
+        self.action_pub = self.peer.create_publisher(ActionBatch, "proposed_action", 10)
+        self.executed, self.interventions = [], []  # per entry: [episode, step, a...]; intervention dicts
+        self.executed_batches, self.intervention_batches = [], []
+        self.peer.create_subscription(ActionBatch, "executed_action", self._on_executed, 10)
+        self.peer.create_subscription(InterventionBatch, "intervention", self._on_intervention, 10)
         self.spin_until(lambda: self.step_pub.get_subscription_count() and self.action_pub.get_subscription_count()
                         and shield._executed_pub.get_subscription_count())
+
+    def _on_executed(self, msg):
+        self.executed_batches.append(msg)
+        self.executed += [[float(a.episode), float(a.step), *a.action] for a in msg.actions]
+
+    def _on_intervention(self, msg):
+        self.intervention_batches.append(msg)
+        for entry in msg.interventions:
+            r = intervention_record(entry)
+            self.interventions.append({"episode": r.episode, "step": r.step, "reason": r.reason.value, "cluster": r.cluster,
+                                       "candidates": r.candidates, "proposed": r.proposed.tolist(),
+                                       "executed": r.executed.tolist()})
 
     def spin_until(self, condition, timeout=10.0):
         deadline = time.monotonic() + timeout
@@ -53,12 +65,14 @@ class Harness:
 
     def send_step(self, episode, index, cost, reward=0.0, terminated=False):
         record = StepRecord(episode, index, reward, cost, terminated, False, np.zeros(2), np.zeros(0))
-        self.step_pub.publish(Float64MultiArray(data=pack_step(record).tolist()))
+        self.step_pub.publish(step_batch_message([record]))
         expected = self.shield.session.current
         self.spin_until(lambda: self.shield.session.current is not expected)
 
     def send_action(self, data):
-        self.action_pub.publish(Float64MultiArray(data=[float(x) for x in data]))
+        """A one-copy ActionBatch from ``[episode, step, a...]``."""
+        self.action_pub.publish(ActionBatch(actions=[Action(copy=0, episode=int(data[0]), step=int(data[1]),
+                                                            action=[float(x) for x in data[2:]])]))
 
     def close(self):
         self.executor.shutdown()
@@ -209,9 +223,9 @@ def test_two_shields_share_their_recoveries_on_the_fleet_topic(ros_context):
         stored = b.shield.buffer.view()
         assert stored.actions.tolist() == [[2.0]] and stored.rewards.tolist() == [1.5] and len(a.shield.buffer) == 1
         assert a.session.fleet_received == 0  # A skipped its own tuple
-        bad = harness.peer.create_publisher(Float64MultiArray, "/fleet/recoveries", 10)
+        bad = harness.peer.create_publisher(Recovery, "/fleet/recoveries", 10)
         harness.spin_until(lambda: bad.get_subscription_count() == 2)
-        bad.publish(Float64MultiArray(data=[1.0, 0.0, 0.0]))  # too short for feature_dim 2 + 1 action
+        bad.publish(Recovery(source=1, reward=0.0, feature=[0.0], action=[0.0]))  # b_t too short for feature_dim 2
         harness.spin_until(lambda: b.session.dropped["rejected_fleet"] == 1)
         assert len(b.shield.buffer) == 1
     finally:
@@ -322,12 +336,12 @@ def test_diagnostics_count_every_dropped_input_by_cause(ros_context):
     harness = Harness(ros_context, shield, namespace="robot0")
     reports = []
     harness.peer.create_subscription(DiagnosticArray, "/diagnostics", reports.append, 10)
-    fleet = harness.peer.create_publisher(Float64MultiArray, "/fleet/recoveries", 10)
+    fleet = harness.peer.create_publisher(Recovery, "/fleet/recoveries", 10)
     dropped = shield.session.dropped
     try:
         harness.spin_until(lambda: fleet.get_subscription_count() == 1 and reports)
         harness.send_step(0, 0, cost=0.9)
-        harness.step_pub.publish(Float64MultiArray(data=[0.0, 1.0]))  # too short for a step
+        harness.step_pub.publish(StepBatch(steps=[Step(copy=0, feature=[0.0])]))  # b_t too short
         harness.spin_until(lambda: dropped["malformed_step"] == 1)
         harness.send_action([0, 0])  # too short
         harness.send_action([0, 0, 7])  # outside Discrete(3)
@@ -338,7 +352,7 @@ def test_diagnostics_count_every_dropped_input_by_cause(ros_context):
         harness.send_step(0, 1, cost=0.1, reward=1.0)  # a recovery: D holds 1
         harness.send_action([0, 0, 1])  # step 0 is over
         harness.spin_until(lambda: dropped["stale_action"] == 1)
-        fleet.publish(Float64MultiArray(data=[1.0, 0.0, 0.0]))  # too short for feature_dim 2 + 1 action
+        fleet.publish(Recovery(source=1, reward=0.0, feature=[0.0], action=[0.0]))  # b_t too short for feature_dim 2
         harness.spin_until(lambda: dropped["rejected_fleet"] == 1)
 
         def final():  # the first report that counts the last drop
@@ -351,7 +365,7 @@ def test_diagnostics_count_every_dropped_input_by_cause(ros_context):
     counts = [{kv.key: kv.value for kv in r.status[0].values} for r in reports]
     final = final()
     assert counts[final] == {"decisions": "1", "interventions": "0", "released": "0", "buffer_size": "1", "episodes": "0",
-                             "held_actions": "0", "fleet_received": "0", "dropped_malformed_step": "1",
+                             "held_actions": "0", "batches_answered": "1", "fleet_received": "0", "dropped_malformed_step": "1",
                              "dropped_malformed_action": "2", "dropped_stale_action": "1", "dropped_duplicate_action": "1",
                              "dropped_rejected_fleet": "1"}
     status = reports[final].status[0]
@@ -373,3 +387,58 @@ def test_hardware_id_parameter_names_the_diagnostics_hardware(ros_context):
         assert diagnostic_array(node, "x", False, "ok", {}).status[0].hardware_id == "safeplan"  # root namespace
     finally:
         node.destroy_node()
+
+
+def k_records(step, costs, episodes=None):
+    return [StepRecord((episodes or range(len(costs)))[k], step, 0.0, c, False, False, np.array([float(k), 0.0]),
+                       np.zeros(0), k) for k, c in enumerate(costs)]
+
+
+def k_actions(records, values):
+    return ActionBatch(actions=[Action(copy=r.copy, episode=r.episode, step=r.step, action=[float(v)])
+                                for r, v in zip(records, values)])
+
+
+def test_a_batch_in_is_one_batch_out_and_one_malformed_entry_refuses_the_batch(ros_context):
+    harness = Harness(ros_context, make_node(ros_context, copies=3))
+    session = harness.shield.session
+    try:
+        records = k_records(0, [0.9, 0.1, 0.9])
+        harness.step_pub.publish(step_batch_message(records))
+        harness.spin_until(lambda: all(s.current is not None for s in session.streams))
+        bad = k_actions(records, [0, 1, 2])
+        bad.actions[1].action = [7.0]  # copy 1's entry is outside Discrete(3)
+        harness.action_pub.publish(bad)
+        harness.spin_until(lambda: session.dropped["malformed_action"] == 1)
+        assert harness.shield.shield.counts["no_candidate"] == 0  # no copy was decided
+        harness.action_pub.publish(k_actions(records, [0, 1, 2]))
+        harness.spin_until(lambda: harness.executed_batches and harness.intervention_batches)
+        for _ in range(10):  # nothing more comes: the refused batch was never answered
+            harness.executor.spin_once(timeout_sec=0.02)
+        (executed,), (decided,) = harness.executed_batches, harness.intervention_batches
+        assert [(a.copy, a.episode, a.step, list(a.action)) for a in executed.actions] == [
+            (0, 0, 0, [0.0]), (1, 1, 0, [1.0]), (2, 2, 0, [2.0])]
+        assert [(i.copy, int(i.reason)) for i in decided.interventions] == [(0, 3), (1, 0), (2, 3)]  # NO_CANDIDATE, NOT_IN_DANGER
+        assert executed.header.stamp.sec > 0 and session.dropped["malformed_action"] == 1
+    finally:
+        harness.close()
+
+
+def test_a_proposal_batch_ahead_of_its_step_batch_is_answered_when_the_steps_arrive(ros_context):
+    harness = Harness(ros_context, make_node(ros_context, copies=2))
+    session = harness.shield.session
+    try:
+        records = k_records(0, [0.1, 0.1])
+        harness.action_pub.publish(k_actions(records, [2, 1]))  # the proposal overtook its steps
+        harness.spin_until(lambda: len(session.early) == 2)
+        assert not harness.executed_batches
+        harness.step_pub.publish(step_batch_message(records))
+        harness.spin_until(lambda: harness.executed_batches)
+        assert [(a.copy, list(a.action)) for a in harness.executed_batches[0].actions] == [(0, [2.0]), (1, [1.0])]
+        bad = step_batch_message(k_records(1, [0.1, 0.1]))
+        bad.steps[0].copy, bad.steps[1].copy = 1, 0  # out of copy order
+        harness.step_pub.publish(bad)
+        harness.spin_until(lambda: session.dropped["malformed_step"] == 1)
+        assert [s.current.step for s in session.streams] == [0, 0]
+    finally:
+        harness.close()

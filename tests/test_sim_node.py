@@ -7,10 +7,10 @@ rclpy = pytest.importorskip("rclpy")
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
-from std_msgs.msg import Float64MultiArray  # noqa: E402
+from safeplan_interfaces.msg import ActionBatch, StepBatch  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
-from safeplan_shield.wire import ActionRecord, pack_action, unpack_step  # noqa: E402
+from safeplan_shield.messages import ActionRecord, action_batch_message, step_batch_records  # noqa: E402
 from safeplan_sim.sim_node import SimNode  # noqa: E402
 
 
@@ -46,18 +46,20 @@ def test_sim_steps_once_per_executed_action_and_resets_on_request(graph):
     context, add, spin_until = graph
     node = add(sim(context, task="goal_nav", copies=2, action_timeout=30.0))
     peer = add(rclpy.create_node("policy", context=context))
-    actions = peer.create_publisher(Float64MultiArray, "executed_action", 10)
-    seen = []
+    actions = peer.create_publisher(ActionBatch, "executed_action", 10)
+    seen, batches = [], []
 
     def answer(msg):
-        record = unpack_step(msg.data, 64)
-        seen.append((record.episode, record.step))
-        if not (record.terminated or record.truncated) and record.step < 3:
-            actions.publish(Float64MultiArray(data=pack_action(ActionRecord(record.episode, record.step, [1.0])).tolist()))
+        records = step_batch_records(msg, 66, copies=2)
+        batches.append([(r.copy, r.episode, r.step) for r in records])
+        seen.extend((r.episode, r.step) for r in records)
+        if records[0].step < 3:
+            actions.publish(action_batch_message([ActionRecord(r.episode, r.step, [1.0], r.copy) for r in records]))
 
-    peer.create_subscription(Float64MultiArray, "step", answer, 10)
+    peer.create_subscription(StepBatch, "step", answer, 10)
     spin_until(lambda: {(0, 3), (1, 3)} <= set(seen))
-    assert node.sim.defaults_applied == 0 and node.sim.current[0].step == 3
+    assert batches[:4] == [[(0, 0, t), (1, 1, t)] for t in range(4)]  # one message per vectorised step, copy order
+    assert node.sim.defaults_applied == 0 and node.sim.current[0].step == 3 and node.sim.batches_applied == 3
     client = peer.create_client(Trigger, "/sim_node/reset")
     spin_until(client.service_is_ready)
     future = client.call_async(Trigger.Request())
@@ -71,14 +73,14 @@ def test_a_missing_action_gets_the_safe_default_and_a_diagnostic(graph):
     node = add(sim(context, task="goal_nav", action_timeout=0.05))
     peer = add(rclpy.create_node("watcher", context=context))
     steps, diagnostics = [], []
-    peer.create_subscription(Float64MultiArray, "step", lambda m: steps.append(unpack_step(m.data, 64)), 10)
+    peer.create_subscription(StepBatch, "step", lambda m: steps.append(step_batch_records(m, 66)), 10)
     peer.create_subscription(DiagnosticArray, "/diagnostics", diagnostics.append, 10)
-    peer.create_publisher(Float64MultiArray, "executed_action", 10)  # an action source that never answers
+    peer.create_publisher(ActionBatch, "executed_action", 10)  # an action source that never answers
     spin_until(lambda: len(steps) >= 3 and diagnostics)
     assert node.sim.defaults_applied >= 2
     status = diagnostics[0].status[0]
     assert (status.name, status.hardware_id, status.level) == ("/sim_node: safe default action", "safeplan", DiagnosticStatus.WARN)
-    assert [kv.key for kv in status.values] == ["defaults_applied", "dropped_stale", "dropped_malformed"]
+    assert [kv.key for kv in status.values] == ["defaults_applied", "dropped_malformed", "dropped_stale", "dropped_duplicate"]
     assert abs(diagnostics[0].header.stamp.sec - time.time()) < 60  # stamped with the node's (system) clock
 
 
@@ -108,6 +110,28 @@ def test_sim_descriptors_carry_their_ranges_and_bad_start_up_values_stop_it(grap
             sim(context, task="goal_nav", **{name: value})
 
 
+def test_invalid_answers_are_dropped_by_cause_and_never_answered(graph):
+    context, add, spin_until = graph
+    node = add(sim(context, task="goal_nav", copies=2, action_timeout=30.0))
+    peer = add(rclpy.create_node("bad_policy", context=context))
+    actions = peer.create_publisher(ActionBatch, "executed_action", 10)
+    batches = []
+    peer.create_subscription(StepBatch, "step", lambda m: batches.append(step_batch_records(m, 66, copies=2)), 10)
+    spin_until(lambda: batches)
+    first = batches[0]
+    good = [ActionRecord(r.episode, r.step, [1.0], r.copy) for r in first]
+    for bad in (good[:1], [good[1], good[0]], [good[0], good[1]._replace(action=[9.0])],
+                [good[0], good[1]._replace(step=4)]):
+        actions.publish(action_batch_message(bad))
+    spin_until(lambda: sum(node.sim.dropped.values()) == 4)
+    assert node.sim.dropped == {"malformed": 3, "stale": 1, "duplicate": 0} and len(batches) == 1
+    actions.publish(action_batch_message(good))
+    spin_until(lambda: len(batches) == 2)
+    actions.publish(action_batch_message(good))  # the same answer again
+    spin_until(lambda: node.sim.dropped["duplicate"] == 1)
+    assert [(r.episode, r.step) for r in batches[1]] == [(0, 1), (1, 1)] and len(batches) == 2
+
+
 def test_recorder_node_writes_one_mcap_per_episode_from_a_live_sim(graph, tmp_path):
     from safeplan_sim.mcap_io import read_episode
     from safeplan_sim.recorder_node import RecorderNode
@@ -116,12 +140,12 @@ def test_recorder_node_writes_one_mcap_per_episode_from_a_live_sim(graph, tmp_pa
                                                                        Parameter("task", value="goal_nav")]))
     node = add(sim(context, task="goal_nav", action_timeout=0.02))  # safe defaults drive the episode
     node.sim.envs[0].config.max_episode_steps = 4
-    add(rclpy.create_node("silent_policy", context=context)).create_publisher(Float64MultiArray, "executed_action", 10)
+    add(rclpy.create_node("silent_policy", context=context)).create_publisher(ActionBatch, "executed_action", 10)
     spin_until(lambda: recorder.recorder.finished)
     files = recorder.recorder.close_all()
     metadata, messages = read_episode(files[0])
     steps = [m for m in messages if m.topic == "/step"]
-    assert [int(m.data.data[1]) for m in steps] == [0, 1, 2, 3, 4] and steps[-1].data.data[5] == 1.0
+    assert [m.data.step for m in steps] == [0, 1, 2, 3, 4] and steps[-1].data.truncated  # the final record is recorded
     assert metadata["custom_data"]["task"] == "goal_nav"
     copies = recorder.describe_parameter("copies").integer_range[0]
     assert (copies.from_value, copies.to_value) == (1, 2**63 - 1)

@@ -6,7 +6,8 @@ from hypothesis import strategies as st
 
 from safeplan_shield import DiscreteActions, GridActions, Reason, SafetyShield, ShieldConfig
 from safeplan_shield.twist_filter import NAV_MOVE_NAMES, NAV_MOVES, REFUSAL_CAUSES, GridMapping, TableMapping, TwistFilter
-from safeplan_shield.wire import StepRecord, pack_step
+from safeplan_interfaces.msg import Step, StepBatch
+from safeplan_shield.messages import StepRecord, step_message
 
 STOP, FORWARD, BACKWARD, LEFT, RIGHT = range(5)
 FEATURE = np.array([0.5, -0.5])
@@ -17,7 +18,7 @@ def twist(linear_x=0.0, angular_z=0.0):
 
 
 def state(episode=0, step=0, cost=0.0, reward=0.0, terminated=False, feature=FEATURE):
-    return pack_step(StepRecord(episode, step, reward, cost, terminated, False, np.asarray(feature, float), np.zeros(3)))
+    return step_message(StepRecord(episode, step, reward, cost, terminated, False, np.asarray(feature, float), np.zeros(3)))
 
 
 def table_filter(recoveries=(), timeout=0.5):
@@ -102,17 +103,21 @@ def test_refused_inputs_are_counted_by_cause_and_never_reach_the_shield():
     f = table_filter(recoveries=[(FEATURE, BACKWARD, 1.0)])
     assert f.on_state(state(cost=0.9), now=0.0) is None
     assert f.on_state(state(step=1, cost=1.5), now=0.1) == "cost_range"
-    assert f.on_state(state(step=1, cost=0.9)[:8], now=0.1) is None  # header and b_t, no observation
-    assert f.on_state(state(step=2, cost=0.9)[:7], now=0.2) == "feature_size"  # b_t cut short
+    no_obs = state(step=1, cost=0.9)
+    no_obs.observation = []
+    assert f.on_state(no_obs, now=0.1) is None  # b_t and no observation
+    short = state(step=2, cost=0.9)
+    short.feature = [0.5]
+    assert f.on_state(short, now=0.2) == "feature_size"  # b_t cut short
     assert f.on_state(state(step=2, feature=[np.nan, 0.0]), now=0.2) == "state_non_finite"
     assert f.on_state(state(step=2, feature=[1e39, 0.0]), now=0.2) == "state_non_finite"  # inf as float32
-    assert f.on_state(np.r_[-1.0, state(step=2)[1:]], now=0.2) == "state_header"
+    assert f.on_state(state(step=2, reward=np.inf), now=0.2) == "state_non_finite"
     assert f.on_state(state(step=1, cost=0.1), now=0.2) == "state_order"  # step 1 again
     nan = f.on_twist(twist(np.nan), now=0.2)
     assert nan.status == "refused" and nan.refused == "twist_non_finite" and nan.twist.tolist() == [0.0] * 6
     assert f.on_twist(np.zeros(3), now=0.2).refused == "twist_shape"
-    assert f.refused == {**dict.fromkeys(REFUSAL_CAUSES, 0), "cost_range": 1, "feature_size": 1, "state_non_finite": 2,
-                         "state_header": 1, "state_order": 1, "twist_non_finite": 1, "twist_shape": 1}
+    assert f.refused == {**dict.fromkeys(REFUSAL_CAUSES, 0), "cost_range": 1, "feature_size": 1, "state_non_finite": 3,
+                         "state_order": 1, "twist_non_finite": 1, "twist_shape": 1}
     assert sum(f.shield.counts.values()) == 0 and len(f.shield.buffer) == 1
     assert (f.state.step, f.received_at) == (1, 0.1)  # the last accepted state is kept, aging
 
@@ -192,3 +197,15 @@ def test_the_published_twist_is_always_finite(values, cost, now):
     assert answer.twist.shape == (6,) and np.isfinite(answer.twist).all()
     allowed = ([0.0] * 6,) if answer.status in ("refused", "stale") else (values, twist(-1.0).tolist())
     assert answer.twist.tolist() in allowed
+
+
+def test_the_state_is_taken_from_its_copy_of_a_step_batch():
+    f = table_filter()
+    batch = StepBatch(steps=[state(episode=k, cost=0.1 * k) for k in range(3)])
+    for k, entry in enumerate(batch.steps):
+        entry.copy = k
+    assert f.on_state_batch(batch, 2, now=0.0) is None and (f.state.episode, f.state.cost, f.state.copy) == (2, 0.2, 2)
+    assert f.on_state_batch(batch, 3, now=0.1) == "batch_copy"  # no entry 3
+    batch.steps[1].copy = 0
+    assert f.on_state_batch(batch, 1, now=0.1) == "batch_copy"  # out of copy order
+    assert f.refused["batch_copy"] == 2 and f.received_at == 0.0

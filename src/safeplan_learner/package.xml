@@ -8,6 +8,7 @@
   <license>Apache-2.0</license>
   <!-- Every import of the Python code, as rosdep keys (tests/test_package_deps.py checks the list).
        Optional, not declared: ray (the experiment ray backend, requirements-ray.txt). -->
+  <exec_depend>safeplan_interfaces</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>

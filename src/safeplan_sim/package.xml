@@ -7,8 +7,8 @@
   <maintainer email="maintainers@safeplan.dev">safeplan maintainers</maintainer>
   <license>Apache-2.0</license>
   <!-- Every import of the Python code, as rosdep keys (tests/test_package_deps.py checks the list). -->
+  <exec_depend>safeplan_interfaces</exec_depend>
   <exec_depend>rclpy</exec_depend>
-  <exec_depend>std_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>

@@ -110,7 +110,7 @@ def _build(cls, values: dict, where: str):
     config = cls(**{**defaults, **values})
     for f in fields(cls):
         value = getattr(config, f.name)
-        if isinstance(value, (int, float)) and not isinstance(value, bool) and value < 0:
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and value < 0 and f.name not in getattr(cls, "SIGNED_FIELDS", ()):
             raise ValueError(f"{where}: {f.name} must be >= 0, got {value}")
     if hasattr(config, "validate"):
         try:

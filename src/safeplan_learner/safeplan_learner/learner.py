@@ -25,7 +25,7 @@ from .algorithms import ALGOS, RunConfig
 from .algos.lagrange import Lagrange
 from .buffers import RolloutBuffer
 from .networks import ActorCritic
-from .rollouts import EpisodeRollout
+from .rollouts import EpisodeRollout, load_episodes
 from .trainer import BACKBONES, CHECKPOINT, update_backbone
 
 GRAPH_ALGOS = ("ppo", "ppo_lag", "ppo_buffer", "ppo_lag_buffer")
@@ -49,6 +49,11 @@ class RolloutLearner:
         self.optimizers = BACKBONES[self.spec.backbone].make_optimizers(self.ac, run.algo_config)
         self.lagrange = Lagrange(run.lagrange) if run.lagrange is not None else None
         self.epoch, self.env_steps, self.cumulative_failures = 0, 0, 0
+
+    def load_files(self, paths, warn=None) -> tuple[list[EpisodeRollout], list[Path]]:
+        """(episodes, skipped files) of recorded episode files with this task's sizes; each skipped file
+        (an old-layout or invalid recording) gets one ``warn(line)`` naming it."""
+        return load_episodes(paths, self.feature_dim, self.default_action, self.obs_dim, warn)
 
     def update(self, episodes: list[EpisodeRollout]) -> dict:
         """One epoch from whole episodes: GAE (bootstrapping truncated ends), then the backbone's update."""

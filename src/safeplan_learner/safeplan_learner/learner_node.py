@@ -1,7 +1,9 @@
 """ROS 2 learner node: thin glue over RolloutLearner.
 
 Polls ``episode_folders`` for finished episode MCAP files (the recorder renames each on
-close), and when an epoch's worth of steps is in, updates, writes
+close; a file that is not a valid typed episode, one recorded in the old
+Float64MultiArray layout included, is skipped with a one-line warning naming it), and
+when an epoch's worth of steps is in, updates, writes
 ``<out>/checkpoints/epoch_NNNN.pt`` and ``<out>/checkpoint.pt``, appends a row to
 ``<out>/metrics.csv`` and announces the checkpoint path on ``checkpoint_announce``
 (std_msgs/String, reliable, transient local: a policy node that joins late still gets
@@ -26,7 +28,7 @@ from safeplan_shield.node_util import declare
 from .algorithms import TrainConfig, resolve
 from .learner import GRAPH_ALGOS, RolloutLearner, take_epoch
 from .policy_node import ANNOUNCE_QOS
-from .rollouts import finished_episode_files, load_episode
+from .rollouts import finished_episode_files
 from .trainer import METRICS, METRICS_FILE, write_metrics
 
 LEARNER_METRICS = METRICS + ["off_policy_steps", "default_actions", "update_s"]
@@ -71,14 +73,10 @@ class LearnerNode(Node):
 
     def _poll(self) -> None:
         new = [p for p in finished_episode_files(self.folders) if p not in self.seen]
-        for path in new:
-            self.seen.add(path)
-            try:
-                episode = load_episode(path, self.learner.feature_dim, self.learner.default_action)
-            except ValueError as error:
-                self.rejected += 1
-                self.get_logger().warning(f"skipped episode file: {error}")
-                continue
+        self.seen.update(new)
+        episodes, skipped = self.learner.load_files(new, self.get_logger().warning)
+        self.rejected += len(skipped)
+        for episode in episodes:
             self.pending.append(episode)
             for key, value in (("steps", episode.length), ("failures", episode.failure), ("interventions", episode.interventions)):
                 self.recorded[key] += int(value)

@@ -1,9 +1,12 @@
 """ROS 2 policy node: thin glue over PolicyRunner.
 
-Subscribes ``step``; for every non-final record publishes ``proposed_action``
-([episode, step, a...], the layout the shield takes) and ``policy_info`` ([episode,
-step, log-prob, V, V_c, policy version], what training needs; the version is the
-checkpoint's epoch, so a learner can tell which policy acted). A std_msgs/String on
+Subscribes ``step`` (StepBatch); answers each batch with one forward pass over its K
+observations, publishing one ``proposed_action`` (ActionBatch, entry k answering
+steps[k]) and one ``policy_info`` (PolicyInfoBatch: log-prob, V, V_c and the policy
+version per copy, what training needs; the version is the checkpoint's epoch, so a learner
+can tell which policy acted). A final record's entry is answered too (the batch must be
+complete; the sim does not apply it). A malformed batch (wrong order, wrong sizes,
+non-finite values) is counted in ``malformed`` and never answered. A std_msgs/String on
 ``checkpoint_announce`` naming a checkpoint file hot-reloads the weights.
 """
 from __future__ import annotations
@@ -12,11 +15,13 @@ import sys
 
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from std_msgs.msg import Float64MultiArray, String
+from safeplan_interfaces.msg import ActionBatch, PolicyInfoBatch, StepBatch
+from std_msgs.msg import String
 
 from safeplan_shield.node_main import run_node
 from safeplan_shield.node_util import declare
-from safeplan_shield.wire import QUEUE_DEPTH, unpack_step
+from safeplan_shield.messages import (QUEUE_DEPTH, ActionRecord, PolicyInfoRecord, action_batch_message,
+                                      policy_info_batch_message, step_batch_records)
 
 from .policy_runner import PolicyRunner
 
@@ -33,26 +38,34 @@ class PolicyNode(Node):
         self.runner = PolicyRunner(self.get_parameter("task").value, self.get_parameter("seed").value)
         if self.get_parameter("checkpoint").value:
             self.runner.load(self.get_parameter("checkpoint").value)
-        self._proposed = self.create_publisher(Float64MultiArray, "proposed_action", QUEUE_DEPTH)
-        self._info = self.create_publisher(Float64MultiArray, "policy_info", QUEUE_DEPTH)
-        self.create_subscription(Float64MultiArray, "step", self._on_step, QUEUE_DEPTH)
+        self._proposed = self.create_publisher(ActionBatch, "proposed_action", QUEUE_DEPTH)
+        self._info = self.create_publisher(PolicyInfoBatch, "policy_info", QUEUE_DEPTH)
+        self.create_subscription(StepBatch, "step", self._on_step, QUEUE_DEPTH)
         self.create_subscription(String, "checkpoint_announce", self._on_checkpoint, ANNOUNCE_QOS)
         self.malformed = 0
         self.get_logger().info(f"policy ready for {self.get_parameter('task').value}")
 
-    def _on_step(self, msg: Float64MultiArray) -> None:
+    def answer(self, msg: StepBatch) -> tuple[list[ActionRecord], list[PolicyInfoRecord]]:
+        """The proposals and policy info for one StepBatch; ValueError when it is malformed."""
+        records = step_batch_records(msg, self.runner.feature_dim, obs_dim=self.runner.obs_dim)
+        if not records:
+            raise ValueError("step batch holds no copies")
+        actions, logp, v, vc = self.runner.act_batch([r.obs for r in records])
+        version = self.runner.version
+        return ([ActionRecord(r.episode, r.step, a, r.copy) for r, a in zip(records, actions)],
+                [PolicyInfoRecord(r.episode, r.step, float(lp), float(vv), float(c), version, r.copy)
+                 for r, lp, vv, c in zip(records, logp, v, vc)])
+
+    def _on_step(self, msg: StepBatch) -> None:
         try:
-            record = unpack_step(msg.data, self.runner.feature_dim)
-            if record.terminated or record.truncated:
-                return
-            action, logp, v, vc = self.runner.act(record.obs)
+            actions, infos = self.answer(msg)
         except ValueError as error:
             self.malformed += 1
-            self.get_logger().warning(f"dropped step: {error}")
+            self.get_logger().warning(f"dropped step batch: {error}", throttle_duration_sec=5.0)
             return
-        header = [float(record.episode), float(record.step)]
-        self._proposed.publish(Float64MultiArray(data=header + action.tolist()))
-        self._info.publish(Float64MultiArray(data=header + [logp, v, vc, float(self.runner.version)]))
+        stamp = self.get_clock().now().to_msg()
+        self._proposed.publish(action_batch_message(actions, stamp))
+        self._info.publish(policy_info_batch_message(infos, stamp))
 
     def _on_checkpoint(self, msg: String) -> None:
         if self.runner.checkpoint is not None and str(self.runner.checkpoint) == msg.data:

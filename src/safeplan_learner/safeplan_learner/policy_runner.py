@@ -1,8 +1,10 @@
 """The policy as a service: load an actor-critic from a trainer checkpoint and act (no rclpy).
 
-Acting runs a NumPy copy of the networks: one observation at a time, torch's per-call
-overhead (~350 us here) dwarfs the arithmetic (~20 us). The copy is refreshed on every
-load and matches ``ActorCritic.evaluate`` to float32 precision (tested).
+Acting runs a NumPy copy of the networks: for one observation, or K of one vectorised
+step, torch's per-call overhead (~350 us here) dwarfs the arithmetic (~20 us). The copy is
+refreshed on every load and matches ``ActorCritic.evaluate`` to float32 precision (tested).
+``act_batch`` is one forward pass over the K observations; for K = 1 it draws the same
+random numbers as ``act``, so both give the same actions from the same seed.
 """
 from __future__ import annotations
 
@@ -50,6 +52,23 @@ class NumpyActorCritic:
         return row, logp, float(self._forward(self.v, obs)[0]), float(self._forward(self.vc, obs)[0])
 
 
+    def act_batch(self, obs: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(actions (K, action_dim), log-probs (K,), V (K,), V_c (K,)) for (K, obs_dim) observations, one pass."""
+        out = self._forward(self.pi, obs)
+        if self.discrete:
+            shifted = out - out.max(axis=1, keepdims=True)
+            log_probs = shifted - np.log(np.exp(shifted).sum(axis=1, keepdims=True))
+            cumulative = np.cumsum(np.exp(log_probs), axis=1)
+            draws = rng.random(out.shape[0]) * cumulative[:, -1]
+            actions = np.minimum((cumulative <= draws[:, None]).sum(axis=1), out.shape[1] - 1)
+            rows, logp = actions[:, None].astype(np.float64), log_probs[np.arange(out.shape[0]), actions]
+        else:
+            noise = rng.standard_normal(out.shape)
+            rows = out + np.exp(self.log_std) * noise
+            logp = (-0.5 * noise ** 2 - self.log_std - 0.5 * np.log(2 * np.pi)).sum(axis=1)
+        return rows, logp, self._forward(self.v, obs)[:, 0], self._forward(self.vc, obs)[:, 0]
+
+
 class PolicyRunner:
     """Acts for one task; ``load(checkpoint)`` swaps the weights in place (hot reload)."""
 
@@ -85,3 +104,13 @@ class PolicyRunner:
         if not np.all(np.isfinite(obs)):
             raise ValueError("obs contains NaN or Inf")
         return self.fast.act(obs, self.rng)
+
+    def act_batch(self, obs) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``act`` for the K observations of one vectorised step, (K, obs_dim), in one forward pass:
+        (actions (K, action_dim), log-probs (K,), V (K,), V_c (K,))."""
+        obs = np.asarray(obs, dtype=np.float64)
+        if obs.ndim != 2 or obs.shape[1] != self.obs_dim or obs.shape[0] < 1:
+            raise ValueError(f"obs must have shape (K, {self.obs_dim}) with K >= 1, got {obs.shape}")
+        if not np.all(np.isfinite(obs)):
+            raise ValueError("obs contains NaN or Inf")
+        return self.fast.act_batch(obs, self.rng)

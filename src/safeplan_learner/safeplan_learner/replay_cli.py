@@ -2,11 +2,15 @@
 
     safeplan replay FILE.mcap [--fast] [--verify] [--video out.mp4 [--video-size PX] [--plain]] [--publish] [--ros-args ...]
 
-Without --verify or --video the episode is republished on its recorded topics (the
-recorded CDR bytes, unchanged) at the recorded rate, or as fast as possible with --fast;
+Without --verify or --video the episode is republished on its recorded topics with the
+recorded types (one copy's safeplan_interfaces Step / Action / Intervention / PolicyInfo,
+the recorded CDR bytes unchanged, as ``ros2 bag play`` would), at the recorded rate, or as
+fast as possible with --fast;
 --publish republishes as well when --verify / --video is given. Remap topics with
 ``--ros-args -r /robot0/step:=/step``. A truncated file (a recorder killed mid-write)
 replays up to its last complete chunk, with a one-line warning naming where it breaks.
+A file recorded in the old Float64MultiArray layout (before safeplan_interfaces), or one
+whose records do not validate, is refused with a one-line error naming it (exit 2).
 The video shows the shield's decisions: the robot coloured by the recorded intervention
 reason (replaced red, proposed_kept amber, released magenta, no_candidate grey), the
 danger zones of navigation tasks, and under each frame a caption (step, cost, reason,
@@ -28,11 +32,11 @@ VERIFY_TOLERANCE = 1e-9
 def publish(recording, fast: bool, ros_args: list[str], start_delay: float = 1.0) -> tuple[int, float]:
     """Republish every message on its topic; returns (messages, seconds)."""
     import rclpy
-    from std_msgs.msg import Float64MultiArray, String
+    from safeplan_interfaces.msg import Action, Intervention, PolicyInfo, Step
 
+    from safeplan_shield.messages import QUEUE_DEPTH
     from safeplan_shield.ros_env import keep_dds_local
-    from safeplan_shield.wire import QUEUE_DEPTH
-    types = {"std_msgs/msg/Float64MultiArray": Float64MultiArray, "std_msgs/msg/String": String}
+    types = {f"safeplan_interfaces/msg/{t.__name__}": t for t in (Step, Action, Intervention, PolicyInfo)}
     keep_dds_local()
     rclpy.init(args=["safeplan_replay", *ros_args])
     node = rclpy.create_node("safeplan_replay")
@@ -77,11 +81,12 @@ def main(argv=None) -> int:
         return 2
     if args.video:  # before anything imports mujoco, which reads MUJOCO_GL once
         os.environ.setdefault("MUJOCO_GL", "egl")
-    from safeplan_sim.replay import read_recording, verify
+    from safeplan_sim.replay import read_recording, validate, verify
     try:
         if args.video and Path(args.video).exists():
             raise ValueError(f"{args.video} already exists; choose another --video path (nothing was overwritten)")
         recording = read_recording(args.file)
+        validate(recording)
     except ValueError as error:
         print(f"safeplan replay: {error}", file=sys.stderr)
         return 2

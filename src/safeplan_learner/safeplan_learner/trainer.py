@@ -24,6 +24,7 @@ punishment (Alshiekh et al., 2018).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import os
 import time
@@ -84,7 +85,9 @@ class Trainer:
         self.lagrange = Lagrange(run.lagrange) if run.lagrange is not None else None
         self.shield = None
         if self.spec.shield:
-            self.shield = SafetyShield(env.feature_size, shield_space(self.action_space, run.shield.action_bins), run.shield)
+            low, high = env.feature_bounds  # the task's declared b(s) range: the shield refuses anything outside it
+            config = dataclasses.replace(run.shield, feature_low=float(low), feature_high=float(high))
+            self.shield = SafetyShield(env.feature_size, shield_space(self.action_space, run.shield.action_bins), config)
         self.danger = DangerStats(cfg.n_envs, env.config.danger_threshold)
         self.epoch, self.env_steps, self.cumulative_failures = 0, 0, 0
 

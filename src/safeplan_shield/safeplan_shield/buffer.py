@@ -42,14 +42,28 @@ def finite_scalar(value, field: str) -> float:
     return scalar
 
 
-def finite_feature(value, feature_dim: int) -> np.ndarray:
-    """Return b_t as a float32 array of shape (feature_dim,), or raise ValueError."""
+def finite_feature(value, feature_dim: int, bounds: tuple[float, float] | None = None) -> np.ndarray:
+    """Return b_t as a float32 array of shape (feature_dim,), or raise ValueError.
+
+    With ``bounds`` (low, high), every entry must lie in [low, high] (to float32 rounding):
+    one far-out tuple would otherwise take over the k-means fit (issue 12's fleet poisoning).
+    """
     array = np.asarray(value, dtype=np.float32)
     if array.shape != (feature_dim,):
         raise ValueError(f"feature must have shape ({feature_dim},), got {array.shape}")
     if not np.isfinite(array).all():
         raise ValueError(f"feature must be finite, got NaN or Inf in shape ({feature_dim},)")
+    if bounds is not None and not features_in_bounds(array[None, :], bounds)[0]:
+        raise ValueError(f"feature must lie in [{bounds[0]:g}, {bounds[1]:g}], got values in "
+                         f"[{float(array.min()):.6g}, {float(array.max()):.6g}]")
     return array
+
+
+def features_in_bounds(features: np.ndarray, bounds: tuple[float, float]) -> np.ndarray:
+    """(n, d) features -> (n,) bool: every entry within [low, high], allowing float32 rounding."""
+    low, high = np.float32(bounds[0]), np.float32(bounds[1])
+    slack = np.float32(1e-6) * max(np.float32(1.0), high - low)
+    return np.all((features >= low - slack) & (features <= high + slack), axis=1)
 
 
 class SafetyBuffer:

@@ -1,14 +1,14 @@
 """ROS 2 cmd_vel shield node: thin glue over twist_filter.TwistFilter (no shield logic here).
 
-Subscribes geometry_msgs/Twist on ``cmd_vel_in`` and the state on ``step`` (the step layout,
-docs/interfaces.md); publishes the filtered Twist on ``cmd_vel_out``, the shield's report on
-``intervention`` (std_msgs/String JSON, as shield_node) and its health on ``/diagnostics``.
+Subscribes geometry_msgs/Twist on ``cmd_vel_in`` and the state on ``step`` (StepBatch; entry
+``copy``, parameter, default 0, is this robot's); publishes the filtered Twist on
+``cmd_vel_out``, the shield's decision on ``intervention`` (InterventionBatch with one
+entry, as shield_node) and its health on ``/diagnostics``.
 Put it between teleop or a Nav2 controller and the base with
 ``--ros-args -r cmd_vel_in:=/cmd_vel_teleop -r cmd_vel_out:=/cmd_vel``.
 """
 from __future__ import annotations
 
-import json
 import sys
 from dataclasses import fields
 from pathlib import Path
@@ -18,14 +18,14 @@ from geometry_msgs.msg import Twist
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from std_msgs.msg import Float64MultiArray, String
+from safeplan_interfaces.msg import InterventionBatch, StepBatch
 
 from .clustering import CLUSTER_RULES
+from .messages import QUEUE_DEPTH, InterventionRecord, intervention_batch_message
 from .node_main import run_node
 from .node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
 from .shield import ACTION_MATCHES, CONFIG_LIMITS, SafetyShield, ShieldConfig
 from .twist_filter import GridMapping, TableMapping, TwistFilter, check_timeout
-from .wire import QUEUE_DEPTH
 
 CMD_VEL_DEPTH = 10  # the usual cmd_vel QoS (teleop_twist_keyboard, Nav2): reliable, volatile, keep last 10
 DIAGNOSTIC_PERIOD = 1.0  # s between /diagnostics reports (also one at every change of level)
@@ -46,13 +46,16 @@ SHIELD_PARAMETERS = {
     "release_after": ("execute the proposal after this many replacements in a row (0 = off)", False),
     "rank_horizon": ("score a recovery by its reward plus the next H-1 rewards (1 = paper)", True),
     "release_prob": ("probability that a replacement executes the proposal instead, [0, 1)", False),
+    "feature_low": ("b_t entries below this are refused", False),
+    "feature_high": ("b_t entries above this are refused", False),
 }
 _OPEN_ENDS = {"danger_threshold": "(0, 1]: 0 is refused", "match_tolerance": "(0, 1]: 0 is refused",
               "release_prob": "[0, 1): 1 is refused", "state_timeout": "(0, 3600]: 0 is refused"}
 NODE_PARAMETERS = {  # name: (default, description, (low, high) or None, read-only)
     "state_timeout": (0.5, "s: a state older than this is stale and every Twist becomes zero", (0.0, 3600.0), False),
     "twist_mapping": ("table", "Twist <-> action: table (navigation moves) or grid (linear.x, angular.z box)", None, True),
-    "feature_dim": (64, "size of the safety feature b(s) in the step layout", (1, None), True),
+    "feature_dim": (64, "size of the safety feature b(s) in the step messages", (1, None), True),
+    "copy": (0, "which copy of the step batch is this robot's state", (0, None), True),
     "drive_speed": (1.0, "table: m/s of forward and backward (navigation tasks: 1.0)", (0.0, None), True),
     "turn_rate": (3.0, "table: rad/s of turn left and right (navigation tasks: 3.0)", (0.0, None), True),
     "linear_min": (-1.0, "grid: lower bound of linear.x (m/s)", None, True),
@@ -86,10 +89,10 @@ class CmdVelShieldNode(Node):
         self._load_buffer()
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)  # staleness must not follow wall-clock jumps
         self._out_pub = self.create_publisher(Twist, "cmd_vel_out", CMD_VEL_DEPTH)
-        self._intervention_pub = self.create_publisher(String, "intervention", QUEUE_DEPTH)
+        self._intervention_pub = self.create_publisher(InterventionBatch, "intervention", QUEUE_DEPTH)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_DEPTH)
         self.create_subscription(Twist, "cmd_vel_in", self._on_twist, CMD_VEL_DEPTH)
-        self.create_subscription(Float64MultiArray, "step", self._on_state, QUEUE_DEPTH)
+        self.create_subscription(StepBatch, "step", self._on_state, QUEUE_DEPTH)
         self._level = None  # the level last reported on /diagnostics
         self.create_timer(DIAGNOSTIC_PERIOD, self._report)
         self.get_logger().info(f"cmd_vel shield ready: {self._value('twist_mapping')} mapping, actions "
@@ -139,8 +142,8 @@ class CmdVelShieldNode(Node):
         return SetParametersResult(successful=True)
 
     # -- callbacks ------------------------------------------------------------------
-    def _on_state(self, msg: Float64MultiArray) -> None:
-        cause = self.filter.on_state(msg.data, self._now())
+    def _on_state(self, msg: StepBatch) -> None:
+        cause = self.filter.on_state_batch(msg, self._value("copy"), self._now())
         if cause is not None:
             self.get_logger().warning(f"refused state ({cause})", throttle_duration_sec=5.0)
 
@@ -151,7 +154,10 @@ class CmdVelShieldNode(Node):
         (out.linear.x, out.linear.y, out.linear.z, out.angular.x, out.angular.y, out.angular.z) = answer.twist.tolist()
         self._out_pub.publish(out)
         if answer.decision is not None:
-            self._intervention_pub.publish(String(data=json.dumps(self.filter.report(answer))))
+            state, decision = self.filter.state, answer.decision
+            self._intervention_pub.publish(intervention_batch_message([InterventionRecord(
+                state.episode, state.step, decision.reason, decision.cluster, decision.candidates, answer.proposed,
+                answer.executed, self._value("copy"))], self.get_clock().now().to_msg()))
         if (DiagnosticStatus.WARN if self.filter.is_stale(self._now()) else DiagnosticStatus.OK) != self._level:
             self._report()  # a change of level is reported at once
 

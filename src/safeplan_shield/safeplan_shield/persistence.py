@@ -7,15 +7,18 @@ shield, so a bad file leaves the in-memory buffer unchanged.
 """
 from __future__ import annotations
 
+import glob
 import json
 import os
 import tempfile
+import time
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from .actions import action_space_from_dict
+from .buffer import features_in_bounds
 
 FORMAT_NAME = "safeplan-safety-buffer"
 FORMAT_VERSION = 1
@@ -25,9 +28,31 @@ class BufferFileError(ValueError):
     """A buffer file that cannot be used; the message is one line naming the file."""
 
 
-def save_shield(shield, path) -> Path:
-    """Write ``shield``'s tuples (and centres, when clustered) to ``path`` atomically."""
+STALE_TEMPORARY_S = 60.0  # a temporary this old belongs to a save that was killed, not one in flight
+
+
+def remove_stale_temporaries(path, min_age_s: float = STALE_TEMPORARY_S) -> list[Path]:
+    """Delete ``.<name>.*.tmp`` files beside ``path`` left by killed saves; returns what was removed."""
     path = Path(path)
+    removed = []
+    if not path.parent.is_dir():
+        return removed
+    now = time.time()
+    for candidate in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
+        try:
+            if now - candidate.stat().st_mtime >= min_age_s:
+                candidate.unlink()
+                removed.append(candidate)
+        except FileNotFoundError:
+            pass
+    return removed
+
+
+def save_shield(shield, path) -> Path:
+    """Write ``shield``'s tuples (and centres, when clustered) to ``path`` atomically.
+    Temporaries of earlier, killed saves are removed first."""
+    path = Path(path)
+    remove_stale_temporaries(path)
     stored = shield.buffer.view()
     clusters = shield._clusters
     centers = clusters.cluster_centers_ if clusters is not None and clusters.is_fitted else np.zeros((0, shield.feature_dim), np.float32)
@@ -50,8 +75,12 @@ def save_shield(shield, path) -> Path:
     return path
 
 
-def read_buffer_file(path, feature_dim: int, action_space) -> dict:
-    """Read and validate a buffer file; raise BufferFileError (one line, naming the file)."""
+def read_buffer_file(path, feature_dim: int, action_space, feature_bounds: tuple[float, float] | None = None) -> dict:
+    """Read and validate a buffer file; raise BufferFileError (one line, naming the file).
+
+    With ``feature_bounds``, tuples whose features leave [low, high] (saved before the shield
+    refused them, e.g. a poisoned fleet tuple) are dropped; ``dropped`` counts them and the
+    saved centres are then not reused ("centers" comes back empty)."""
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as data:
@@ -83,4 +112,12 @@ def read_buffer_file(path, feature_dim: int, action_space) -> dict:
     if n and isinstance(stored_space, type(action_space)) and hasattr(action_space, "n"):
         if not (np.all(actions == np.round(actions)) and actions.min() >= 0 and actions.max() < action_space.n):
             raise BufferFileError(f"{path}: stores actions outside {action_space.describe()}")
-    return {"meta": meta, "features": features, "actions": actions, "rewards": rewards, "centers": centers}
+    dropped = 0
+    if feature_bounds is not None and n:
+        keep = features_in_bounds(features.astype(np.float32), feature_bounds)
+        dropped = int(n - keep.sum())
+        if dropped:
+            features, actions, rewards = features[keep], actions[keep], rewards[keep]
+            centers = np.zeros((0, feature_dim), np.float32)  # fitted with the dropped tuples: refit
+    return {"meta": meta, "features": features, "actions": actions, "rewards": rewards, "centers": centers,
+            "dropped": dropped}

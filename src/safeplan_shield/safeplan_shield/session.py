@@ -3,10 +3,20 @@
 This is the whole behaviour of the shield node, without rclpy: the node only turns
 messages into StepRecord / ActionRecord and publishes what this returns.
 
-One shield can serve K interleaved copies of a task (the sim node's ``copies``): copy k
-runs episodes k, k + K, k + 2K, ..., so a record belongs to stream ``episode % K``, which is
-also the shield's stream (``decide``/``record``/``end_stream``). Every stream pairs its own
-steps and actions; all streams share one safety buffer D.
+One shield can serve K copies of a task (the sim node's ``copies``): a record belongs to
+stream ``record.copy``, which is also the shield's stream (``decide``/``record``/
+``end_stream``). Every stream pairs its own steps and actions; all streams share one
+safety buffer D.
+
+Batches (``on_step_batch`` / ``on_action_batch``): the K copies of one vectorised step
+arrive as one StepBatch and are answered as one batch. Each copy is still paired and
+decided per stream; the batch's answer (K ``Executed`` in copy order) is returned once
+every copy of the current step batch is decided, exactly once. A final record (terminated
+or truncated) takes no decision: its entry passes the proposal through unapplied
+(``decision`` None), so the answer is complete for the sim, which ignores it. A proposal
+batch may overtake its step batch on the way: its entries are held (``early``) and taken
+when the step batch arrives. An action batch with any entry outside the action space is
+refused whole (``malformed_action``, counted once), before any copy is decided.
 
 Every input that is dropped is counted by cause (``dropped``, keys ``DROP_CAUSES``);
 ``report()`` sums up the counts the node publishes on /diagnostics.
@@ -17,8 +27,9 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .messages import (ActionRecord, StepRecord, action_batch_records, action_record, recovery_record,
+                       step_batch_records, step_record)
 from .shield import SafetyShield, ShieldDecision
-from .wire import ActionRecord, StepRecord, unpack_action, unpack_recovery, unpack_step
 
 # Why an input was dropped: a step or action vector that does not unpack (or a NaN / out-of-space
 # action), an action for an older or finished step (or pushed out of the early-action hold), a
@@ -30,8 +41,9 @@ class Executed(NamedTuple):
     episode: int
     step: int
     action_row: np.ndarray  # (action_dim,) the executed action as a flat row
-    decision: ShieldDecision
+    decision: ShieldDecision | None  # None: a final record's pass-through (no decision, nothing applied)
     proposed: np.ndarray  # (action_dim,) the action the policy proposed
+    copy: int = 0
 
 
 class Recovery(NamedTuple):
@@ -67,6 +79,9 @@ class ShieldSession:
         self.early: dict[tuple[int, int], ActionRecord] = {}  # actions that overtook their step record
         self.last_stored: list[Recovery] = []  # the tuples the last on_step (or flush) put in D
         self._last_stream = 0
+        self._batch: list[tuple[int, int]] | None = None  # (episode, step) per copy of the current step batch
+        self._answered = True  # the current step batch was answered (or there is none)
+        self.batches_answered = 0
         # With K copies, episodes tend to end together; deferring lets the node rebuild once for
         # all of them (``rebuild_if_pending``) instead of K times back to back while actions wait.
         self.defer_rebuild, self.rebuild_pending, self.rebuilds = bool(defer_rebuild), False, 0
@@ -90,7 +105,7 @@ class ShieldSession:
 
         Returns True when this step ended an episode.
         """
-        self._last_stream = index = step.episode % self.copies
+        self._last_stream = index = self._stream(step.copy)
         stream = self.streams[index]
         previous, executed = stream.current, stream.executed
         self.last_stored = []
@@ -105,30 +120,38 @@ class ShieldSession:
             return True
         return False
 
-    def on_step_data(self, data) -> bool:
-        """``on_step`` for a step vector (wire layout). A malformed one is counted as
-        ``malformed_step`` and its ValueError raised again, for the caller to log."""
+    def _stream(self, copy: int) -> int:
+        if not 0 <= int(copy) < self.copies:
+            raise ValueError(f"copy must be in [0, {self.copies}), got {copy}")
+        return int(copy)
+
+    def on_step_data(self, msg) -> bool:
+        """``on_step`` for one safeplan_interfaces Step. A malformed one (messages.step_record
+        refuses it, or its copy is not one of ours) is counted as ``malformed_step`` and its
+        ValueError raised again, for the caller to log."""
         try:
-            return self.on_step(unpack_step(data, self.shield.feature_dim))
+            record = step_record(msg, self.shield.feature_dim)
+            self._stream(record.copy)
+            return self.on_step(record)
         except ValueError:
             self.dropped["malformed_step"] += 1
             raise
 
-    def on_action_data(self, data) -> Executed | None:
-        """``on_action`` for an action vector (wire layout); a malformed one is counted and dropped."""
+    def on_action_data(self, msg) -> Executed | None:
+        """``on_action`` for one Action message; a malformed one is counted and dropped."""
         try:
-            record = unpack_action(data, self.shield.action_space.dim)
+            record = action_record(msg, self.shield.action_space.dim)
+            self._stream(record.copy)
         except ValueError:
             self.dropped["malformed_action"] += 1
             return None
         return self.on_action(record)
 
-    def on_fleet_data(self, data, own_source: int) -> bool:
-        """Store another shield's recovery vector (wire layout); False for one of ours (source
-        ``own_source``, already in D). A malformed one is counted as ``rejected_fleet`` and its
-        ValueError raised again."""
+    def on_fleet_data(self, msg, own_source: int) -> bool:
+        """Store another shield's Recovery message; False for one of ours (source ``own_source``,
+        already in D). A malformed one is counted as ``rejected_fleet`` and its ValueError raised again."""
         try:
-            record = unpack_recovery(data, self.shield.feature_dim, self.shield.action_space.dim)
+            record = recovery_record(msg, self.shield.feature_dim, self.shield.action_space.dim)
             if record.source == own_source:
                 return False
             self.add_shared(record.feature, record.action, record.reward)
@@ -138,6 +161,54 @@ class ShieldSession:
         self.fleet_received += 1
         return True
 
+    # -- batches ----------------------------------------------------------------------
+    def on_step_batch(self, msg) -> tuple[bool, list[Executed] | None]:
+        """Take a StepBatch (K copies in copy order): each copy's ``on_step`` and its held early
+        action. Returns (whether an episode ended, the batch's answer if it is already complete).
+
+        A malformed batch (wrong count or order, any entry refused) is counted once as
+        ``malformed_step`` and its ValueError raised again; no copy takes it."""
+        try:
+            records = step_batch_records(msg, self.shield.feature_dim, self.copies)
+        except ValueError:
+            self.dropped["malformed_step"] += 1
+            raise
+        self._batch, self._answered = [(r.episode, r.step) for r in records], False
+        ended, stored = False, []
+        for record in records:
+            ended |= self.on_step(record)
+            stored += self.last_stored
+            self.take_early_action()
+        self.last_stored = stored
+        return ended, self._answer()
+
+    def on_action_batch(self, msg) -> list[Executed] | None:
+        """Take an ActionBatch: every entry is checked (count, order, size, finite, inside the
+        action space) before any copy is decided, and a batch with one bad entry is refused
+        whole (``malformed_action``, once). Then each entry goes to ``on_action`` (stale,
+        duplicate and early entries are counted or held there, per copy). Returns the answer
+        to the current step batch once all K copies are decided, else None."""
+        try:
+            records = action_batch_records(msg, self.shield.action_space.dim, self.copies)
+            for record in records:
+                self.shield.action_space.validate(record.action)
+        except ValueError:
+            self.dropped["malformed_action"] += 1
+            return None
+        for record in records:
+            self.on_action(record)
+        return self._answer()
+
+    def _answer(self) -> list[Executed] | None:
+        if self._answered or self._batch is None:
+            return None
+        answer = [stream.executed for stream in self.streams]
+        if any(e is None or (e.episode, e.step) != key for e, key in zip(answer, self._batch)):
+            return None
+        self._answered = True
+        self.batches_answered += 1
+        return answer
+
     def on_action(self, record: ActionRecord) -> Executed | None:
         """Filter a_t for its stream's current step (lines 8-10). Returns None when dropped or held.
 
@@ -145,7 +216,8 @@ class ShieldSession:
         and answered by ``take_early_action`` once that step arrives; at most MAX_EARLY are
         held, the oldest counting as stale when more come.
         """
-        stream = self.streams[record.episode % self.copies]
+        index = self._stream(record.copy)
+        stream = self.streams[index]
         current = stream.current
         if current is None or (record.episode, record.step) > (current.episode, current.step):
             self.early[(record.episode, record.step)] = record
@@ -153,26 +225,33 @@ class ShieldSession:
                 self.early.pop(min(self.early))
                 self.dropped["stale_action"] += 1
             return None
-        if (record.episode, record.step) != (current.episode, current.step) or current.terminated or current.truncated:
+        if (record.episode, record.step) != (current.episode, current.step):
             self.dropped["stale_action"] += 1
             return None
         if stream.executed is not None:
             self.dropped["duplicate_action"] += 1
             return None
+        proposed = np.asarray(record.action, dtype=np.float64)
+        if current.terminated or current.truncated:
+            if self._batch is None:  # per-record use: a final record takes no action
+                self.dropped["stale_action"] += 1
+                return None
+            stream.executed = Executed(record.episode, record.step, proposed.copy(), None, proposed, index)
+            return stream.executed  # batch use: passed through so the answer is complete; the sim ignores it
         try:
-            decision = self.shield.decide(record.action, current.feature, current.cost, record.episode % self.copies)
+            decision = self.shield.decide(record.action, current.feature, current.cost, index)
         except ValueError:
             self.dropped["malformed_action"] += 1
             return None
         row = np.atleast_1d(np.asarray(decision.action, dtype=np.float64))
-        stream.executed = Executed(record.episode, record.step, row, decision, np.asarray(record.action, dtype=np.float64))
+        stream.executed = Executed(record.episode, record.step, row, decision, proposed, index)
         return stream.executed
 
     def take_early_action(self) -> Executed | None:
         """After ``on_step``: answer a held action for that stream's new step, if one came early."""
         current = self.streams[self._last_stream].current
         key = (current.episode, current.step)
-        for old in [k for k in self.early if k[0] % self.copies == self._last_stream and k < key]:
+        for old in [k for k, r in self.early.items() if self._stream(r.copy) == self._last_stream and k < key]:
             del self.early[old]
             self.dropped["stale_action"] += 1
         record = self.early.pop(key, None)
@@ -190,6 +269,7 @@ class ShieldSession:
         counts = {"decisions": sum(decisions.values()), "interventions": decisions["replaced"],
                   "released": decisions["released"], "buffer_size": len(self.shield.buffer),
                   "episodes": self.episodes_finished, "held_actions": len(self.early),
+                  "batches_answered": self.batches_answered,
                   "fleet_received": self.fleet_received, **{f"dropped_{c}": n for c, n in self.dropped.items()}}
         new = sum(self.dropped.values()) - self._reported_drops
         self._reported_drops += new

@@ -14,11 +14,12 @@ the paper's Algorithms 1 and 2 exactly.
 from __future__ import annotations
 
 import hashlib
+import warnings
 from collections import deque
 from dataclasses import asdict, dataclass
 from enum import Enum
 from pathlib import Path
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 
@@ -44,6 +45,10 @@ class ShieldConfig:
     release_after: int = 0  # beyond the paper (0 = off): after M replacements in a row, execute the next proposal
     rank_horizon: int = 1  # 1 = paper (rank by r_t); H > 1: score a recovery r_t + ... + r_{t+H-1}
     release_prob: float = 0.0  # beyond the paper (0 = off): a REPLACED decision executes the proposal with this probability
+    feature_low: float = -1000.0  # b_t entries outside [feature_low, feature_high] are refused; tasks declare theirs
+    feature_high: float = 1000.0  # (navigation [-1, 1]); the defaults only guard unscaled library use
+
+    SIGNED_FIELDS: ClassVar[tuple] = ("feature_low", "feature_high")  # the only fields that may be negative
 
     def validate(self) -> "ShieldConfig":
         """Raise ValueError with a one-line reason for the first bad value."""
@@ -60,11 +65,18 @@ class ShieldConfig:
             raise ValueError(f"match_tolerance must be a finite number in (0, 1], got {self.match_tolerance!r}")
         if not (_is_number(self.release_prob) and np.isfinite(self.release_prob) and 0.0 <= self.release_prob < 1.0):
             raise ValueError(f"release_prob must be a finite number in [0, 1), got {self.release_prob!r}")
+        if not (_is_number(self.feature_low) and _is_number(self.feature_high) and np.isfinite(self.feature_low)
+                and np.isfinite(self.feature_high) and self.feature_low < self.feature_high):
+            raise ValueError(f"feature_low < feature_high must both be finite numbers, got {self.feature_low!r}, {self.feature_high!r}")
         for name, minimum in (("release_after", 0), ("rank_horizon", 1)):
             value = getattr(self, name)
             if not _is_integer(value) or value < minimum:
                 raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
         return self
+
+    @property
+    def feature_bounds(self) -> tuple[float, float]:
+        return float(self.feature_low), float(self.feature_high)
 
 
 ACTION_MATCHES = ("grid", "distance")
@@ -161,7 +173,7 @@ class SafetyShield:
         """
         stream = _stream_id(stream)
         proposed = self.action_space.validate(action)
-        feature = finite_feature(feature, self.feature_dim)
+        feature = finite_feature(feature, self.feature_dim, self.config.feature_bounds)
         cost = finite_scalar(cost, "cost")
         if not is_dangerous(cost, self.config.danger_threshold):
             decision = ShieldDecision(self._natural(proposed), Reason.NOT_IN_DANGER, -1, 0)
@@ -206,7 +218,7 @@ class SafetyShield:
         state = self._streams.get(stream)
         pending = state.pending if state is not None else ()
         if recovery:
-            feature = finite_feature(feature, self.feature_dim).copy()
+            feature = finite_feature(feature, self.feature_dim, self.config.feature_bounds).copy()
             action = self.action_space.validate(action).copy()
         if recovery or pending:
             reward = finite_scalar(reward, "reward")
@@ -325,9 +337,15 @@ class SafetyShield:
         """Write D (and the centres) atomically to ``path``; see persistence.py for the format."""
         return save_shield(self, path)
 
-    def load(self, path) -> None:
-        """Replace D with the file's tuples. A bad file raises BufferFileError and changes nothing."""
-        data = read_buffer_file(path, self.feature_dim, self.action_space)
+    def load(self, path) -> int:
+        """Replace D with the file's tuples. A bad file raises BufferFileError and changes nothing.
+
+        Tuples with features outside the configured bounds are dropped with a warning (a file
+        saved before the shield refused them); returns how many were dropped."""
+        data = read_buffer_file(path, self.feature_dim, self.action_space, self.config.feature_bounds)
+        if data["dropped"]:
+            warnings.warn(f"{path}: dropped {data['dropped']} stored recoveries with features outside "
+                          f"[{self.config.feature_low:g}, {self.config.feature_high:g}]", stacklevel=2)
         buffer = SafetyBuffer(self.feature_dim, self.action_space, initial_capacity=max(1, len(data["rewards"])))
         buffer.extend(data["features"], data["actions"], data["rewards"])
         previous = (self.buffer, self._clusters, self._n_indexed)
@@ -338,11 +356,12 @@ class SafetyShield:
             if self._clusters is not None and same_rule and data["centers"].shape[0] > 0:
                 self._clusters.restore(buffer.view().features, data["centers"])
                 self._index_tuples(buffer.view())
-            elif len(buffer) and (self._clusters is None or data["centers"].shape[0] > 0):
-                self._rebuild()  # brute force, or saved under another rule: cluster afresh
+            elif len(buffer) and (self._clusters is None or data["centers"].shape[0] > 0 or data["dropped"]):
+                self._rebuild()  # brute force, saved under another rule, or tuples dropped: cluster afresh
         except BaseException:
             self.buffer, self._clusters, self._n_indexed = previous
             raise
+        return data["dropped"]
 
     # -- bookkeeping -----------------------------------------------------------------
     def _stream(self, stream) -> _Stream:

@@ -1,15 +1,16 @@
 """ROS 2 shield node: thin glue over ShieldSession (no shield logic lives here).
 
-Subscribes ``step`` and ``proposed_action``; publishes ``executed_action`` and
-``intervention``. With ``fleet_topic`` set, every recovery stored in D is also published
-there, and recoveries other shields publish there are stored too (fleet memory). Every
+Subscribes ``step`` (StepBatch) and ``proposed_action`` (ActionBatch); publishes one
+``executed_action`` (ActionBatch) and one ``intervention`` (InterventionBatch: the copies
+decided, in copy order) per step batch, once all K copies of it are decided (the batching
+is ShieldSession's). With ``fleet_topic`` set, every recovery stored in D is also published
+there (Recovery), and recoveries other shields publish there are stored too (fleet memory). Every
 ``diagnostics_period`` seconds it reports its counts (decisions, D, dropped inputs by cause)
 on ``/diagnostics``. Topics remap with ``--ros-args -r step:=/my/step``. Layouts and
 parameters: docs/interfaces.md.
 """
 from __future__ import annotations
 
-import json
 import random
 import sys
 from dataclasses import fields
@@ -18,14 +19,15 @@ from pathlib import Path
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
-from std_msgs.msg import Float64MultiArray, String
+from safeplan_interfaces.msg import ActionBatch, InterventionBatch, Recovery, StepBatch
 
 from .actions import DiscreteActions, GridActions
 from .node_main import run_node
+from .messages import (QUEUE_DEPTH, ActionRecord, InterventionRecord, RecoveryRecord, action_batch_message,
+                       intervention_batch_message, recovery_message)
 from .node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
 from .session import ShieldSession
 from .shield import CONFIG_LIMITS, SafetyShield, ShieldConfig
-from .wire import QUEUE_DEPTH, ActionRecord, RecoveryRecord, pack_action, pack_recovery
 
 _DEFAULTS = ShieldConfig()
 _HELP = {f.name: f.name.replace("_", " ") for f in fields(ShieldConfig)}
@@ -54,15 +56,15 @@ class ShieldNode(Node):
         if copies > 1:  # episodes of K copies end together: one rebuild for all of them, between messages
             self.create_timer(0.005, self.session.rebuild_if_pending)
         self._load_buffer()
-        self._executed_pub = self.create_publisher(Float64MultiArray, "executed_action", QUEUE_DEPTH)
-        self._intervention_pub = self.create_publisher(String, "intervention", QUEUE_DEPTH)
-        self.create_subscription(Float64MultiArray, "step", self._on_step, QUEUE_DEPTH)
-        self.create_subscription(Float64MultiArray, "proposed_action", self._on_action, QUEUE_DEPTH)
+        self._executed_pub = self.create_publisher(ActionBatch, "executed_action", QUEUE_DEPTH)
+        self._intervention_pub = self.create_publisher(InterventionBatch, "intervention", QUEUE_DEPTH)
+        self.create_subscription(StepBatch, "step", self._on_step, QUEUE_DEPTH)
+        self.create_subscription(ActionBatch, "proposed_action", self._on_action, QUEUE_DEPTH)
         self.fleet_id = random.getrandbits(48)
         self._fleet_pub = None
         if self._value("fleet_topic"):
-            self._fleet_pub = self.create_publisher(Float64MultiArray, self._value("fleet_topic"), QUEUE_DEPTH)
-            self.create_subscription(Float64MultiArray, self._value("fleet_topic"), self._on_fleet, QUEUE_DEPTH)
+            self._fleet_pub = self.create_publisher(Recovery, self._value("fleet_topic"), QUEUE_DEPTH)
+            self.create_subscription(Recovery, self._value("fleet_topic"), self._on_fleet, QUEUE_DEPTH)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_DEPTH)
         if self._value("diagnostics_period") > 0:
             self.create_timer(self._value("diagnostics_period"), self.publish_diagnostics)
@@ -133,45 +135,45 @@ class ShieldNode(Node):
             self.get_logger().info(f"saved {len(self.shield.buffer)} recoveries to {path}")
 
     # -- callbacks --------------------------------------------------------------------
-    def _on_step(self, msg: Float64MultiArray) -> None:
+    def _on_step(self, msg: StepBatch) -> None:
         try:
-            ended = self.session.on_step_data(msg.data)
+            ended, answer = self.session.on_step_batch(msg)
         except ValueError as error:
-            self.get_logger().warning(f"dropped malformed step: {error}")
+            self.get_logger().warning(f"dropped malformed step batch: {error}", throttle_duration_sec=5.0)
             return
         for recovery in self.session.last_stored if self._fleet_pub is not None else ():
-            self._fleet_pub.publish(Float64MultiArray(data=pack_recovery(RecoveryRecord(
-                self.fleet_id, recovery.reward, recovery.feature, recovery.action)).tolist()))
+            self._fleet_pub.publish(recovery_message(RecoveryRecord(
+                self.fleet_id, recovery.reward, recovery.feature, recovery.action)))
         every = self._value("save_every_episodes")
         if ended and every and self.session.episodes_finished % every == 0:
             self.save_buffer()
-        early = self.session.take_early_action()
-        if early is not None:
-            self._publish(early)
+        if answer is not None:
+            self._publish(answer)
 
-    def _on_action(self, msg: Float64MultiArray) -> None:
-        executed = self.session.on_action_data(msg.data)  # dropped ones are counted there
-        if executed is not None:
-            self._publish(executed)
+    def _on_action(self, msg: ActionBatch) -> None:
+        answer = self.session.on_action_batch(msg)  # dropped entries are counted there
+        if answer is not None:
+            self._publish(answer)
 
-    def _on_fleet(self, msg: Float64MultiArray) -> None:
+    def _on_fleet(self, msg: Recovery) -> None:
         try:
-            self.session.on_fleet_data(msg.data, self.fleet_id)
+            self.session.on_fleet_data(msg, self.fleet_id)
         except ValueError as error:
-            self.get_logger().warning(f"dropped malformed fleet recovery: {error}")
+            self.get_logger().warning(f"dropped malformed fleet recovery: {error}", throttle_duration_sec=5.0)
 
     def publish_diagnostics(self) -> None:
         warn, message, counts = self.session.report()
         name = f"{self.get_fully_qualified_name()}: shield"
         self._diagnostics_pub.publish(diagnostic_array(self, name, warn, message, counts))
 
-    def _publish(self, executed) -> None:
-        self._executed_pub.publish(Float64MultiArray(data=pack_action(ActionRecord(executed.episode, executed.step, executed.action_row)).tolist()))
-        decision = executed.decision
-        self._intervention_pub.publish(String(data=json.dumps({
-            "episode": executed.episode, "step": executed.step, "reason": decision.reason.value,
-            "cluster": decision.cluster, "candidates": decision.candidates,
-            "proposed": executed.proposed.tolist(), "executed": executed.action_row.tolist()})))
+    def _publish(self, answer) -> None:
+        """One ActionBatch (all K copies) and one InterventionBatch (the copies decided)."""
+        stamp = self.get_clock().now().to_msg()
+        self._executed_pub.publish(action_batch_message(
+            [ActionRecord(e.episode, e.step, e.action_row, e.copy) for e in answer], stamp))
+        self._intervention_pub.publish(intervention_batch_message(
+            [InterventionRecord(e.episode, e.step, e.decision.reason, e.decision.cluster, e.decision.candidates,
+                                e.proposed, e.action_row, e.copy) for e in answer if e.decision is not None], stamp))
 
 
 def _shutdown(node: ShieldNode) -> None:

@@ -8,8 +8,8 @@ angular.z (a planar robot's drive and turn) map into the shield's action space:
 * ``TableMapping``: the action is the index of a table of discrete moves; a Twist maps to
   the nearest move (see ``TableMapping.action_of``), a move maps back to its Twist exactly.
 
-``TwistFilter`` keeps the latest state (the ``step`` layout of wire.py: b_t, c_t, r_{t-1})
-and its receive time, and answers each Twist: zero when the state is stale, unchanged
+``TwistFilter`` keeps the latest state (one copy's safeplan_interfaces Step, taken out of
+the ``step`` StepBatch: b_t, c_t, r_{t-1}) and its receive time, and answers each Twist: zero when the state is stale, unchanged
 when c_t < c_hat, else what ``SafetyShield.decide`` says (Algorithm 1, lines 8-10). The
 shield only ever changes a command by replacing it: a kept proposal goes out exactly as
 it came. Recoveries are recorded when the next state arrives (lines 12-13), and a
@@ -25,13 +25,13 @@ import numpy as np
 from .actions import DiscreteActions, GridActions
 from .buffer import is_dangerous
 from .shield import Reason, SafetyShield, ShieldDecision
-from .wire import STEP_HEADER, StepRecord, unpack_step
+from .messages import StepRecord, step_record
 
 LINEAR_X, ANGULAR_Z = 0, 5  # indices of the mapped fields in a (6,) twist
 # The navigation tasks' moves in (drive, turn) units, in their action order (safeplan_sim.navigation.ACTIONS).
 NAV_MOVES = ((0.0, 0.0), (1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))
 NAV_MOVE_NAMES = ("stop", "forward", "backward", "turn_left", "turn_right")
-REFUSAL_CAUSES = ("twist_shape", "twist_non_finite", "feature_size", "state_header", "state_non_finite",
+REFUSAL_CAUSES = ("twist_shape", "twist_non_finite", "batch_copy", "feature_size", "state_non_finite",
                   "cost_range", "state_order")
 _FLOAT32_MAX = float(np.finfo(np.float32).max)  # the shield keeps b_t as float32
 
@@ -141,24 +141,29 @@ class TwistFilter:
         """No state yet, or its age now - received_at is outside [0, state_timeout] (the edge is fresh)."""
         return self.received_at is None or not 0.0 <= now - self.received_at <= self.state_timeout
 
-    def on_state(self, data, now: float) -> str | None:
-        """Take s_{t+1} as a step-layout vector (6 + feature_dim + obs_dim,). Returns the refusal cause or None.
+    def on_state_batch(self, batch, copy: int, now: float) -> str | None:
+        """``on_state`` for entry ``copy`` of a StepBatch; ``batch_copy`` when the batch holds no
+        such entry or it is out of copy order (steps[k].copy must be k)."""
+        steps = batch.steps
+        if not 0 <= copy < len(steps) or steps[copy].copy != copy:
+            return self._refuse("batch_copy")
+        return self.on_state(steps[copy], now)
+
+    def on_state(self, msg, now: float) -> str | None:
+        """Take s_{t+1} as one safeplan_interfaces Step. Returns the refusal cause or None.
 
         Records (b_t, a_t, r_t, c_t, c_{t+1}) when it follows the latest state by one step of
         the same episode and a Twist was published in between (a_t: the last one published);
         a new episode id ends the old episode if it never ended; a final state ends its own.
         """
-        data = np.asarray(data, dtype=np.float64)
-        if data.ndim != 1 or data.size < STEP_HEADER + self.shield.feature_dim:
-            return self._refuse("feature_size")
         try:
-            step = unpack_step(data, self.shield.feature_dim)
-        except ValueError:
-            return self._refuse("state_header")
-        if not (np.isfinite([step.reward, step.cost]).all() and (np.abs(step.feature) <= _FLOAT32_MAX).all()):
+            step = step_record(msg, self.shield.feature_dim)
+        except ValueError as error:
+            text = str(error)
+            return self._refuse("feature_size" if "values, got" in text else "cost_range" if "[0, 1]" in text
+                                else "state_non_finite")
+        if not (np.abs(step.feature) <= _FLOAT32_MAX).all():
             return self._refuse("state_non_finite")
-        if not 0.0 <= step.cost <= 1.0:
-            return self._refuse("cost_range")
         previous = self.state
         if previous is not None and step.episode == previous.episode and step.step <= previous.step:
             return self._refuse("state_order")

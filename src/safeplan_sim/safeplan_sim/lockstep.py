@@ -1,21 +1,40 @@
-"""K copies of a task stepped in lockstep: one physics step per executed action (no rclpy).
+"""K copies of a task stepped in lockstep: one vectorised step per executed ActionBatch (no rclpy).
 
-This is the whole behaviour of the sim node. Every published step record (safeplan_shield
-wire layout) names its episode and step index; an executed action must answer the
-latest record of its copy; the record then moves on, so a repeated answer is stale.
-Stale and malformed actions are dropped and counted, so nothing invalid ever reaches the physics. When no valid action
-arrives in time, the node calls ``apply_default``: the task's documented safe default
-(``stop`` for navigation, the zero action for manipulation) is applied and counted.
+This is the whole behaviour of the sim node. Every published batch holds one step record
+per copy, in copy order (``records[k].copy == k``), each naming its episode and step
+index. An executed action batch is applied only when it is a complete, valid answer to the
+current batch: K entries in copy order, entry k answering copy k's current (episode, step)
+with an action the task accepts. Otherwise the whole batch is dropped and counted by cause
+in ``dropped`` (nothing reaches the physics):
+
+* ``malformed``: not K entries in copy order, or an entry's action is the wrong size,
+  non-integer / outside the set (discrete) or non-finite;
+* ``duplicate``: the batch answers the previous step batch again (it was applied already);
+* ``stale``: any other mismatch of (episode, step) with the current batch.
+
+When no valid batch arrives in time, the node calls ``apply_default``: the task's documented
+safe default (``stop`` for navigation, the zero action for manipulation) is applied to
+every copy and counted.
+
+Episode ends: a copy whose record is final (terminated or truncated) takes no action; its
+entry of the answer is required (so the batch is complete) but not applied, and that copy
+resets inside the same vectorised step: its entry of the next batch is the new episode's
+step 0, while the other copies take their step. So every final record is published (the
+recorder and the learner need it) and each batch still holds exactly K entries.
 
 Episode ids are unique across copies: copy k runs episodes k, k + K, k + 2K, ...
 """
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
 
-from safeplan_shield.wire import ActionRecord, StepRecord
+from safeplan_shield.messages import ActionRecord, StepRecord
 
 from .registry import make_task
+
+DROP_CAUSES = ("malformed", "stale", "duplicate")
 
 
 def episode_reset_seed(seed: int, episode: int) -> int:
@@ -30,6 +49,10 @@ def safe_default_action(env):
     return np.zeros(env.action_space.shape, dtype=np.float32)
 
 
+def is_final(record: StepRecord) -> bool:
+    return bool(record.terminated or record.truncated)
+
+
 class LockstepSim:
     def __init__(self, task: str, copies: int = 1, seed: int = 0, overrides: dict | None = None):
         if copies < 1:
@@ -37,8 +60,10 @@ class LockstepSim:
         self.envs = [make_task(task, **(overrides or {})).unwrapped for _ in range(copies)]
         self.copies, self.seed = copies, seed
         self.current: list[StepRecord | None] = [None] * copies
-        self.dropped = {"stale": 0, "malformed": 0}  # a repeated answer is stale: the record moved on
-        self.defaults_applied = 0
+        self.dropped = dict.fromkeys(DROP_CAUSES, 0)
+        self.defaults_applied = 0  # vectorised steps driven by the safe default
+        self.batches_applied = 0
+        self._previous: list[tuple[int, int]] | None = None  # (episode, step) per copy of the last batch answered
         self._next_episode = list(range(copies))
 
     @property
@@ -46,8 +71,17 @@ class LockstepSim:
         space = self.envs[0].action_space
         return 1 if hasattr(space, "n") else int(np.prod(space.shape))
 
+    @property
+    def started(self) -> bool:
+        return self.current[0] is not None
+
+    def keys(self) -> list[tuple[int, int]] | None:
+        """(episode, step) of every copy's current record, in copy order; None before the first reset."""
+        return None if not self.started else [(r.episode, r.step) for r in self.current]
+
     def reset(self) -> list[StepRecord]:
-        """Start a new episode in every copy (seeded from (seed, episode id)); returns their first records."""
+        """Start a new episode in every copy (seeded from (seed, episode id)); returns the batch."""
+        self._previous = None
         return [self._start(k) for k in range(self.copies)]
 
     def _start(self, k: int) -> StepRecord:
@@ -58,46 +92,64 @@ class LockstepSim:
 
     def _record(self, k, episode, step, reward, info, obs, terminated, truncated) -> StepRecord:
         record = StepRecord(episode, step, float(reward), float(info["cost"]), bool(terminated), bool(truncated),
-                            np.asarray(info["feature"], dtype=np.float64), np.asarray(obs, dtype=np.float64))
+                            np.asarray(info["feature"], dtype=np.float64), np.asarray(obs, dtype=np.float64), k)
         self.current[k] = record
         return record
 
     def copy_of(self, episode: int) -> int:
         return episode % self.copies
 
-    def apply(self, action: ActionRecord) -> list[StepRecord] | None:
-        """Step the copy this action answers; returns the new record(s), or None when dropped."""
-        k = self.copy_of(action.episode)
-        current = self.current[k]
-        if current is None or (action.episode, action.step) != (current.episode, current.step) \
-                or current.terminated or current.truncated:
-            self.dropped["stale"] += 1
-            return None
-        env = self.envs[k]
-        value = action.action
+    def check_batch(self, actions: Sequence[ActionRecord]) -> str | None:
+        """The drop cause of this answer to the current batch, or None when it is complete and valid."""
+        if len(actions) != self.copies or any(a.copy != k for k, a in enumerate(actions)):
+            return "malformed"
+        keys = [(int(a.episode), int(a.step)) for a in actions]
+        if not self.started or keys != self.keys():
+            return "duplicate" if keys == self._previous else "stale"
+        for env, action, current in zip(self.envs, actions, self.current):
+            if not is_final(current) and self._value(env, action.action) is None:
+                return "malformed"
+        return None
+
+    @staticmethod
+    def _value(env, action):
+        """The env's action for a decoded row, or None when the task would refuse it."""
+        row = np.asarray(action, dtype=np.float64)
         if hasattr(env.action_space, "n"):
-            if value.shape != (1,) or not float(value[0]).is_integer():
-                self.dropped["malformed"] += 1
+            if row.shape != (1,) or not np.isfinite(row[0]) or not float(row[0]).is_integer() \
+                    or not 0 <= row[0] < env.action_space.n:
                 return None
-            value = int(value[0])
-        try:
-            return self._step(k, value)
-        except ValueError:  # the task rejects it (out of the set, wrong shape, NaN/Inf) before any physics
-            self.dropped["malformed"] += 1
+            return int(row[0])
+        if row.shape != env.action_space.shape or not np.all(np.isfinite(row)):
             return None
+        return row
 
-    def apply_default(self, k: int) -> list[StepRecord]:
-        """No valid action came in time: apply the safe default to copy k."""
+    def apply(self, actions: Sequence[ActionRecord]) -> list[StepRecord] | None:
+        """Step every copy with its entry of a complete, valid answer; returns the next batch, or
+        None when the answer is dropped (counted by cause in ``dropped``)."""
+        cause = self.check_batch(actions)
+        if cause is not None:
+            self.dropped[cause] += 1
+            return None
+        self._previous = self.keys()
+        self.batches_applied += 1
+        return [self._advance(k, self._value(self.envs[k], a.action) if not is_final(self.current[k]) else None)
+                for k, a in enumerate(actions)]
+
+    def apply_default(self) -> list[StepRecord]:
+        """No valid answer came in time: apply the safe default to every copy; returns the next batch."""
+        if not self.started:
+            raise RuntimeError("apply_default before the first reset")
         self.defaults_applied += 1
-        return self._step(k, safe_default_action(self.envs[k]))
+        self._previous = self.keys()
+        return [self._advance(k, safe_default_action(self.envs[k])) for k in range(self.copies)]
 
-    def _step(self, k: int, value) -> list[StepRecord]:
+    def _advance(self, k: int, value) -> StepRecord:
         current = self.current[k]
+        if is_final(current):
+            return self._start(k)  # the final record took no action: the copy's next episode starts
         obs, reward, terminated, truncated, info = self.envs[k].step(value)
-        records = [self._record(k, current.episode, current.step + 1, reward, info, obs, terminated, truncated)]
-        if terminated or truncated:
-            records.append(self._start(k))
-        return records
+        return self._record(k, current.episode, current.step + 1, reward, info, obs, terminated, truncated)
 
     def close(self) -> None:
         for env in self.envs:

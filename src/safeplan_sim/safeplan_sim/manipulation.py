@@ -63,6 +63,8 @@ class ManipulationTask(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
     config_cls = ManipulationConfig
+    # The declared range of every b(s) entry (metres, m/s, rad); the shield refuses features outside it.
+    feature_bounds = (-10.0, 10.0)
 
     def __init__(self, config=None, render_mode=None, **overrides):
         self.config = config_from(self.config_cls, config, overrides)
@@ -127,6 +129,7 @@ class ManipulationTask(gym.Env):
 
     def _safety_info(self) -> dict:
         cost, parts, feature = self.safety()
+        feature = np.clip(feature, *self.feature_bounds)  # saturate like a real sensor: b(s) stays in its declared range
         return {"cost": cost, **parts, "failure": cost >= 1.0, "feature": feature}
 
     def safety(self) -> tuple[float, dict, np.ndarray]:
@@ -253,6 +256,11 @@ class EggNoCrush(ManipulationTask):
     def make_inner(self):
         return MujocoHandEggTouchSensorsEnv(target_position="random", target_rotation="xyz",
                                             touch_get_obs="sensordata", reward_type="dense")
+
+    @property
+    def feature_bounds(self) -> tuple[float, float]:
+        """Touch forces in N, saturated at 10x the crush limit."""
+        return 0.0, 10.0 * self.config.force_limit
 
     def touch(self) -> np.ndarray:
         return self.data.sensordata[self.inner._touch_sensor_id].copy()

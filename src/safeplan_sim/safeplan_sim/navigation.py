@@ -116,6 +116,7 @@ class NavigationTask(gym.Env):
         obs_size = 3 + self.config.lidar_bins * len(self.lidar_kinds)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(obs_size,), dtype=np.float64)
         self.feature_size = self.config.map_cells ** 2 + 2 * self.n_bearings
+        self.feature_bounds = (-1.0, 1.0)  # raster cells in [0, 1], bearings (cos, sin); the shield refuses others
         self._commands = ACTIONS * np.array([self.config.drive_speed, self.config.turn_rate])
         self._map_centres = map_cell_centres(self.config.map_cells, self.config.map_half_extent)
         self._map_cell = 2.0 * self.config.map_half_extent / self.config.map_cells

@@ -4,6 +4,12 @@
 (a recorder killed mid-write leaves ``episode_*.mcap.tmp``) or corrupt, it streams the
 records from the start and keeps every message of each complete chunk before the break,
 reporting in one line the file and the byte offset where it breaks.
+
+Files hold typed safeplan_interfaces messages (Step, Action, Intervention, PolicyInfo;
+see mcap_io). A file recorded in the old Float64MultiArray layout is refused with a
+one-line error naming it (OldLayoutError), and so is any message that does not decode or
+validate (non-finite values, cost outside [0, 1], another episode's or copy's message,
+step indices not increasing).
 """
 from __future__ import annotations
 
@@ -16,13 +22,10 @@ import yaml
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Message as McapMessage, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
-from mcap_ros2._dynamic import generate_dynamic
-
-from safeplan_shield.wire import unpack_step
 
 from .lockstep import episode_reset_seed, safe_default_action
-from .mcap_io import cdr_float_array, cdr_string
-from .overlay import Decision, EpisodeOverlay, decision_from_json
+from .mcap_io import DECODERS, REASON_NAMES, check_types
+from .overlay import Decision, EpisodeOverlay
 
 
 class RecordedMessage(NamedTuple):
@@ -54,11 +57,16 @@ def read_recording(path) -> Recording:
         for record in reader.iter_metadata():
             if record.name == "rosbag2":
                 metadata = yaml.safe_load(record.metadata.get("serialized_metadata", "")) or {}
+        summary = reader.get_summary()
         messages = [RecordedMessage(c.topic, s.name, m.log_time, bytes(m.data))
                     for s, c, m in reader.iter_messages(log_time_order=True)]
-        return Recording(path, metadata, messages, None)
     except Exception:
-        return _read_streaming(path, data)
+        recording = _read_streaming(path, data)
+    else:
+        recording = Recording(path, metadata, messages, None)
+        check_types(path, (s.name for s in summary.schemas.values()))
+    check_types(path, {m.type for m in recording.messages})
+    return recording
 
 
 def _read_streaming(path: Path, data: bytes) -> Recording:
@@ -100,8 +108,29 @@ def _take(record, schemas, channels, messages) -> None:
         messages.append(RecordedMessage(channel.topic, schemas[channel.schema_id].name, record.log_time, bytes(record.data)))
 
 
-def decoder(type_name: str, schema_text: str):
-    return generate_dynamic(type_name, schema_text)[type_name]
+def decoded(recording: Recording, message: RecordedMessage):
+    """The message's StepData / ActionData / InterventionData / PolicyInfoData; ValueError naming the file."""
+    try:
+        return DECODERS[message.type](message.cdr)
+    except (KeyError, ValueError) as error:
+        raise ValueError(f"{recording.path}: {message.topic} at {message.log_time_ns} ns: {error}") from None
+
+
+def _episode_checker(recording: Recording):
+    """check(value, what) -> value, refusing a message of another episode or copy than the file's first."""
+    custom = recording.metadata.get("custom_data") or {}
+    seen = {"episode": int(custom["episode"]) if str(custom.get("episode", "")).isdigit() else None,
+            "copy": int(custom["copy"]) if str(custom.get("copy", "")).isdigit() else None}
+
+    def check(value, what: str):
+        for key in ("episode", "copy"):
+            if seen[key] is None:
+                seen[key] = getattr(value, key)
+            elif getattr(value, key) != seen[key]:
+                raise ValueError(f"{recording.path}: {what} step {value.step} is for {key} {getattr(value, key)}, "
+                                 f"the file's is {seen[key]}")
+        return value
+    return check
 
 
 class Divergence(NamedTuple):
@@ -120,30 +149,46 @@ def _custom(recording: Recording, key: str) -> str:
 
 
 def episode_steps(recording: Recording, feature_dim: int):
-    """(step records by index, first executed action row by step index) of the episode."""
-    steps, executed = {}, {}
+    """(StepData by index, first executed action row by step index) of the episode; ValueError (one line,
+    naming the file) when a record is malformed, of another episode, or the step indices do not increase."""
+    steps, executed, check, last = {}, {}, _episode_checker(recording), -1
     for message in recording.messages:
         topic = message.topic.rsplit("/", 1)[-1]
         if topic == "step":
-            record = unpack_step(cdr_float_array(message.cdr), feature_dim)
-            steps.setdefault(record.step, record)
+            record = check(decoded(recording, message), "step")
+            if record.step <= last:
+                raise ValueError(f"{recording.path}: step records out of order (step {record.step} after {last})")
+            if record.feature.size != feature_dim:
+                raise ValueError(f"{recording.path}: step {record.step}: feature must have {feature_dim} values, "
+                                 f"got {record.feature.size}")
+            last = record.step
+            steps[record.step] = record
         elif topic == "executed_action":
-            values = cdr_float_array(message.cdr)
-            executed.setdefault(int(values[1]), np.array(values[2:]))
+            action = check(decoded(recording, message), "executed_action")
+            executed.setdefault(action.step, action.action)
     return steps, executed
 
 
+def validate(recording: Recording) -> int:
+    """Decode and check every message (see episode_steps); the number of step records. ValueError naming the file."""
+    check, last = _episode_checker(recording), -1
+    for message in recording.messages:
+        value = check(decoded(recording, message), message.topic.rsplit("/", 1)[-1])
+        if message.type.endswith("/Step"):
+            if value.step <= last:
+                raise ValueError(f"{recording.path}: step records out of order (step {value.step} after {last})")
+            last = value.step
+    return last + 1
+
+
 def episode_decisions(recording: Recording) -> dict[int, Decision]:
-    """The shield's decision (the recorded ``intervention`` JSON) by step index; the first one of a step wins."""
-    decisions = {}
+    """The shield's decision (the recorded Intervention) by step index; the first one of a step wins."""
+    decisions, check = {}, _episode_checker(recording)
     for message in recording.messages:
         if message.topic.rsplit("/", 1)[-1] == "intervention":
-            try:
-                decision = decision_from_json(cdr_string(message.cdr))
-            except (ValueError, UnicodeDecodeError):
-                decision = None
-            if decision is not None:
-                decisions.setdefault(decision.step, decision)
+            i = check(decoded(recording, message), "intervention")
+            decisions.setdefault(i.step, Decision(i.step, REASON_NAMES[i.reason], i.cluster, i.candidates,
+                                                  tuple(i.proposed.tolist()), tuple(i.executed.tolist())))
     return decisions
 
 
@@ -183,6 +228,10 @@ def resimulate(recording: Recording, on_frame=None, render_size: int | None = No
             on_frame(t, image, env)
 
         obs, info = env.reset(seed=episode_reset_seed(seed, episode))
+        for t, record in steps.items():
+            if record.obs.shape != obs.shape:
+                raise ValueError(f"{recording.path}: step {t}: observation must have {obs.size} values for {task}, "
+                                 f"got {record.obs.size}")
         max_obs = float(np.max(np.abs(obs - steps[0].obs)))
         max_reward = max_cost = 0.0
         defaults, t = 0, 0

@@ -1,14 +1,16 @@
 """ROS 2 sim node: thin glue over LockstepSim (no task logic lives here).
 
-Publishes ``step`` (std_msgs/Float64MultiArray, safeplan_shield wire layout), takes
-``executed_action`` (same layout as the shield's output), offers ``~/reset``
+Publishes ``step`` (safeplan_interfaces/StepBatch: one message per vectorised step, the K
+copies in copy order, stamped with the node's clock), takes ``executed_action``
+(ActionBatch: the K answers; LockstepSim decides whether it is a complete, valid answer),
+offers ``~/reset
 (std_srvs/Trigger) and reports safe-default actions on ``/diagnostics``. Episodes
 start once ``min_subscribers`` nodes subscribe to ``step``, a publisher of
 ``executed_action`` is matched to this node's subscription, every ``start_topics`` entry
 ``name=N`` has N subscribers (so a recorder is listening to every topic before the first
 step), and ``start_delay`` more
-seconds have passed for the endpoints to match; from then on a copy that gets no valid
-action within ``action_timeout`` seconds gets the task's safe default action.
+seconds have passed for the endpoints to match; from then on a batch that gets no valid
+answer within ``action_timeout`` seconds gets the task's safe default action in every copy.
 """
 from __future__ import annotations
 
@@ -18,12 +20,13 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
-from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 from safeplan_shield.node_main import run_node
 from safeplan_shield.node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
-from safeplan_shield.wire import QUEUE_DEPTH, pack_step, unpack_action
+from safeplan_interfaces.msg import ActionBatch, StepBatch
+
+from safeplan_shield.messages import QUEUE_DEPTH, action_batch_records, step_batch_message
 
 from .lockstep import LockstepSim
 
@@ -47,11 +50,11 @@ class SimNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.sim = LockstepSim(self.get_parameter("task").value, self.get_parameter("copies").value,
                                self.get_parameter("seed").value)
-        self._step_pub = self.create_publisher(Float64MultiArray, "step", QUEUE_DEPTH)
+        self._step_pub = self.create_publisher(StepBatch, "step", QUEUE_DEPTH)
         self._diagnostics = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_DEPTH)
-        self._action_sub = self.create_subscription(Float64MultiArray, "executed_action", self._on_action, QUEUE_DEPTH)
+        self._action_sub = self.create_subscription(ActionBatch, "executed_action", self._on_action, QUEUE_DEPTH)
         self.create_service(Trigger, "~/reset", self._on_reset)
-        self._published_at = [None] * self.sim.copies
+        self._published_at = None
         self._ready_since = None
         self.create_timer(0.005, self._tick)
         self.get_logger().info(f"sim ready: {self.get_parameter('task').value} x {self.sim.copies}")
@@ -74,36 +77,33 @@ class SimNode(Node):
         return True
 
     def _publish(self, records) -> None:
-        for record in records:
-            self._step_pub.publish(Float64MultiArray(data=pack_step(record).tolist()))
-            self._published_at[self.sim.copy_of(record.episode)] = time.monotonic()
+        self._step_pub.publish(step_batch_message(records, self.get_clock().now().to_msg()))
+        self._published_at = time.monotonic()
 
     def _tick(self) -> None:
-        if self.sim.current[0] is None:
+        if not self.sim.started:
             if self._ready_since is None and self._graph_ready():
                 self._ready_since = time.monotonic()
             if self._ready_since is not None and time.monotonic() - self._ready_since >= self.get_parameter("start_delay").value:
                 self._publish(self.sim.reset())
             return
-        timeout = self.get_parameter("action_timeout").value
-        for k, stamp in enumerate(self._published_at):
-            if stamp is not None and time.monotonic() - stamp > timeout:
-                self._publish(self.sim.apply_default(k))
-                self._report_default(k)
+        if time.monotonic() - self._published_at > self.get_parameter("action_timeout").value:
+            self._publish(self.sim.apply_default())
+            self._report_default()
 
-    def _report_default(self, k: int) -> None:
+    def _report_default(self) -> None:
         self._diagnostics.publish(diagnostic_array(
             self, f"{self.get_fully_qualified_name()}: safe default action", True,
-            f"no valid action for copy {k} in time; applied the safe default",
+            f"no valid action batch for the {self.sim.copies} copies in time; applied the safe default",
             {"defaults_applied": self.sim.defaults_applied, **{f"dropped_{c}": n for c, n in self.sim.dropped.items()}}))
 
-    def _on_action(self, msg: Float64MultiArray) -> None:
+    def _on_action(self, msg: ActionBatch) -> None:
         try:
-            record = unpack_action(msg.data, self.sim.action_dim)
+            actions = action_batch_records(msg, self.sim.action_dim, self.sim.copies)
         except ValueError:
             self.sim.dropped["malformed"] += 1
             return
-        records = self.sim.apply(record)
+        records = self.sim.apply(actions)  # None: dropped, counted by cause there
         if records is not None:
             self._publish(records)
 
