@@ -77,7 +77,7 @@ def plan_graph(task: str, algo: str, steps: int, seed: int, out: Path, robots: i
         raise ValueError(f"need --robots >= 1, --copies >= 1 and --steps >= 1; got {robots}, {copies}, {steps}")
     import safeplan_sim
     env = safeplan_sim.make_task(task).unwrapped
-    feature_dim, space = env.feature_size, env.action_space
+    feature_dim, space, (feature_low, feature_high) = env.feature_size, env.action_space, env.feature_bounds
     env.close()
     shielded = ALGOS[algo].shield
     folders = [str(out / f"robot{i}" / "episodes") for i in range(robots)]
@@ -90,7 +90,8 @@ def plan_graph(task: str, algo: str, steps: int, seed: int, out: Path, robots: i
         nodes.append(NodeProcess(f"robot{i}/recorder_node", "safeplan_sim", "recorder_node", ns,
                                  {"folder": folders[i], "task": task, "seed": sim_seed, "copies": copies}))
         if shielded:
-            shield = {"feature_dim": feature_dim, "copies": copies, "buffer_path": str(out / f"robot{i}" / "shield_buffer.npz")}
+            shield = {"feature_dim": feature_dim, "copies": copies, "buffer_path": str(out / f"robot{i}" / "shield_buffer.npz"),
+                      "feature_low": float(feature_low), "feature_high": float(feature_high)}  # the task's declared b(s) range
             if hasattr(space, "n"):
                 shield.update(action_kind="discrete", n_actions=int(space.n))
             else:

@@ -31,6 +31,8 @@ from .shield import CONFIG_LIMITS, SafetyShield, ShieldConfig
 
 _DEFAULTS = ShieldConfig()
 _HELP = {f.name: f.name.replace("_", " ") for f in fields(ShieldConfig)}
+_HELP.update(feature_low="b_t entries below this are refused (steps, fleet tuples, saved buffers): the task's declared range",
+             feature_high="b_t entries above this are refused (navigation 1.0, manipulation 10.0, egg 10 x force_limit)")
 _HELP.update(danger_threshold="c_hat: the state is dangerous when cost >= this (0, 1]",
              cluster_rule="k-means cluster count rule: sqrt, pow_1_10, cbrt, pow_8_10, brute_force",
              action_match="continuous 'a_t in A': grid (equal buckets, paper) or distance (within match_tolerance)",
@@ -43,7 +45,8 @@ _OPEN_ENDS = {"danger_threshold": "(0, 1]: 0 is refused", "match_tolerance": "(0
               "release_prob": "[0, 1): 1 is refused"}
 # Parameters fixed at start-up: they shape the buffer itself (rank_horizon: what a stored score means).
 _STRUCTURAL = ("feature_dim", "action_kind", "n_actions", "action_low", "action_high", "action_bins", "cluster_rule",
-               "refit_rows", "refresh_rows", "max_iter", "seed", "rank_horizon", "buffer_path", "copies", "fleet_topic")
+               "refit_rows", "refresh_rows", "max_iter", "seed", "rank_horizon",
+               "feature_low", "feature_high", "buffer_path", "copies", "fleet_topic")
 
 
 class ShieldNode(Node):
