@@ -116,10 +116,17 @@ def graph_run(copies: int, seconds: float, warmup: float, task: str, soak_steps:
     files, bad = finished_episode_files([out / "robot0" / "episodes"]), []
     defaults, cut_at_shutdown = 0, 0
     if files:  # every file complete and contiguous; the episode running at shutdown may lack its final step
-        ids = sorted(int(p.stem.split("_")[1]) for p in files)
-        if ids != list(range(ids[-1] + 1)):
-            bad.append(f"episode ids are not contiguous: {len(ids)} files up to {ids[-1]}")
-        running_at_stop = set(sorted(files, key=lambda p: int(p.stem.split("_")[1]))[-copies:])  # each copy's last
+        by_copy = {}  # copy k runs episodes k, k + K, k + 2K, ...: each copy's ids must be contiguous in that series
+        for p in files:
+            episode = int(p.stem.split("_")[1])
+            by_copy.setdefault(episode % copies, []).append((episode, p))
+        running_at_stop = set()
+        for k, entries in sorted(by_copy.items()):
+            entries.sort()
+            ids = [e for e, _ in entries]
+            if ids != list(range(k, ids[-1] + 1, copies)):
+                bad.append(f"copy {k}: episode ids are not contiguous: {len(ids)} files up to {ids[-1]}")
+            running_at_stop.add(entries[-1][1])  # each copy's last episode may be cut at shutdown
         for path in files:
             try:
                 defaults += load_episode(path, learner.feature_dim, learner.default_action).defaults
