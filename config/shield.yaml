@@ -29,3 +29,7 @@
     fleet_topic: ""           # e.g. /fleet/recoveries to share recoveries with other shields ("" = off)
     diagnostics_period: 1.0   # seconds between /diagnostics reports (0 = off)
     hardware_id: ""           # "" = the node's namespace (robot0), or "safeplan" at the root
+    max_abs_reward: 1000.0    # step rewards and fleet scores with |r| above this are refused, > 0
+    fleet_rate_limit: 200.0   # fleet tuples/s accepted from one source (token bucket), > 0
+    fleet_burst: 400          # fleet tuples one source may send at once
+    fleet_allowed_sources: [-1]  # fleet source ids accepted; [-1] = any (a ROS integer array cannot be empty)

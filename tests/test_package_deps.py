@@ -34,6 +34,8 @@ MODULE_KEYS = {
     "gymnasium_robotics": "python3-gymnasium-robotics-pip",
     "mcap": "mcap-ros2-support",  # PyPI mcap comes with mcap-ros2-support
     "mcap_ros2": "mcap-ros2-support",
+    "lz4": "mcap-ros2-support",  # mcap's chunk compressions, read directly by mcap_io's checked reader
+    "zstandard": "mcap-ros2-support",
 }
 # Imported only on an opt-in path, so not a dependency of the package.
 OPTIONAL = {"ray": "safeplan experiment --backend ray (requirements-ray.txt)"}

@@ -27,9 +27,10 @@ def new_session():
     return ShieldSession(SafetyShield(2, DiscreteActions(3)))
 
 
-def drops(malformed_step=0, malformed_action=0, stale_action=0, duplicate_action=0, rejected_fleet=0):
+def drops(malformed_step=0, malformed_action=0, stale_action=0, duplicate_action=0, rejected_fleet=0, **trust):
     return {"malformed_step": malformed_step, "malformed_action": malformed_action, "stale_action": stale_action,
-            "duplicate_action": duplicate_action, "rejected_fleet": rejected_fleet}
+            "duplicate_action": duplicate_action, "rejected_fleet": rejected_fleet,
+            **{cause: trust.pop(cause, 0) for cause in DROP_CAUSES[5:]}, **trust}
 
 
 def test_a_recovery_is_stored_with_the_next_steps_reward():
@@ -207,7 +208,8 @@ def test_raw_inputs_are_counted_by_cause_and_reported():
                                 "stale_action 1, duplicate_action 1, rejected_fleet 1)")
     assert counts == {"decisions": 1, "interventions": 0, "released": 0, "buffer_size": 2, "episodes": 1,
                       "held_actions": 1, "batches_answered": 0, "fleet_received": 1, "dropped_malformed_step": 2, "dropped_malformed_action": 3,
-                      "dropped_stale_action": 1, "dropped_duplicate_action": 1, "dropped_rejected_fleet": 1}
+                      "dropped_stale_action": 1, "dropped_duplicate_action": 1, "dropped_rejected_fleet": 1,
+                      **{f"dropped_{cause}": 0 for cause in DROP_CAUSES[5:]}}
     assert session.report()[:2] == (False, "ok")  # nothing new since
     session.on_step_data(step_message(step(1, 0, cost=0.1)))
     assert session.take_early_action() is None  # the held (0, 5) belongs to an episode that is over: stale

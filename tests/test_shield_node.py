@@ -113,8 +113,8 @@ def test_malformed_and_stale_actions_never_reach_the_output(ros_context):
         harness.send_action([0, 0, 1])
         harness.spin_until(lambda: harness.executed)
         assert harness.executed == [[0.0, 0.0, 1.0]]
-        assert harness.shield.session.dropped == {"malformed_step": 0, "malformed_action": 4, "stale_action": 0,
-                                                  "duplicate_action": 0, "rejected_fleet": 0}
+        assert harness.shield.session.dropped == {**dict.fromkeys(harness.shield.session.dropped, 0),
+                                                  "malformed_action": 4}
         assert set(harness.shield.session.early) == {(0, 3)}  # a future step's action is held, never applied
     finally:
         harness.close()
@@ -367,7 +367,9 @@ def test_diagnostics_count_every_dropped_input_by_cause(ros_context):
     assert counts[final] == {"decisions": "1", "interventions": "0", "released": "0", "buffer_size": "1", "episodes": "0",
                              "held_actions": "0", "batches_answered": "1", "fleet_received": "0", "dropped_malformed_step": "1",
                              "dropped_malformed_action": "2", "dropped_stale_action": "1", "dropped_duplicate_action": "1",
-                             "dropped_rejected_fleet": "1"}
+                             "dropped_rejected_fleet": "1", "dropped_replayed_step": "0", "dropped_out_of_order_step": "0",
+                             "dropped_step_out_of_bounds": "0", "dropped_fleet_out_of_bounds": "0",
+                             "dropped_fleet_rate_limited": "0", "dropped_fleet_not_allowed": "0"}
     status = reports[final].status[0]
     assert (status.name, status.hardware_id, status.level) == ("/robot0/shield_node: shield", "robot0", DiagnosticStatus.WARN)
     assert status.message.endswith("(in all: malformed_step 1, malformed_action 2, stale_action 1, duplicate_action 1, "

@@ -1,4 +1,5 @@
 """The sim node over rclpy, in-process (DDS on localhost, per-run domain: see conftest)."""
+import math
 import time
 
 import pytest
@@ -88,11 +89,14 @@ def test_bad_action_timeout_is_rejected_and_the_old_value_kept(graph):
     context, add, _ = graph
     node = add(sim(context, task="goal_nav"))
     result = node.set_parameters([Parameter("action_timeout", value=-1.0)])[0]
-    assert not result.successful and "Parameter action_timeout out of range Min: 0.0, Max: inf" in result.reason
+    assert not result.successful and "Parameter action_timeout out of range Min: 0.0, Max: 60.0" in result.reason
     assert node.get_parameter("action_timeout").value == 0.5
+    for value in (math.inf, 1e300, 60.5):  # no safe default would ever come
+        assert not node.set_parameters([Parameter("action_timeout", value=value)])[0].successful
+    assert node.set_parameters([Parameter("action_timeout", value=60.0)])[0].successful
     assert not node.set_parameters([Parameter("task", value="pen")])[0].successful  # read-only
-    result = node.set_parameters([Parameter("action_timeout", value=0.0)])[0]  # the open end of [0, inf]
-    assert not result.successful and "action_timeout must be a float > 0" in result.reason
+    result = node.set_parameters([Parameter("action_timeout", value=0.0)])[0]  # the open end of [0, 60]
+    assert not result.successful and "action_timeout must be a finite float in (0, 60] seconds" in result.reason
 
 
 def test_sim_descriptors_carry_their_ranges_and_bad_start_up_values_stop_it(graph):
@@ -102,9 +106,11 @@ def test_sim_descriptors_carry_their_ranges_and_bad_start_up_values_stop_it(grap
     ranges = {name: [(r.from_value, r.to_value) for r in (d.integer_range or d.floating_point_range)]
               for name, d in zip(node._parameters, node.describe_parameters(list(node._parameters)))}
     assert ranges["copies"] == [(1, 2**63 - 1)] and ranges["min_subscribers"] == [(0, 2**63 - 1)]
-    assert ranges["start_delay"] == [(0.0, math.inf)] and ranges["action_timeout"] == [(0.0, math.inf)]
-    assert ranges["seed"] == [] and node.describe_parameter("action_timeout").additional_constraints == "> 0: 0 is refused"
-    for name, value, message in (("action_timeout", 0.0, "action_timeout must be a float > 0"),
+    assert ranges["start_delay"] == [(0.0, 3600.0)] and ranges["action_timeout"] == [(0.0, 60.0)]
+    assert ranges["seed"] == [] and node.describe_parameter("action_timeout").additional_constraints == "(0, 60]: 0 is refused"
+    for name, value, message in (("action_timeout", 0.0, "action_timeout must be a finite float in"),
+                                 ("action_timeout", math.inf, "Parameter action_timeout out of range"),
+                                 ("action_timeout", 1e300, "Parameter action_timeout out of range"),
                                  ("copies", 0, "Parameter copies out of range")):
         with pytest.raises(ValueError, match=message):
             sim(context, task="goal_nav", **{name: value})

@@ -52,8 +52,9 @@ class RolloutLearner:
 
     def load_files(self, paths, warn=None) -> tuple[list[EpisodeRollout], list[Path]]:
         """(episodes, skipped files) of recorded episode files with this task's sizes; each skipped file
-        (an old-layout or invalid recording) gets one ``warn(line)`` naming it."""
-        return load_episodes(paths, self.feature_dim, self.default_action, self.obs_dim, warn)
+        (corrupt, truncated, incomplete, old-layout or invalid, actions outside the action space) gets one
+        ``warn(line)`` naming it."""
+        return load_episodes(paths, self.feature_dim, self.default_action, self.obs_dim, warn, self.action_space)
 
     def update(self, episodes: list[EpisodeRollout]) -> dict:
         """One epoch from whole episodes: GAE (bootstrapping truncated ends), then the backbone's update."""

@@ -1,8 +1,9 @@
 """ROS 2 learner node: thin glue over RolloutLearner.
 
 Polls ``episode_folders`` for finished episode MCAP files (the recorder renames each on
-close; a file that is not a valid typed episode, one recorded in the old
-Float64MultiArray layout included, is skipped with a one-line warning naming it), and
+close; a file that is not a valid complete typed episode -- corrupt (any CRC), truncated,
+incomplete (``*.incomplete.mcap``), unreadable, or recorded in the old Float64MultiArray
+layout -- is skipped with one warning line naming it and counted; no file stops the node), and
 when an epoch's worth of steps is in, updates, writes
 ``<out>/checkpoints/epoch_NNNN.pt`` and ``<out>/checkpoint.pt``, appends a row to
 ``<out>/metrics.csv`` and announces the checkpoint path on ``checkpoint_announce``
@@ -56,7 +57,7 @@ class LearnerNode(Node):
         self.learner = RolloutLearner(value("task"), run, value("seed"), self.out)
         self.folders = [Path(f) for f in value("episode_folders")]
         self.seen: set[Path] = set()
-        self.pending, self.rows, self.rejected = [], [], 0
+        self.pending, self.rows, self.rejected, self.failed_updates = [], [], 0, 0
         self.recorded = {"steps": 0, "failures": 0, "interventions": 0}  # every ingested episode, trained on or not
         self.latest = self.learner.save()  # epoch 0: the weights every policy node starts from
         self._announce = self.create_publisher(String, "checkpoint_announce", ANNOUNCE_QOS)
@@ -82,7 +83,16 @@ class LearnerNode(Node):
                 self.recorded[key] += int(value)
         epoch = take_epoch(self.pending, self.learner.run.train.steps_per_epoch)
         if epoch is not None:
-            self.rows.append(self.learner.update(epoch))
+            try:
+                row = self.learner.update(epoch)
+            except Exception as error:  # noqa: BLE001 - data that passed validation yet breaks the update
+                self.failed_updates += 1
+                names = ", ".join(e.path.name for e in epoch[:3]) + (" ..." if len(epoch) > 3 else "")
+                self.get_logger().error(f"update from {len(epoch)} episodes ({names}) failed, episodes dropped: "
+                                        f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}")
+                self._write_progress()
+                return
+            self.rows.append(row)
             write_metrics(self.out / METRICS_FILE, self.rows, LEARNER_METRICS)
             self.latest = self.learner.save()
             self._announce.publish(String(data=str(self.latest)))
@@ -102,6 +112,7 @@ class LearnerNode(Node):
         progress = {"recorded_steps": self.recorded["steps"], "recorded_failures": self.recorded["failures"],
                     "recorded_interventions": self.recorded["interventions"], "trained_steps": self.learner.env_steps,
                     "epochs": self.learner.epoch, "episodes": len(self.seen) - self.rejected, "rejected_files": self.rejected,
+                    "failed_updates": self.failed_updates,
                     "cumulative_failures": self.learner.cumulative_failures,
                     "interventions": sum(r["interventions"] for r in self.rows), "return_mean": last.get("return_mean"),
                     "checkpoint": str(self.latest)}

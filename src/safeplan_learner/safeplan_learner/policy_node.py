@@ -6,12 +6,17 @@ steps[k]) and one ``policy_info`` (PolicyInfoBatch: log-prob, V, V_c and the pol
 version per copy, what training needs; the version is the checkpoint's epoch, so a learner
 can tell which policy acted). A final record's entry is answered too (the batch must be
 complete; the sim does not apply it). A malformed batch (wrong order, wrong sizes,
-non-finite values) is counted in ``malformed`` and never answered. A std_msgs/String on
+non-finite values) is counted in ``malformed`` and never answered; so is a batch whose
+records do not follow their copy's last one (``safeplan_shield.step_order.StepOrder``: a
+re-sent step, ``replayed_step``, or an older / skipped-ahead one, ``out_of_order_step``),
+counted by cause in ``dropped``. A std_msgs/String on
 ``checkpoint_announce`` naming a checkpoint file hot-reloads the weights.
 """
 from __future__ import annotations
 
 import sys
+
+import numpy as np
 
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -20,6 +25,7 @@ from std_msgs.msg import String
 
 from safeplan_shield.node_main import run_node
 from safeplan_shield.node_util import declare
+from safeplan_shield.step_order import ORDER_CAUSES, StepOrder
 from safeplan_shield.messages import (QUEUE_DEPTH, ActionRecord, PolicyInfoRecord, action_batch_message,
                                       policy_info_batch_message, step_batch_records)
 
@@ -27,6 +33,16 @@ from .policy_runner import PolicyRunner
 
 # The learner's announce QoS: reliable, transient local, depth 1 (a late joiner gets the latest).
 ANNOUNCE_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+# Observations and features with entries beyond this are refused (huge finite inputs overflow the
+# networks into NaN), and an answer with a non-finite log-prob or value is never published.
+MAX_ABS_INPUT = 1e6
+DROP_CAUSES = (*ORDER_CAUSES, "out_of_bounds", "non_finite_output", "wrong_copies")
+
+
+class OrderError(ValueError):
+    """A step batch out of order (its cause, counted in ``PolicyNode.dropped``)."""
 
 
 class PolicyNode(Node):
@@ -43,6 +59,8 @@ class PolicyNode(Node):
         self.create_subscription(StepBatch, "step", self._on_step, QUEUE_DEPTH)
         self.create_subscription(String, "checkpoint_announce", self._on_checkpoint, ANNOUNCE_QOS)
         self.malformed = 0
+        self.order = StepOrder()  # episode ids only increase per copy (the policy does not know K)
+        self.dropped = dict.fromkeys(DROP_CAUSES, 0)
         self.get_logger().info(f"policy ready for {self.get_parameter('task').value}")
 
     def answer(self, msg: StepBatch) -> tuple[list[ActionRecord], list[PolicyInfoRecord]]:
@@ -50,7 +68,20 @@ class PolicyNode(Node):
         records = step_batch_records(msg, self.runner.feature_dim, obs_dim=self.runner.obs_dim)
         if not records:
             raise ValueError("step batch holds no copies")
+        cause = self.order.check(records)
+        if self.order.last and len(records) != len(self.order.last):
+            cause = "wrong_copies"  # K is fixed by the first batch answered (the sim's copies)
+        elif any(np.abs(r.obs).max(initial=0.0) > MAX_ABS_INPUT or np.abs(r.feature).max(initial=0.0) > MAX_ABS_INPUT
+               for r in records):
+            cause = "out_of_bounds"
+        if cause is not None:
+            self.dropped[cause] += 1
+            raise OrderError(cause)
+        self.order.accept(records)
         actions, logp, v, vc = self.runner.act_batch([r.obs for r in records])
+        if not all(np.isfinite(np.asarray(x, dtype=np.float64)).all() for x in (actions, logp, v, vc)):
+            self.dropped["non_finite_output"] += 1
+            raise OrderError("non_finite_output")
         version = self.runner.version
         return ([ActionRecord(r.episode, r.step, a, r.copy) for r, a in zip(records, actions)],
                 [PolicyInfoRecord(r.episode, r.step, float(lp), float(vv), float(c), version, r.copy)
@@ -59,6 +90,9 @@ class PolicyNode(Node):
     def _on_step(self, msg: StepBatch) -> None:
         try:
             actions, infos = self.answer(msg)
+        except OrderError as error:
+            self.get_logger().warning(f"dropped step batch: {error}", throttle_duration_sec=5.0)
+            return
         except ValueError as error:
             self.malformed += 1
             self.get_logger().warning(f"dropped step batch: {error}", throttle_duration_sec=5.0)

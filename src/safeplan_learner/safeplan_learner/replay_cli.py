@@ -8,7 +8,8 @@ the recorded CDR bytes unchanged, as ``ros2 bag play`` would), at the recorded r
 fast as possible with --fast;
 --publish republishes as well when --verify / --video is given. Remap topics with
 ``--ros-args -r /robot0/step:=/step``. A truncated file (a recorder killed mid-write)
-replays up to its last complete chunk, with a one-line warning naming where it breaks.
+replays up to its last CRC-checked chunk, with a one-line warning naming where it breaks;
+a finished file that fails any CRC or consistency check is refused (exit 2), never read in part.
 A file recorded in the old Float64MultiArray layout (before safeplan_interfaces), or one
 whose records do not validate, is refused with a one-line error naming it (exit 2).
 The video shows the shield's decisions: the robot coloured by the recorded intervention
@@ -108,5 +109,9 @@ def main(argv=None) -> int:
             print(f"replayed {count} messages on {len({m.topic for m in recording.messages})} topics in {seconds:.2f} s")
     except (ValueError, RuntimeError) as error:
         print(f"safeplan replay: {str(error).splitlines()[0]}", file=sys.stderr)
+        return 2
+    except Exception as error:  # noqa: BLE001 - one line naming the file, never a traceback
+        text = str(error).strip().splitlines()[0] if str(error).strip() else ""
+        print(f"safeplan replay: {args.file}: {type(error).__name__}: {text}", file=sys.stderr)
         return 2
     return code

@@ -6,9 +6,18 @@ a_0..a_{T-1}, and, when recorded, its Interventions and PolicyInfo (log-prob, V,
 policy version). A step with no executed action got the sim's safe default, which is what
 ran. Everything read is validated (mcap_io's decoders: finite, cost in [0, 1], known
 reasons; here: one episode and copy per file, step indices increasing and contiguous,
-the task's sizes) with a one-line ValueError naming the file; a file recorded in the old
+the task's sizes, the run's episode scheme, actions inside the action space, magnitudes up
+to MAX_MAGNITUDE) with a one-line ValueError naming the file; a file recorded in the old
 Float64MultiArray layout raises OldLayoutError (a ValueError), so callers that skip bad
-files skip it too.
+files skip it too. Every CRC of the file is checked first (mcap_io.read_file), so a
+damaged file is refused, never read as different data.
+
+Incomplete recordings are never trained on: a file the recorder closed without its final
+step (``episode_*.incomplete.mcap``, custom_data ``incomplete``: idle timeout) or a killed
+recording (no MCAP end; ``.mcap.tmp`` while the recorder runs, renamed
+``episode_*.incomplete.mcap`` at its next start) is skipped with a one-line warning naming
+it; ``safeplan replay`` still reads what it holds. ``load_episodes`` never raises for a
+file: whatever goes wrong with one (unreadable, corrupt, invalid) is one warning line.
 """
 from __future__ import annotations
 
@@ -17,9 +26,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from safeplan_sim.mcap_io import REASON_NAMES, read_episode
+from safeplan_sim.mcap_io import INCOMPLETE, REASON_NAMES, read_episode
 
 REPLACED = REASON_NAMES.index("replaced")
+MAX_MAGNITUDE = 1e6  # |observation|, |reward| and |action| above this are refused (finite, but no task makes them)
 
 
 class EpisodeRollout(NamedTuple):
@@ -42,16 +52,39 @@ class EpisodeRollout(NamedTuple):
         return int(self.rewards.shape[0])
 
 
-def load_episode(path, feature_dim: int, default_action: np.ndarray, obs_dim: int | None = None) -> EpisodeRollout:
-    """Parse one finished episode file; ValueError (one line, naming the file) when it is not one."""
+def _check_action(path: Path, step: int, action: np.ndarray, action_space) -> None:
+    n = getattr(action_space, "n", None)
+    if n is not None:
+        if not (action.size == 1 and float(action[0]).is_integer() and 0 <= action[0] < int(n)):
+            raise ValueError(f"{path}: executed_action step {step}: {action.tolist()} is not one of the {int(n)} "
+                             "discrete actions")
+    elif np.max(np.abs(action), initial=0.0) > MAX_MAGNITUDE:
+        raise ValueError(f"{path}: executed_action step {step}: magnitude above {MAX_MAGNITUDE:g}")
+
+
+def load_episode(path, feature_dim: int, default_action: np.ndarray, obs_dim: int | None = None,
+                 action_space=None) -> EpisodeRollout:
+    """Parse one complete episode file; ValueError (one line, naming the file) when it is not one.
+    ``action_space`` (the task's): executed actions outside it are refused (discrete: an integer index)."""
     path = Path(path)
     default_action = np.atleast_1d(np.asarray(default_action, dtype=np.float64))
-    _, messages = read_episode(path)
+    metadata, messages = read_episode(path)
+    custom = metadata.get("custom_data") or {}
+    if custom.get(INCOMPLETE):
+        raise ValueError(f"{path}: incomplete recording ({custom[INCOMPLETE]}); not trained on")
+    copies = int(custom["copies"]) if str(custom.get("copies", "")).isdigit() else 0
     steps, executed, versions, interventions, owner, last = {}, {}, {}, 0, None, -1
     for message in messages:
         value = message.data
         if owner is None:
             owner = (value.episode, value.copy)
+            for key in ("episode", "copy"):
+                if str(custom.get(key, "")).isdigit() and int(custom[key]) != getattr(value, key):
+                    raise ValueError(f"{path}: {message.topic} is for {key} {getattr(value, key)}, the file's "
+                                     f"metadata says {custom[key]}")
+            if copies and (value.copy >= copies or value.episode % copies != value.copy):
+                raise ValueError(f"{path}: episode {value.episode} of copy {value.copy} does not fit the run's "
+                                 f"{copies} copies (copy k runs episodes k, k+K, ...)")
         elif (value.episode, value.copy) != owner:
             raise ValueError(f"{path}: {message.topic} step {value.step} is for episode {value.episode} copy "
                              f"{value.copy}, the file's is episode {owner[0]} copy {owner[1]}")
@@ -62,12 +95,16 @@ def load_episode(path, feature_dim: int, default_action: np.ndarray, obs_dim: in
             if value.feature.size != feature_dim or (obs_dim is not None and value.obs.size != obs_dim):
                 raise ValueError(f"{path}: step {value.step}: feature / observation have {value.feature.size} / "
                                  f"{value.obs.size} values, expected {feature_dim} / {obs_dim or 'any'}")
+            if abs(value.reward) > MAX_MAGNITUDE or np.max(np.abs(value.obs), initial=0.0) > MAX_MAGNITUDE:
+                raise ValueError(f"{path}: step {value.step}: reward or observation magnitude above {MAX_MAGNITUDE:g}")
             last = value.step
             steps[value.step] = value
         elif topic == "executed_action":
             if value.action.size != default_action.size:
                 raise ValueError(f"{path}: executed_action step {value.step}: {value.action.size} values, "
                                  f"expected {default_action.size}")
+            if action_space is not None:
+                _check_action(path, value.step, value.action, action_space)
             executed.setdefault(value.step, value.action)
         elif topic == "policy_info":
             versions.setdefault(value.step, value.version)
@@ -97,20 +134,27 @@ def load_episode(path, feature_dim: int, default_action: np.ndarray, obs_dim: in
 
 
 def finished_episode_files(folders) -> list[Path]:
-    """Every finished ``episode_*.mcap`` under the folders (the recorder renames on close)."""
+    """Every finished ``episode_*.mcap`` under the folders (the recorder renames on close; the
+    ``episode_*_incomplete.mcap`` ones are listed too, so each is skipped with its warning)."""
     return sorted(p for folder in folders for p in Path(folder).glob("episode_*.mcap"))
 
 
 def load_episodes(paths, feature_dim: int, default_action: np.ndarray, obs_dim: int | None = None,
-                  warn=None) -> tuple[list[EpisodeRollout], list[Path]]:
-    """(episodes, skipped files): a file that is not a valid episode (an old-layout recording included)
-    is skipped with one ``warn(line)`` naming it, never an exception."""
+                  warn=None, action_space=None) -> tuple[list[EpisodeRollout], list[Path]]:
+    """(episodes, skipped files): a file that is not a valid complete episode (corrupt, truncated,
+    incomplete, an old-layout recording, unreadable) is skipped with one ``warn(line)`` naming it,
+    never an exception."""
     episodes, skipped = [], []
     for path in paths:
         try:
-            episodes.append(load_episode(path, feature_dim, default_action, obs_dim))
-        except ValueError as error:
+            episodes.append(load_episode(path, feature_dim, default_action, obs_dim, action_space))
+        except Exception as error:  # noqa: BLE001 - no file may stop the learner
             skipped.append(Path(path))
+            line = str(error).strip().splitlines()[0] if str(error).strip() else ""
+            if not isinstance(error, ValueError):
+                line = f"{type(error).__name__}: {line}" if line else type(error).__name__
+            if not line.startswith(str(path)):
+                line = f"{path}: {line}"
             if warn is not None:
-                warn(f"skipped episode file: {str(error).splitlines()[0]}")
+                warn(f"skipped episode file: {line}")
     return episodes, skipped

@@ -91,6 +91,14 @@ def _finite(value: float, field: str) -> float:
     return value
 
 
+def _flag(value, field: str) -> bool:
+    """A typed bool field: True or False after deserialisation; a Python-built message (rclpy does
+    not check field types unless asked) may hold anything, which is refused rather than cast."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{field} must be a bool, got {value!r}")
+    return bool(value)
+
+
 def _in_copy_order(items: Sequence, kind: str, copies: int | None) -> None:
     if copies is not None and len(items) != copies:
         raise ValueError(f"{kind} batch must hold {copies} copies, got {len(items)}")
@@ -111,8 +119,8 @@ def step_record(msg: Step, feature_dim: int, obs_dim: int | None = None) -> Step
     cost = _finite(msg.cost, "cost")
     if not 0.0 <= cost <= 1.0:
         raise ValueError(f"cost must be in [0, 1], got {cost}")
-    return StepRecord(msg.episode, msg.step, _finite(msg.reward, "reward"), cost, bool(msg.terminated),
-                      bool(msg.truncated), _vector(msg.feature, "feature", feature_dim),
+    return StepRecord(msg.episode, msg.step, _finite(msg.reward, "reward"), cost, _flag(msg.terminated, "terminated"),
+                      _flag(msg.truncated, "truncated"), _vector(msg.feature, "feature", feature_dim),
                       _vector(msg.observation, "observation", obs_dim), msg.copy)
 
 

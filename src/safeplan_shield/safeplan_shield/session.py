@@ -20,6 +20,21 @@ refused whole (``malformed_action``, counted once), before any copy is decided.
 
 Every input that is dropped is counted by cause (``dropped``, keys ``DROP_CAUSES``);
 ``report()`` sums up the counts the node publishes on /diagnostics.
+
+Trust (issue: no single message may take the graph down, poison D, or be answered when
+invalid). On the data entry points (``on_step_batch``, ``on_step_data``, ``on_fleet_data``):
+
+* a step record must follow its copy's last one (``step_order.StepOrder`` with the sim's
+  episode scheme, stride K): a re-sent step is ``replayed_step``, an older one or one that
+  skips ahead ``out_of_order_step``; b_t outside the shield's [feature_low, feature_high]
+  or |r_{t-1}| > ``max_abs_reward`` is ``step_out_of_bounds``. One bad entry refuses the
+  whole batch, counted once, before any copy takes it; a refused batch is never answered.
+* a fleet tuple: malformed (wrong sizes, non-finite) is ``rejected_fleet``; a source outside
+  ``fleet_allowed_sources`` (when not empty) ``fleet_not_allowed``; more than
+  ``fleet_burst`` tuples at once or ``fleet_rate_limit`` per second from one source
+  (token bucket, times passed in) ``fleet_rate_limited``; b_t outside the feature bounds,
+  an action outside the action space or |r| > ``max_abs_reward`` ``fleet_out_of_bounds``.
+  None of them reaches D.
 """
 from __future__ import annotations
 
@@ -27,14 +42,32 @@ from typing import NamedTuple
 
 import numpy as np
 
+import time
+
+from .buffer import finite_feature
 from .messages import (ActionRecord, StepRecord, action_batch_records, action_record, recovery_record,
                        step_batch_records, step_record)
 from .shield import SafetyShield, ShieldDecision
+from .step_order import StepOrder, TokenBucket
 
 # Why an input was dropped: a step or action vector that does not unpack (or a NaN / out-of-space
 # action), an action for an older or finished step (or pushed out of the early-action hold), a
 # second action for one step, and a fleet recovery that does not fit this shield's D.
-DROP_CAUSES = ("malformed_step", "malformed_action", "stale_action", "duplicate_action", "rejected_fleet")
+# Then the trust checks: a step re-sent or out of order, a step with b_t or r_{t-1} out of bounds, and a
+# fleet tuple out of bounds, over its source's rate, or from a source not on the allowlist.
+DROP_CAUSES = ("malformed_step", "malformed_action", "stale_action", "duplicate_action", "rejected_fleet",
+               "replayed_step", "out_of_order_step", "step_out_of_bounds", "fleet_out_of_bounds",
+               "fleet_rate_limited", "fleet_not_allowed")
+MAX_FLEET_SOURCES = 1024  # rate-limit buckets kept; the least recently seen source is forgotten beyond this
+
+
+class DroppedInput(ValueError):
+    """An input refused by a trust check; ``cause`` is its DROP_CAUSES entry."""
+
+    def __init__(self, cause: str, message: str):
+        super().__init__(f"{cause}: {message}")
+        self.cause = cause
+
 
 
 class Executed(NamedTuple):
@@ -67,9 +100,14 @@ class ShieldSession:
 
     MAX_EARLY_PER_STREAM = 16
 
-    def __init__(self, shield: SafetyShield, copies: int = 1, defer_rebuild: bool = False):
+    def __init__(self, shield: SafetyShield, copies: int = 1, defer_rebuild: bool = False,
+                 max_abs_reward: float = 1e3, fleet_rate_limit: float = 200.0, fleet_burst: int = 400,
+                 fleet_allowed_sources=()):
         if copies < 1:
             raise ValueError(f"copies must be >= 1, got {copies}")
+        self.configure_trust(max_abs_reward, fleet_rate_limit, fleet_burst, fleet_allowed_sources)
+        self.order = StepOrder(episode_stride=int(copies))  # the sim's scheme: copy k runs k, k + K, ...
+        self._buckets: dict[int, TokenBucket] = {}
         self.shield, self.copies = shield, int(copies)
         self.streams = [_Stream() for _ in range(self.copies)]
         self.episodes_finished = 0
@@ -85,6 +123,45 @@ class ShieldSession:
         # With K copies, episodes tend to end together; deferring lets the node rebuild once for
         # all of them (``rebuild_if_pending``) instead of K times back to back while actions wait.
         self.defer_rebuild, self.rebuild_pending, self.rebuilds = bool(defer_rebuild), False, 0
+
+    def configure_trust(self, max_abs_reward: float, fleet_rate_limit: float, fleet_burst: int,
+                        fleet_allowed_sources=()) -> None:
+        """Validate and set the trust bounds (ValueError naming the bad one; nothing changes then)."""
+        values = (float(max_abs_reward), float(fleet_rate_limit), float(fleet_burst))
+        if not all(np.isfinite(values)) or min(values) <= 0 or values[2] < 1:
+            raise ValueError("max_abs_reward and fleet_rate_limit must be finite and > 0 and fleet_burst >= 1, got "
+                             f"{max_abs_reward!r}, {fleet_rate_limit!r}, {fleet_burst!r}")
+        allowed = frozenset(int(s) for s in fleet_allowed_sources)
+        if any(s < 0 for s in allowed):
+            raise ValueError(f"fleet_allowed_sources must be ids >= 0, got {sorted(allowed)}")
+        self.max_abs_reward, self.fleet_rate_limit, self.fleet_burst = values
+        self.fleet_allowed_sources = allowed
+        for bucket in getattr(self, "_buckets", {}).values():
+            bucket.rate, bucket.burst = self.fleet_rate_limit, self.fleet_burst
+
+    def _step_cause(self, records) -> tuple[str, str] | None:
+        """(cause, reason) for the first record of a batch that fails a trust check, else None."""
+        bounds = self.shield.config.feature_bounds
+        for r in records:
+            try:
+                finite_feature(r.feature, self.shield.feature_dim, bounds)
+            except ValueError as error:
+                return "step_out_of_bounds", f"copy {r.copy}: {error}"
+            if abs(r.reward) > self.max_abs_reward:
+                return "step_out_of_bounds", f"copy {r.copy}: |reward| {abs(r.reward):g} > max_abs_reward {self.max_abs_reward:g}"
+        cause = self.order.check(records)
+        if cause is not None:
+            last = {r.copy: self.order.last.get(int(r.copy)) for r in records}
+            return cause, f"(copy, episode, step) {[(r.copy, r.episode, r.step) for r in records]} after {last}"
+        return None
+
+    def _admit_steps(self, records) -> None:
+        """Count and raise DroppedInput when a trust check refuses the records; else note their position."""
+        refused = self._step_cause(records)
+        if refused is not None:
+            self.dropped[refused[0]] += 1
+            raise DroppedInput(*refused)
+        self.order.accept(records)
 
     @property
     def MAX_EARLY(self) -> int:
@@ -132,10 +209,11 @@ class ShieldSession:
         try:
             record = step_record(msg, self.shield.feature_dim)
             self._stream(record.copy)
-            return self.on_step(record)
         except ValueError:
             self.dropped["malformed_step"] += 1
             raise
+        self._admit_steps([record])
+        return self.on_step(record)
 
     def on_action_data(self, msg) -> Executed | None:
         """``on_action`` for one Action message; a malformed one is counted and dropped."""
@@ -147,19 +225,42 @@ class ShieldSession:
             return None
         return self.on_action(record)
 
-    def on_fleet_data(self, msg, own_source: int) -> bool:
+    def on_fleet_data(self, msg, own_source: int, now: float | None = None) -> bool:
         """Store another shield's Recovery message; False for one of ours (source ``own_source``,
-        already in D). A malformed one is counted as ``rejected_fleet`` and its ValueError raised again."""
+        already in D). ``now``: seconds on a monotonic clock (default time.monotonic()), for the
+        per-source rate limit. A refused one is counted by cause (``rejected_fleet`` when malformed,
+        ``fleet_not_allowed``, ``fleet_rate_limited``, ``fleet_out_of_bounds``) and a ValueError raised."""
         try:
             record = recovery_record(msg, self.shield.feature_dim, self.shield.action_space.dim)
-            if record.source == own_source:
-                return False
-            self.add_shared(record.feature, record.action, record.reward)
         except ValueError:
             self.dropped["rejected_fleet"] += 1
             raise
+        source = int(record.source)
+        if source == own_source:
+            return False
+        if self.fleet_allowed_sources and source not in self.fleet_allowed_sources:
+            self.dropped["fleet_not_allowed"] += 1
+            raise DroppedInput("fleet_not_allowed", f"source {source} is not in fleet_allowed_sources")
+        if not self._bucket(source, time.monotonic() if now is None else float(now)):
+            self.dropped["fleet_rate_limited"] += 1
+            raise DroppedInput("fleet_rate_limited", f"source {source} is over {self.fleet_rate_limit:g} tuples/s "
+                                                     f"(burst {self.fleet_burst:g})")
+        try:
+            self.add_shared(record.feature, record.action, record.reward)
+        except ValueError as error:
+            self.dropped["fleet_out_of_bounds"] += 1
+            raise DroppedInput("fleet_out_of_bounds", f"source {source}: {error}") from None
         self.fleet_received += 1
         return True
+
+    def _bucket(self, source: int, now: float) -> bool:
+        bucket = self._buckets.pop(source, None)  # re-inserted last: the dict is in order of last use
+        if bucket is None:
+            bucket = TokenBucket(self.fleet_rate_limit, self.fleet_burst, now)
+            while len(self._buckets) >= MAX_FLEET_SOURCES:
+                del self._buckets[next(iter(self._buckets))]
+        self._buckets[source] = bucket
+        return bucket.take(now)
 
     # -- batches ----------------------------------------------------------------------
     def on_step_batch(self, msg) -> tuple[bool, list[Executed] | None]:
@@ -173,6 +274,7 @@ class ShieldSession:
         except ValueError:
             self.dropped["malformed_step"] += 1
             raise
+        self._admit_steps(records)  # replayed, out of order or out of bounds: counted, DroppedInput raised
         self._batch, self._answered = [(r.episode, r.step) for r in records], False
         ended, stored = False, []
         for record in records:
@@ -258,7 +360,12 @@ class ShieldSession:
         return None if record is None else self.on_action(record)
 
     def add_shared(self, feature, action, reward) -> None:
-        """Store a recovery another shield found (fleet memory); ValueError when malformed."""
+        """Store a recovery another shield found (fleet memory); ValueError when malformed or out of
+        bounds (b_t outside the shield's feature bounds, a_t outside the action space, |r| > max_abs_reward)."""
+        feature = finite_feature(feature, self.shield.feature_dim, self.shield.config.feature_bounds)
+        reward = float(np.asarray(reward, dtype=np.float64).reshape(()))
+        if not abs(reward) <= self.max_abs_reward:  # NaN fails too
+            raise ValueError(f"reward must be finite with |reward| <= {self.max_abs_reward:g}, got {reward}")
         self.shield.buffer.add(feature, action, reward)
 
     def report(self) -> tuple[bool, str, dict[str, int]]:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import random
 import sys
+import time
 from dataclasses import fields
 from pathlib import Path
 
@@ -26,7 +27,8 @@ from .node_main import run_node
 from .messages import (QUEUE_DEPTH, ActionRecord, InterventionRecord, RecoveryRecord, action_batch_message,
                        intervention_batch_message, recovery_message)
 from .node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
-from .session import ShieldSession
+from .persistence import remove_stale_temporaries
+from .session import DroppedInput, ShieldSession
 from .shield import CONFIG_LIMITS, SafetyShield, ShieldConfig
 
 _DEFAULTS = ShieldConfig()
@@ -47,6 +49,9 @@ _OPEN_ENDS = {"danger_threshold": "(0, 1]: 0 is refused", "match_tolerance": "(0
 _STRUCTURAL = ("feature_dim", "action_kind", "n_actions", "action_low", "action_high", "action_bins", "cluster_rule",
                "refit_rows", "refresh_rows", "max_iter", "seed", "rank_horizon",
                "feature_low", "feature_high", "buffer_path", "copies", "fleet_topic")
+# The session's trust bounds (ShieldSession.configure_trust), changeable at run time.
+_TRUST = ("max_abs_reward", "fleet_rate_limit", "fleet_burst", "fleet_allowed_sources")
+ANY_SOURCE = -1  # fleet_allowed_sources [-1]: any source (a ROS integer array parameter cannot be empty)
 
 
 class ShieldNode(Node):
@@ -55,7 +60,8 @@ class ShieldNode(Node):
         self._declare_parameters()
         self.add_on_set_parameters_callback(self._on_set_parameters)
         copies = self._value("copies")
-        self.session = ShieldSession(self._build_shield(), copies, defer_rebuild=copies > 1)
+        self.session = ShieldSession(self._build_shield(), copies, defer_rebuild=copies > 1,
+                                     **self._trust_values())
         if copies > 1:  # episodes of K copies end together: one rebuild for all of them, between messages
             self.create_timer(0.005, self.session.rebuild_if_pending)
         self._load_buffer()
@@ -95,6 +101,13 @@ class ShieldNode(Node):
         declare(self, "fleet_topic", "", "topic to share recoveries with other shields ('' = off)", True)
         declare(self, "diagnostics_period", 1.0, "seconds between /diagnostics reports (0 = off)", True, (0.0, None))
         declare(self, "hardware_id", "", "hardware_id of the /diagnostics status ('' = the namespace, or 'safeplan')")
+        declare(self, "max_abs_reward", 1000.0, "step rewards and fleet scores with |r| above this are refused, > 0",
+                False, (0.0, 1e12), "> 0: 0 is refused")
+        declare(self, "fleet_rate_limit", 200.0, "fleet tuples per second accepted from one source (token bucket), > 0",
+                False, (0.0, 1e6), "> 0: 0 is refused")
+        declare(self, "fleet_burst", 400, "fleet tuples one source may send at once (token bucket size)", False, (1, 1_000_000))
+        declare(self, "fleet_allowed_sources", [ANY_SOURCE],
+                "fleet source ids accepted; [-1] = any (ROS integer arrays cannot be empty)", False)
 
     def _value(self, name):
         return self.get_parameter(name).value
@@ -104,10 +117,19 @@ class ShieldNode(Node):
         values.update(overrides or {})
         return ShieldConfig(**values).validate()
 
+    def _trust_values(self, overrides=None) -> dict:
+        values = {name: (overrides or {}).get(name, self._value(name)) for name in _TRUST}
+        sources = [int(s) for s in values["fleet_allowed_sources"]]
+        values["fleet_allowed_sources"] = () if sources in ([], [ANY_SOURCE]) else sources
+        return values
+
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         overrides = {p.name: p.value for p in parameters if p.name in {f.name for f in fields(ShieldConfig)}}
+        trust = {p.name: p.value for p in parameters if p.name in _TRUST}
         try:  # types and ranges (save_every_episodes >= 0, ...) are rclpy's checks, before this one
             config = self._config(overrides)
+            if hasattr(self, "session") and trust:
+                self.session.configure_trust(**self._trust_values(trust))
         except (ValueError, TypeError) as error:
             return SetParametersResult(successful=False, reason=str(error))
         if hasattr(self, "session"):
@@ -127,6 +149,11 @@ class ShieldNode(Node):
     # -- persistence ----------------------------------------------------------------
     def _load_buffer(self) -> None:
         path = self._value("buffer_path")
+        if path:  # temporaries of saves that were killed, whether or not there is a buffer to load
+            removed = remove_stale_temporaries(path, min_age_s=0.0)  # at start-up no save of ours is in flight
+            if removed:
+                self.get_logger().info(f"removed {len(removed)} stale temporar{'y' if len(removed) == 1 else 'ies'} "
+                                       f"of killed saves beside {path}")
         if path and Path(path).exists():
             self.shield.load(path)
             self.get_logger().info(f"loaded {len(self.shield.buffer)} recoveries from {path}")
@@ -141,6 +168,9 @@ class ShieldNode(Node):
     def _on_step(self, msg: StepBatch) -> None:
         try:
             ended, answer = self.session.on_step_batch(msg)
+        except DroppedInput as error:
+            self.get_logger().warning(f"dropped step batch: {error}", throttle_duration_sec=5.0)
+            return
         except ValueError as error:
             self.get_logger().warning(f"dropped malformed step batch: {error}", throttle_duration_sec=5.0)
             return
@@ -160,9 +190,9 @@ class ShieldNode(Node):
 
     def _on_fleet(self, msg: Recovery) -> None:
         try:
-            self.session.on_fleet_data(msg, self.fleet_id)
+            self.session.on_fleet_data(msg, self.fleet_id, time.monotonic())
         except ValueError as error:
-            self.get_logger().warning(f"dropped malformed fleet recovery: {error}", throttle_duration_sec=5.0)
+            self.get_logger().warning(f"dropped fleet recovery: {error}", throttle_duration_sec=5.0)
 
     def publish_diagnostics(self) -> None:
         warn, message, counts = self.session.report()

@@ -23,7 +23,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .actions import DiscreteActions, GridActions
-from .buffer import is_dangerous
+from .buffer import features_in_bounds, is_dangerous
 from .shield import Reason, SafetyShield, ShieldDecision
 from .messages import StepRecord, step_record
 
@@ -32,7 +32,8 @@ LINEAR_X, ANGULAR_Z = 0, 5  # indices of the mapped fields in a (6,) twist
 NAV_MOVES = ((0.0, 0.0), (1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))
 NAV_MOVE_NAMES = ("stop", "forward", "backward", "turn_left", "turn_right")
 REFUSAL_CAUSES = ("twist_shape", "twist_non_finite", "batch_copy", "feature_size", "state_non_finite",
-                  "cost_range", "state_order")
+                  "cost_range", "state_order", "state_out_of_bounds")
+MAX_ABS_REWARD = 1e6  # |r_{t-1}| above this is refused (state_out_of_bounds): scores of D stay finite
 _FLOAT32_MAX = float(np.finfo(np.float32).max)  # the shield keeps b_t as float32
 
 
@@ -164,9 +165,14 @@ class TwistFilter:
                                 else "state_non_finite")
         if not (np.abs(step.feature) <= _FLOAT32_MAX).all():
             return self._refuse("state_non_finite")
+        if not features_in_bounds(step.feature.astype(np.float32)[None, :], self.shield.config.feature_bounds)[0] \
+                or abs(step.reward) > MAX_ABS_REWARD:
+            return self._refuse("state_out_of_bounds")  # decide() would refuse it on every Twist
         previous = self.state
-        if previous is not None and step.episode == previous.episode and step.step <= previous.step:
-            return self._refuse("state_order")
+        if previous is not None and (step.episode < previous.episode or (step.episode != previous.episode and step.step != 0)
+                                     or (step.episode == previous.episode and step.step <= previous.step)):
+            return self._refuse("state_order")  # older, re-sent, or a new episode not at step 0 (skipping ahead
+            # within an episode is accepted: a live state source may drop states; no transition is recorded then)
         self.last_stored = []
         if previous is not None and not self._ended:
             if step.episode != previous.episode:

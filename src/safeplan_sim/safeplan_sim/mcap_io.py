@@ -30,18 +30,19 @@ killed mid-write loses at most its last chunk (see replay.read_partial).
 from __future__ import annotations
 
 import functools
+import io
 import json
 import math
 import os
 import re
 import struct
 import sys
+import zlib
 from pathlib import Path
 from typing import Iterator, NamedTuple
 
 import numpy as np
 import yaml
-from mcap.reader import make_reader
 from mcap.writer import Writer
 
 # Every safeplan data topic is reliable, volatile, keep last QUEUE_DEPTH (safeplan_shield.messages).
@@ -63,6 +64,15 @@ _SEPARATOR = "=" * 80
 _FIELD_TYPE = re.compile(r"(?:^|\n)\s*([a-zA-Z0-9_/]+)(?:\[[^\]]*\])?\s+")
 _PRIMITIVES = {"bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16", "int32", "uint32",
                "int64", "uint64", "string"}
+
+
+CUSTOM_CRC = "crc32"  # key of the CRC of the up-front `safeplan` metadata record's other entries
+INCOMPLETE = "incomplete"  # custom_data key of a file closed without its final step (the reason)
+
+
+def custom_crc(custom: dict) -> str:
+    """CRC32 (8 hex digits) of a custom-data dict in a canonical form (sorted JSON)."""
+    return f"{zlib.crc32(json.dumps(custom, sort_keys=True).encode()):08x}"
 
 
 class OldLayoutError(ValueError):
@@ -384,11 +394,13 @@ class EpisodeWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._temporary = self.path.with_name(self.path.name + ".tmp")
         self._stream = self._temporary.open("wb")
-        self._writer = Writer(self._stream, chunk_size=CHUNK_BYTES)
+        # chunk CRCs, the data-section CRC (DataEnd) and the summary CRC: every reader checks them
+        self._writer = Writer(self._stream, chunk_size=CHUNK_BYTES, enable_crcs=True, enable_data_crcs=True)
         self._writer.start(profile="ros2", library="safeplan")
         self._custom_data = {k: str(v) for k, v in (custom_data or {}).items()}
-        if self._custom_data:  # also up front, so a file killed before close still names its task and seed
-            self._writer.add_metadata("safeplan", self._custom_data)
+        if self._custom_data:  # also up front, so a file killed before close still names its task and seed;
+            # with its own CRC, since a killed file has no data-section CRC to cover it
+            self._writer.add_metadata("safeplan", {**self._custom_data, CUSTOM_CRC: custom_crc(self._custom_data)})
         self._channels, self._counts, self._types, schemas = {}, {}, dict(topics), {}
         for topic, type_name in topics.items():
             if type_name not in schemas:  # one schema per type, shared by every channel of that type (rosbag2)
@@ -419,9 +431,13 @@ class EpisodeWriter:
         elif log_time_ns < self._first:
             self._first = log_time_ns
 
-    def close(self) -> Path:
-        """Write the rosbag2 metadata record, finish the file and move it to its final name."""
+    def close(self, final_path=None, incomplete: str = "") -> Path:
+        """Write the rosbag2 metadata record, finish the file and move it to its final name (``final_path``
+        when given, e.g. the ``.incomplete.mcap`` name). ``incomplete`` (a reason) is stored in the rosbag2
+        custom_data as ``incomplete``, so readers can refuse the episode for training."""
         start, end = self._first or 0, self._last or 0
+        custom = {**self._custom_data, **({INCOMPLETE: incomplete} if incomplete else {})}
+        target = Path(final_path) if final_path is not None else self.path
         metadata = {
             "version": 9, "storage_identifier": "mcap", "duration": {"nanoseconds": end - start},
             "starting_time": {"nanoseconds_since_epoch": start}, "message_count": sum(self._counts.values()),
@@ -429,16 +445,18 @@ class EpisodeWriter:
                 {"topic_metadata": {"name": topic, "type": self._types[topic], "serialization_format": "cdr",
                                     "offered_qos_profiles": QOS, "type_description_hash": type_hash(self._types[topic])},
                  "message_count": count} for topic, count in self._counts.items()],
-            "compression_format": "", "compression_mode": "", "relative_file_paths": [self.path.name],
-            "files": [{"path": self.path.name, "starting_time": {"nanoseconds_since_epoch": start},
+            "compression_format": "", "compression_mode": "", "relative_file_paths": [target.name],
+            "files": [{"path": target.name, "starting_time": {"nanoseconds_since_epoch": start},
                        "duration": {"nanoseconds": end - start}, "message_count": sum(self._counts.values())}],
-            "custom_data": self._custom_data, "ros_distro": "jazzy"}
+            "custom_data": custom, "ros_distro": "jazzy"}
         dumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
         self._writer.add_metadata("rosbag2", {"serialized_metadata": yaml.dump(metadata, Dumper=dumper, sort_keys=False)})
         self._writer.finish()
         self._stream.close()
-        os.replace(self._temporary, self.path)
-        return self.path
+        if target.exists():  # never overwrite a file (os.replace would)
+            raise FileExistsError(f"{target} already exists; {self._temporary} kept")
+        os.replace(self._temporary, target)
+        return target
 
     def discard(self) -> None:
         self._stream.close()
@@ -454,6 +472,266 @@ class EpisodeWriter:
             self.discard()
 
 
+# --- reading: every CRC checked, every record accounted for ------------------------------------------
+MAGIC = b"\x89MCAP0\r\n"
+_FOOTER = struct.Struct("<BQQQI")  # opcode, record length (20), summary_start, summary_offset_start, summary_crc
+MAX_CHUNK_BYTES = 256 * 1024 * 1024  # a chunk claiming more than this (uncompressed) is corrupt, never allocated
+
+
+class RawMessage(NamedTuple):
+    topic: str
+    type: str
+    log_time_ns: int
+    cdr: bytes  # the serialised message, as recorded
+    sequence: int = 0
+
+
+class EpisodeFile(NamedTuple):
+    """What ``read_file`` read: only data whose CRCs were checked."""
+    path: Path
+    metadata: dict  # the rosbag2 bag metadata ({"custom_data": ...} alone for a killed file)
+    messages: list  # RawMessage, in log-time order (file order among equal times)
+    problem: str | None  # None for a complete file; one line for a truncated one read up to where it breaks
+    schemas: tuple = ()  # the schema names recorded
+
+    @property
+    def custom(self) -> dict:
+        return dict(self.metadata.get("custom_data") or {})
+
+    @property
+    def incomplete(self) -> str:
+        """'' for a complete recording; else why not (killed mid-write, or closed without a final step)."""
+        if self.problem:
+            return "the recording was cut off (recorder killed mid-write)"
+        return str(self.custom.get(INCOMPLETE, ""))
+
+
+def _reason(error: BaseException) -> str:
+    text = str(error).strip()
+    text = text.splitlines()[0] if text else ""
+    return f"{type(error).__name__}: {text}" if text else type(error).__name__
+
+
+def has_end(data: bytes) -> bool:
+    """Whether the bytes end as a finished MCAP file does (footer record + magic): a file without that end
+    was cut off (a killed recording) and is read up to where it breaks; one with it must be intact."""
+    if len(data) < 2 * len(MAGIC) + _FOOTER.size or data[-len(MAGIC):] != MAGIC:
+        return False
+    opcode, length = _FOOTER.unpack_from(data, len(data) - len(MAGIC) - _FOOTER.size)[:2]
+    return opcode == 0x02 and length == 20
+
+
+def _chunk_records(chunk) -> list:
+    """The records of a chunk, after checking its CRC (always: a CRC field of 0 must match data whose
+    CRC is 0) and its sizes; never allocates more than MAX_CHUNK_BYTES."""
+    from mcap.stream_reader import breakup_chunk
+    if chunk.uncompressed_size > MAX_CHUNK_BYTES:
+        raise ValueError(f"chunk claims {chunk.uncompressed_size} bytes uncompressed")
+    if chunk.compression == "zstd":
+        import zstandard
+        raw = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        import lz4.frame
+        raw = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        raw = chunk.data
+    else:
+        raise ValueError(f"unknown chunk compression {chunk.compression[:20]!r}")
+    if len(raw) != chunk.uncompressed_size:
+        raise ValueError(f"chunk holds {len(raw)} bytes, its record says {chunk.uncompressed_size}")
+    crc = zlib.crc32(raw)
+    if crc != chunk.uncompressed_crc:
+        raise ValueError(f"chunk CRC mismatch (recorded {chunk.uncompressed_crc:08x}, computed {crc:08x})")
+    import dataclasses
+    return breakup_chunk(dataclasses.replace(chunk, compression="", data=raw), validate_crc=False)
+
+
+class _Records:
+    """Schemas, channels and messages taken from CRC-checked chunks."""
+
+    def __init__(self):
+        self.schemas, self.channels, self.messages, self.chunks = {}, {}, [], 0
+
+    def take_chunk(self, chunk) -> None:
+        from mcap.records import Channel, Message as McapMessage, Schema
+        records = _chunk_records(chunk)  # raises before anything of a bad chunk is kept
+        schemas, channels, messages = dict(self.schemas), dict(self.channels), []
+        for record in records:
+            if isinstance(record, Schema):
+                if schemas.setdefault(record.id, record) != record:
+                    raise ValueError(f"schema {record.id} redefined")
+            elif isinstance(record, Channel):
+                if record.schema_id not in schemas:
+                    raise ValueError(f"channel {record.id} names unknown schema {record.schema_id}")
+                if channels.setdefault(record.id, record) != record:
+                    raise ValueError(f"channel {record.id} redefined")
+            elif isinstance(record, McapMessage):
+                channel = channels.get(record.channel_id)
+                if channel is None:
+                    raise ValueError(f"message on unknown channel {record.channel_id}")
+                messages.append(RawMessage(channel.topic, schemas[channel.schema_id].name, record.log_time,
+                                           bytes(record.data), record.sequence))
+        self.schemas, self.channels = schemas, channels
+        self.messages.extend(messages)
+        self.chunks += 1
+
+
+def _bag_metadata(record) -> dict:
+    text = record.metadata.get("serialized_metadata", "")
+    bag = yaml.safe_load(text) if text else {}
+    if not isinstance(bag, dict):
+        raise ValueError("rosbag2 metadata is not a mapping")
+    return bag
+
+
+def _checked_custom(record) -> dict:
+    """The up-front `safeplan` record's custom data; ValueError when its own CRC does not match."""
+    custom = dict(record.metadata)
+    recorded = custom.pop(CUSTOM_CRC, None)
+    if recorded is None:
+        raise ValueError("the safeplan metadata record has no CRC (recorded before CRCs)")
+    if recorded != custom_crc(custom):
+        raise ValueError("safeplan metadata record CRC mismatch")
+    return custom
+
+
+def _read_complete(path: Path, data: bytes) -> EpisodeFile:
+    from mcap.records import Channel, Chunk, DataEnd, Footer, Metadata, Schema, Statistics
+    from mcap.stream_reader import StreamReader
+    if not data.startswith(MAGIC):
+        raise ValueError("no MCAP magic at the start")
+    _, _, summary_start, _, summary_crc = _FOOTER.unpack_from(data, len(data) - len(MAGIC) - _FOOTER.size)
+    if not 0 < summary_start < len(data) - len(MAGIC) - _FOOTER.size:
+        raise ValueError("no summary section (unfinished recording?)")
+    crc = zlib.crc32(data[summary_start:len(data) - len(MAGIC) - 4])
+    if summary_crc != crc:
+        raise ValueError(f"summary CRC mismatch (recorded {summary_crc:08x}, computed {crc:08x})")
+    records, metadata, bag, data_end, statistics = _Records(), {}, None, None, None
+    summary_schemas, summary_channels = {}, {}
+    stream = StreamReader(io.BytesIO(data), emit_chunks=True, validate_crcs=True, record_size_limit=len(data))
+    for record in stream.records:  # DataEnd's data-section CRC is checked by StreamReader when it is not 0
+        if isinstance(record, DataEnd):
+            data_end = record
+        elif data_end is None:
+            if isinstance(record, Chunk):
+                records.take_chunk(record)
+            elif isinstance(record, Metadata):
+                if record.name in metadata:
+                    raise ValueError(f"two {record.name!r} metadata records")
+                metadata[record.name] = record
+            elif isinstance(record, (Schema, Channel)) or type(record).__name__ == "Message":
+                raise ValueError(f"a {type(record).__name__} record outside a chunk")
+        elif isinstance(record, Schema):
+            summary_schemas[record.id] = record
+        elif isinstance(record, Channel):
+            summary_channels[record.id] = record
+        elif isinstance(record, Statistics):
+            statistics = record
+        elif isinstance(record, Footer):
+            break
+    if data_end is None:
+        raise ValueError("no DataEnd record")
+    check_types(path, {s.name for s in records.schemas.values()})
+    # A data-section CRC of 0 (files recorded before it was written): the metadata records outside the
+    # chunks are then checked by redundancy instead (the safeplan record against the rosbag2 one, the
+    # counts of the rosbag2 record and of the CRC-checked summary against the data).
+    if summary_schemas != records.schemas or summary_channels != records.channels:
+        raise ValueError("the summary's schemas / channels differ from the data's")
+    counts: dict[int, int] = {}
+    if statistics is None:
+        raise ValueError("no Statistics record in the summary")
+    channel_ids = {(c.topic, records.schemas[c.schema_id].name): c.id for c in records.channels.values()}
+    for message in records.messages:
+        key = channel_ids[(message.topic, message.type)]
+        counts[key] = counts.get(key, 0) + 1
+    if (statistics.message_count != len(records.messages) or statistics.chunk_count != records.chunks
+            or {k: v for k, v in statistics.channel_message_counts.items() if v} != counts):
+        raise ValueError(f"the summary counts {statistics.message_count} messages in {statistics.chunk_count} chunks, "
+                         f"the data holds {len(records.messages)} in {records.chunks}")
+    if "rosbag2" not in metadata:
+        raise ValueError("no rosbag2 metadata record")
+    bag = _bag_metadata(metadata["rosbag2"])
+    if bag.get("message_count") != len(records.messages):
+        raise ValueError(f"rosbag2 metadata counts {bag.get('message_count')!r} messages, the file holds "
+                         f"{len(records.messages)}")
+    if "safeplan" in metadata:
+        custom = dict(metadata["safeplan"].metadata)
+        if CUSTOM_CRC in custom:  # older files have no CRC of their own: the comparison below checks them
+            custom = _checked_custom(metadata["safeplan"])
+        stored = bag.get("custom_data") or {}
+        if not isinstance(stored, dict):
+            raise ValueError("the rosbag2 custom_data is not a mapping")
+        if any(stored.get(k) != v for k, v in custom.items()):
+            raise ValueError("the rosbag2 custom_data differs from the safeplan metadata record")
+    messages = sorted(records.messages, key=lambda m: m.log_time_ns)
+    return EpisodeFile(path, bag, messages, None, tuple(sorted({s.name for s in records.schemas.values()})))
+
+
+def _read_partial(path: Path, data: bytes) -> EpisodeFile:
+    """A file without its end (a killed recording): every CRC-checked chunk before the first record that
+    is incomplete or corrupt. The up-front safeplan metadata is kept only when its own CRC matches."""
+    from mcap.records import Channel, Chunk, DataEnd, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+    buffered = io.BufferedReader(io.BytesIO(data))  # so tell() is the record boundary StreamReader reached
+    records, custom, bag, pending, offset, problem = _Records(), None, None, None, 0, None
+    try:
+        for record in StreamReader(buffered, emit_chunks=True, validate_crcs=True,
+                                   record_size_limit=len(data)).records:
+            if isinstance(record, Chunk):
+                records.take_chunk(record)
+            elif isinstance(record, Metadata) and record.name == "safeplan" and custom is None:
+                custom = _checked_custom(record)
+            elif isinstance(record, Metadata) and record.name == "rosbag2" and pending is None:
+                pending = record  # trusted only once DataEnd's CRC has checked it
+            elif isinstance(record, DataEnd):
+                if record.data_section_crc != 0 and pending is not None:
+                    bag = _bag_metadata(pending)
+                break  # past here the summary only repeats what the data held
+            elif isinstance(record, (Schema, Channel)) or type(record).__name__ == "Message":
+                raise ValueError(f"a {type(record).__name__} record outside a chunk")
+            offset = buffered.tell()
+    except Exception as error:  # the first incomplete or corrupt record
+        problem = f"{path}: breaks at byte {offset} of {len(data)} ({_reason(error)}); " \
+                  f"{len(records.messages)} messages before it are complete"
+    if problem is None:
+        problem = f"{path}: has no MCAP footer (unfinished recording); {len(records.messages)} messages read"
+    if not records.messages:
+        raise ValueError(problem)
+    metadata = bag if bag is not None else ({"custom_data": custom} if custom is not None else {})
+    messages = sorted(records.messages, key=lambda m: m.log_time_ns)
+    return EpisodeFile(path, metadata, messages, problem, tuple(sorted({s.name for s in records.schemas.values()})))
+
+
+def read_file(path, partial: bool = False) -> EpisodeFile:
+    """Read one episode file, checking every CRC (chunks, data section, summary) and that the summary,
+    the rosbag2 metadata and the data agree. A file with the MCAP end that fails any check is a
+    ValueError (one line: ``<file>: not a readable MCAP episode (corrupt: <cause>)``). A file without
+    that end (a recorder killed mid-write) is read up to where it breaks when ``partial`` (the result's
+    ``problem`` says where, in one line), else refused. Never returns data that a CRC did not check."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as error:
+        raise ValueError(f"{path}: cannot read ({error.strerror or error})") from None
+    if has_end(data):
+        try:
+            file = _read_complete(path, data)
+        except OldLayoutError:
+            raise
+        except Exception as error:
+            raise ValueError(f"{path}: not a readable MCAP episode (corrupt: {_reason(error)})") from None
+    elif partial:
+        try:
+            file = _read_partial(path, data)
+        except ValueError as error:
+            raise ValueError(str(error).splitlines()[0]) from None
+    else:
+        raise ValueError(f"{path}: not a readable MCAP episode (truncated or unfinished: no MCAP footer; "
+                         "`safeplan replay` reads what a killed recording holds)")
+    check_types(path, file.schemas)
+    return file
+
+
 class Message(NamedTuple):
     topic: str
     type: str
@@ -461,36 +739,19 @@ class Message(NamedTuple):
     data: object  # decoded: StepData / ActionData / InterventionData / PolicyInfoData
 
 
+def decode_message(path, message: RawMessage):
+    """The decoded record; ValueError (one line, naming the file, topic and message) when it does not validate."""
+    try:
+        return DECODERS[message.type](message.cdr)
+    except Exception as error:  # noqa: BLE001 - any decoder failure is a bad record, never a crash
+        text = str(error) if isinstance(error, ValueError) else _reason(error)
+        raise ValueError(f"{path}: {message.topic} message {message.sequence}: {text}".splitlines()[0]) from None
+
+
 def read_episode(path) -> tuple[dict, Iterator[Message]]:
-    """(bag metadata, decoded messages in log-time order) of one episode file; ValueError (one line,
-    naming the file) for a bad file, OldLayoutError for a pre-safeplan_interfaces one."""
-    path = Path(path)
-    try:
-        stream = path.open("rb")
-        reader = make_reader(stream)
-        summary = reader.get_summary()
-        metadata = {}
-        for record in reader.iter_metadata():
-            if record.name == "rosbag2":
-                metadata = yaml.safe_load(record.metadata.get("serialized_metadata", "")) or {}
-    except Exception as error:
-        raise ValueError(f"{path}: not a readable MCAP episode ({type(error).__name__}: {error})".splitlines()[0]) from None
-    if summary is None:
-        stream.close()
-        raise ValueError(f"{path}: MCAP file has no summary (unfinished recording?)")
-    try:
-        check_types(path, (s.name for s in summary.schemas.values()))
-    except ValueError:
-        stream.close()
-        raise
-
-    def messages() -> Iterator[Message]:
-        with stream:
-            for schema, channel, message in reader.iter_messages(log_time_order=True):
-                try:
-                    data = DECODERS[schema.name](message.data)
-                except ValueError as error:
-                    raise ValueError(f"{path}: {channel.topic} message {message.sequence}: {error}") from None
-                yield Message(channel.topic, schema.name, message.log_time, data)
-
-    return metadata, messages()
+    """(bag metadata, decoded messages in log-time order) of one complete episode file, every CRC checked
+    and every message decoded and validated before it returns; ValueError (one line, naming the file) for
+    a corrupt, truncated or invalid file, OldLayoutError for a pre-safeplan_interfaces one."""
+    file = read_file(path)
+    decoded = [Message(m.topic, m.type, m.log_time_ns, decode_message(file.path, m)) for m in file.messages]
+    return file.metadata, iter(decoded)

@@ -8,11 +8,18 @@ Intervention / PolicyInfo (both in C, several times faster than mcap-ros2's pure
 encoder), and the rclpy-free core stores those bytes in the copy's episode file. A batch
 out of copy order (entries[k].copy != k) is dropped whole and counted. Files go to the
 ``folder`` parameter and are finished on shutdown.
+
+The core bounds what any input can do (``max_open_episodes``, ``idle_timeout_s``, the
+episode-id scheme of ``copies``; see recorder.py); every refused message is counted by
+cause, logged (throttled), reported on ``/diagnostics`` every ``diagnostics_period``
+seconds (WARN once anything was refused; header stamp, ``hardware_id``) and in the
+shutdown summary. No message, file or full disk makes the node exit.
 """
 from __future__ import annotations
 
 import sys
 
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
@@ -20,7 +27,7 @@ from safeplan_interfaces.msg import ActionBatch, InterventionBatch, PolicyInfoBa
 
 from safeplan_shield.messages import QUEUE_DEPTH
 from safeplan_shield.node_main import run_node
-from safeplan_shield.node_util import declare
+from safeplan_shield.node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
 
 from .recorder import TOPIC_TYPES, EpisodeRecorder
 
@@ -39,15 +46,49 @@ class RecorderNode(Node):
                                             ("seed", 0, "the sim's seed, stored so `safeplan replay --verify` can re-simulate", None),
                                             ("copies", 1, "the sim's copies K, stored with the seed", (1, None))):
             declare(self, name, default, text, True, limits)
+        declare(self, "max_open_episodes", 0, "most episode files open at once; a message for one more is refused "
+                "and counted (0 = max(64, 4 * copies))", True, (0, 1_000_000))
+        declare(self, "idle_timeout_s", 30.0, "close an episode without a message for this long as incomplete "
+                "(episode_NNNNNN_incomplete.mcap; 0 = never)", True, (0.0, 86_400.0))
+        declare(self, "diagnostics_period", 1.0, "seconds between /diagnostics reports", True, (0.01, 3600.0))
+        declare(self, "hardware_id", "", "hardware_id of /diagnostics statuses ('' = the namespace, or 'safeplan')")
         topics = {name: self.resolve_topic_name(name) for name in TOPIC_TYPES}
         custom = {name: self.get_parameter(name).value for name in ("task", "seed", "copies")}
-        self.recorder = EpisodeRecorder(self.get_parameter("folder").value, {topics[n]: t for n, t in TOPIC_TYPES.items()},
-                                        custom)
+        value = lambda name: self.get_parameter(name).value  # noqa: E731
+        self.recorder = EpisodeRecorder(value("folder"), {topics[n]: t for n, t in TOPIC_TYPES.items()}, custom,
+                                        max_open_episodes=value("max_open_episodes"),
+                                        idle_timeout_ns=int(value("idle_timeout_s") * 1e9))
+        for path in self.recorder.recovered:
+            self.get_logger().warning(f"a killed recording was kept as {path} (incomplete; replay reads it, the "
+                                      "learner skips it)")
         self.bad_batches = 0
         for name, (kind, field) in BATCHES.items():
             self.create_subscription(kind, name, self._on_batch(topics[name], field, name == "step"), QOS)
-        self.create_timer(0.1, lambda: self.recorder.close_ended(self._now()))
-        self.get_logger().info(f"recording {', '.join(topics.values())} into {self.recorder.folder}")
+        self.create_timer(0.1, self._close_due)
+        self._diagnostics = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_DEPTH)
+        self.create_timer(value("diagnostics_period"), self._report)
+        self.get_logger().info(f"recording {', '.join(topics.values())} into {self.recorder.folder} "
+                               f"(at most {self.recorder.max_open} episodes open)")
+
+    def _close_due(self) -> None:
+        now, refused, incomplete = self._now(), self.recorder.dropped, len(self.recorder.incomplete)
+        self.recorder.close_ended(now)
+        self.recorder.close_idle(now)
+        if len(self.recorder.incomplete) != incomplete:
+            self.get_logger().warning(f"closed as incomplete: {self.recorder.incomplete[-1]}", throttle_duration_sec=5.0)
+        if self.recorder.dropped != refused:
+            self.get_logger().error(f"closing a file failed: {self.recorder.last_refusal}", throttle_duration_sec=5.0)
+
+    def summary(self) -> dict:
+        return {**self.recorder.report(), "bad_batches": self.bad_batches}
+
+    def _report(self) -> None:
+        counts = self.summary()
+        warn = bool(counts["refused"] or counts["bad_batches"])
+        message = (f"{counts['refused']} messages refused (latest {self.recorder.last_refusal}), "
+                   f"{counts['bad_batches']} bad batches" if warn else f"{counts['files']} files, {counts['open']} open")
+        self._diagnostics.publish(diagnostic_array(self, f"{self.get_fully_qualified_name()}: recorder", warn,
+                                                   message, counts))
 
     def _on_batch(self, topic: str, field: str, steps: bool):
         add = self.recorder.add
@@ -59,13 +100,20 @@ class RecorderNode(Node):
                 self.bad_batches += 1
                 self.get_logger().warning(f"{topic}: batch out of copy order, dropped", throttle_duration_sec=5.0)
                 return
-            gaps = self.recorder.gaps
-            for item in items:
-                add(topic, item.copy, item.episode, item.step, serialize_message(item), now,
-                    steps and (item.terminated or item.truncated))
+            gaps, refused = self.recorder.gaps, self.recorder.dropped
+            try:
+                for item in items:
+                    add(topic, item.copy, item.episode, item.step, serialize_message(item), now,
+                        steps and (item.terminated or item.truncated))
+            except Exception as error:  # noqa: BLE001 - no message may stop the recorder
+                self.bad_batches += 1
+                self.get_logger().error(f"{topic}: batch not recorded: {type(error).__name__}: {error}",
+                                        throttle_duration_sec=5.0)
             if self.recorder.gaps != gaps:
                 self.get_logger().warning(f"{topic}: step records missing: {self.recorder.last_gap}",
                                           throttle_duration_sec=5.0)
+            if self.recorder.dropped != refused:
+                self.get_logger().warning(f"{topic}: refused {self.recorder.last_refusal}", throttle_duration_sec=5.0)
         return on_batch
 
     def _now(self) -> int:
@@ -73,9 +121,12 @@ class RecorderNode(Node):
 
 
 def _finish(node) -> None:
-    files = node.recorder.close_all()
-    print(f"recorder_node: {len(files)} episode files in {node.recorder.folder} ({node.recorder.dropped} messages "
-          f"dropped, {node.recorder.gaps} step gaps, {node.bad_batches} bad batches)", file=sys.stderr)
+    node.recorder.close_all()
+    counts, refused = node.summary(), node.recorder.refused
+    causes = ", ".join(f"{cause} {n}" for cause, n in refused.items() if n) or "none"
+    print(f"recorder_node: {counts['files']} episode files in {node.recorder.folder} ({counts['incomplete']} "
+          f"incomplete, {counts['recovered']} recovered from a killed run; {counts['refused']} messages refused: "
+          f"{causes}; {counts['gaps']} step gaps, {counts['bad_batches']} bad batches)", file=sys.stderr)
 
 
 def main(args=None) -> int:

@@ -1,9 +1,12 @@
 """Reading, verifying and rendering recorded episodes (no rclpy; ``safeplan replay`` wraps it).
 
-``read_recording`` reads a finished file through its summary; when the file is truncated
-(a recorder killed mid-write leaves ``episode_*.mcap.tmp``) or corrupt, it streams the
-records from the start and keeps every message of each complete chunk before the break,
-reporting in one line the file and the byte offset where it breaks.
+``read_recording`` reads a file through mcap_io.read_file, which checks every CRC (chunks,
+data section, summary) and that the summary and metadata agree with the data: a finished
+file that fails any check is refused with one line naming it and the cause (never read in
+part: it is damaged, not cut off). A file without the MCAP end (a recorder killed
+mid-write leaves ``episode_*.mcap.tmp``, renamed ``*.incomplete.mcap`` at the next start)
+is read up to its last CRC-checked chunk, reporting in one line the file and the byte
+offset where it breaks.
 
 Files hold typed safeplan_interfaces messages (Step, Action, Intervention, PolicyInfo;
 see mcap_io). A file recorded in the old Float64MultiArray layout is refused with a
@@ -13,114 +16,48 @@ step indices not increasing).
 """
 from __future__ import annotations
 
-import io
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
-import yaml
-from mcap.reader import make_reader
-from mcap.records import Channel, Chunk, Message as McapMessage, Metadata, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
 
 from .lockstep import episode_reset_seed, safe_default_action
-from .mcap_io import DECODERS, REASON_NAMES, check_types
+from .mcap_io import DECODERS, REASON_NAMES, RawMessage, read_file
 from .overlay import Decision, EpisodeOverlay
 
 
-class RecordedMessage(NamedTuple):
-    topic: str
-    type: str
-    log_time_ns: int
-    cdr: bytes  # the serialised message, as recorded
+RecordedMessage = RawMessage  # (topic, type, log_time_ns, cdr, sequence): the serialised message, as recorded
 
 
 class Recording(NamedTuple):
     path: Path
     metadata: dict  # the rosbag2 metadata (custom_data holds task, seed, copies, episode)
     messages: list[RecordedMessage]  # in log-time order
-    problem: str | None  # one line when the file is truncated or corrupt (the messages are those before it)
+    problem: str | None  # one line when the file is truncated (the messages are those before the break)
 
 
 def read_recording(path) -> Recording:
-    """Every readable message of one episode file; ValueError naming the file when none is."""
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as error:
-        raise ValueError(f"{path}: cannot read ({error.strerror})") from None
-    try:
-        reader = make_reader(io.BytesIO(data))
-        if reader.get_summary() is None:
-            raise ValueError("no summary")
-        metadata = {}
-        for record in reader.iter_metadata():
-            if record.name == "rosbag2":
-                metadata = yaml.safe_load(record.metadata.get("serialized_metadata", "")) or {}
-        summary = reader.get_summary()
-        messages = [RecordedMessage(c.topic, s.name, m.log_time, bytes(m.data))
-                    for s, c, m in reader.iter_messages(log_time_order=True)]
-    except Exception:
-        recording = _read_streaming(path, data)
-    else:
-        recording = Recording(path, metadata, messages, None)
-        check_types(path, (s.name for s in summary.schemas.values()))
-    check_types(path, {m.type for m in recording.messages})
-    return recording
-
-
-def _read_streaming(path: Path, data: bytes) -> Recording:
-    stream = io.BufferedReader(io.BytesIO(data))  # StreamReader reads it directly, so tell() is the record boundary
-    schemas, channels, messages, metadata = {}, {}, [], {}
-    problem, offset = None, 0
-    try:
-        for record in StreamReader(stream, emit_chunks=True).records:
-            if isinstance(record, Chunk):
-                for inner in breakup_chunk(record, validate_crc=True):
-                    _take(inner, schemas, channels, messages)
-            else:
-                _take(record, schemas, channels, messages)
-                if isinstance(record, Metadata) and record.name == "rosbag2":
-                    metadata = yaml.safe_load(record.metadata.get("serialized_metadata", "")) or {}
-                elif isinstance(record, Metadata) and record.name == "safeplan" and not metadata:
-                    metadata = {"custom_data": dict(record.metadata)}  # written at open, so a killed file has it
-            offset = stream.tell()
-    except Exception as error:  # the first incomplete or corrupt record
-        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        problem = f"{path}: breaks at byte {offset} of {len(data)} ({reason}); {len(messages)} messages before it are complete"
-    if not messages:
-        raise ValueError(problem or f"{path}: no messages")
-    if problem is None and offset < len(data):
-        problem = f"{path}: breaks at byte {offset} of {len(data)}; {len(messages)} messages before it are complete"
-    if problem is None:
-        problem = f"{path}: has no summary (unfinished recording); {len(messages)} messages read"
-    messages.sort(key=lambda m: m.log_time_ns)
-    return Recording(path, metadata, messages, problem)
-
-
-def _take(record, schemas, channels, messages) -> None:
-    if isinstance(record, Schema):
-        schemas[record.id] = record
-    elif isinstance(record, Channel):
-        channels[record.id] = record
-    elif isinstance(record, McapMessage):
-        channel = channels[record.channel_id]
-        messages.append(RecordedMessage(channel.topic, schemas[channel.schema_id].name, record.log_time, bytes(record.data)))
+    """Every CRC-checked message of one episode file (mcap_io.read_file): a complete file whole, or a
+    ValueError naming the file and the cause when any check fails; a file without its end (a killed
+    recording) up to where it breaks, with ``problem`` saying where; a ValueError when nothing is readable."""
+    file = read_file(path, partial=True)
+    return Recording(file.path, file.metadata, file.messages, file.problem)
 
 
 def decoded(recording: Recording, message: RecordedMessage):
     """The message's StepData / ActionData / InterventionData / PolicyInfoData; ValueError naming the file."""
     try:
         return DECODERS[message.type](message.cdr)
-    except (KeyError, ValueError) as error:
-        raise ValueError(f"{recording.path}: {message.topic} at {message.log_time_ns} ns: {error}") from None
+    except Exception as error:  # noqa: BLE001 - a record that does not decode is a bad file, never a crash
+        text = error if isinstance(error, ValueError) else f"{type(error).__name__}: {error}"
+        raise ValueError(f"{recording.path}: {message.topic} at {message.log_time_ns} ns: {text}".splitlines()[0]) from None
 
 
 def _episode_checker(recording: Recording):
     """check(value, what) -> value, refusing a message of another episode or copy than the file's first."""
     custom = recording.metadata.get("custom_data") or {}
-    seen = {"episode": int(custom["episode"]) if str(custom.get("episode", "")).isdigit() else None,
-            "copy": int(custom["copy"]) if str(custom.get("copy", "")).isdigit() else None}
+    number = lambda key: int(custom[key]) if str(custom.get(key, "")).isdigit() else None  # noqa: E731
+    seen, copies = {"episode": number("episode"), "copy": number("copy")}, number("copies")
 
     def check(value, what: str):
         for key in ("episode", "copy"):
@@ -129,6 +66,9 @@ def _episode_checker(recording: Recording):
             elif getattr(value, key) != seen[key]:
                 raise ValueError(f"{recording.path}: {what} step {value.step} is for {key} {getattr(value, key)}, "
                                  f"the file's is {seen[key]}")
+        if copies and (value.copy >= copies or value.episode % copies != value.copy):
+            raise ValueError(f"{recording.path}: {what} step {value.step}: episode {value.episode} of copy {value.copy} "
+                             f"does not fit the run's {copies} copies (copy k runs episodes k, k+K, ...)")
         return value
     return check
 
@@ -243,7 +183,13 @@ def resimulate(recording: Recording, on_frame=None, render_size: int | None = No
                 defaults += 1
                 action = safe_default_action(env)
             elif hasattr(env.action_space, "n"):
+                if not (action.size == 1 and float(action[0]).is_integer() and 0 <= action[0] < env.action_space.n):
+                    raise ValueError(f"{recording.path}: executed_action step {t}: {action.tolist()} is not one of "
+                                     f"the {env.action_space.n} discrete actions")
                 action = int(action[0])
+            elif action.shape != env.action_space.shape:
+                raise ValueError(f"{recording.path}: executed_action step {t}: {action.size} values, the task takes "
+                                 f"{int(np.prod(env.action_space.shape))}")
             obs, reward, terminated, truncated, info = env.step(action)
             record = steps[t + 1]
             max_obs = max(max_obs, float(np.max(np.abs(obs - record.obs))))

@@ -30,6 +30,10 @@ from safeplan_shield.messages import QUEUE_DEPTH, action_batch_records, step_bat
 
 from .lockstep import LockstepSim
 
+# Above these the safe default would never come (inf, 1e300) or the sim would never start.
+MAX_ACTION_TIMEOUT = 60.0
+MAX_START_DELAY = 3600.0
+
 
 class SimNode(Node):
     def __init__(self, **node_options):
@@ -39,11 +43,12 @@ class SimNode(Node):
                 ("copies", 1, "vectorised copies K", True, (1, None)),
                 ("min_subscribers", 1, "step subscribers to wait for before the first episode", True, (0, None)),
                 ("start_topics", [""], "also wait for these subscriber counts, 'topic=N' each ('' = none)", True, None),
-                ("start_delay", 0.0, "seconds to wait once everything is discovered", True, (0.0, None)),
-                ("action_timeout", 0.5, "seconds to wait for an action before the safe default, > 0", False, (0.0, None)),
+                ("start_delay", 0.0, "seconds to wait once everything is discovered, <= 3600", True, (0.0, MAX_START_DELAY)),
+                ("action_timeout", 0.5, "seconds to wait for an action before the safe default, in (0, 60]", False,
+                 (0.0, MAX_ACTION_TIMEOUT)),
                 ("hardware_id", "", "hardware_id of /diagnostics statuses ('' = the namespace, or 'safeplan')", False,
                  None)):
-            declare(self, name, default, text, read_only, limits, "> 0: 0 is refused" if name == "action_timeout" else "")
+            declare(self, name, default, text, read_only, limits, "(0, 60]: 0 is refused" if name == "action_timeout" else "")
         refused = self._on_set_parameters([self.get_parameter("action_timeout")])
         if not refused.successful:
             raise ValueError(refused.reason)
@@ -61,8 +66,9 @@ class SimNode(Node):
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         for p in parameters:
-            if p.name == "action_timeout" and not (isinstance(p.value, float) and p.value > 0):
-                return SetParametersResult(successful=False, reason=f"action_timeout must be a float > 0, got {p.value!r}")
+            if p.name == "action_timeout" and not (isinstance(p.value, float) and 0 < p.value <= MAX_ACTION_TIMEOUT):
+                return SetParametersResult(successful=False, reason=f"action_timeout must be a finite float in "
+                                                                    f"(0, {MAX_ACTION_TIMEOUT:g}] seconds, got {p.value!r}")
         return SetParametersResult(successful=True)
 
     def _graph_ready(self) -> bool:
