@@ -84,9 +84,10 @@ def test_copies_that_end_at_different_steps_keep_the_batch_complete():
     sim.envs[1].config.max_episode_steps = 2  # copy 1 ends one step earlier
     batch = sim.apply(answer(batch, [0, 0]))
     assert [(r.episode, r.step, r.truncated) for r in batch] == [(0, 2, False), (1, 2, True)]
-    batch = sim.apply(answer(batch, [0, 9]))  # copy 1's entry is not applied: even an invalid value passes
+    assert sim.apply(answer(batch, [0, 9])) is None  # copy 1's entry is not applied, but an invalid one is refused
+    assert sim.dropped == drops(malformed=1)
+    batch = sim.apply(answer(batch, [0, 0]))
     assert [(r.episode, r.step, r.truncated) for r in batch] == [(0, 3, True), (3, 0, False)]
-    assert sim.dropped == drops()
 
 
 def test_same_seed_same_records():

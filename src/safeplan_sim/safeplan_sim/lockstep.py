@@ -106,8 +106,8 @@ class LockstepSim:
         keys = [(int(a.episode), int(a.step)) for a in actions]
         if not self.started or keys != self.keys():
             return "duplicate" if keys == self._previous else "stale"
-        for env, action, current in zip(self.envs, actions, self.current):
-            if not is_final(current) and self._value(env, action.action) is None:
+        for env, action in zip(self.envs, actions):  # a final record's entry is not applied, but checked too
+            if self._value(env, action.action) is None:
                 return "malformed"
         return None
 
