@@ -54,6 +54,20 @@ def test_step_order_per_copy():
     assert bucket.take(0.5) is False and bucket.take(1.0) is True and bucket.take(-5.0) is False
 
 
+def test_a_restarted_sim_resynchronises_after_three_steps_and_one_hostile_record_does_not():
+    order = StepOrder(episode_stride=2)
+    order.accept([rec(0, 40, 7), rec(1, 41, 7)])
+    assert order.check([rec(0, 0, 0), rec(1, 1, 0)]) == "out_of_order_step"  # a single spoofed restart
+    assert order.check([rec(0, 40, 8), rec(1, 41, 8)]) is None  # ... moves nothing
+    order.accept([rec(0, 40, 8), rec(1, 41, 8)])
+    restarted = [[rec(0, 0, t), rec(1, 1, t)] for t in range(4)]  # the sim restarted: episodes 0 and 1 again
+    assert [order.check(batch) for batch in restarted[:2]] == ["out_of_order_step"] * 2
+    assert order.check(restarted[2]) is None and order.resyncs == 0
+    order.accept(restarted[2])
+    assert order.resyncs == 2  # both copies adopted the new position
+    assert order.check(restarted[3]) is None and order.check([rec(0, 40, 9), rec(1, 41, 9)]) == "out_of_order_step"
+
+
 def test_session_refuses_replayed_and_out_of_order_step_batches_and_never_answers_them():
     session = ShieldSession(SafetyShield(2, DiscreteActions(3)), copies=2, defer_rebuild=True)
     first = [rec(0, 0, 0, cost=0.9), rec(1, 1, 0, cost=0.9)]

@@ -177,7 +177,7 @@ def test_raw_inputs_are_counted_by_cause_and_reported():
     assert tuple(session.dropped) == DROP_CAUSES
     assert session.report() == (False, "ok", {
         "decisions": 0, "interventions": 0, "released": 0, "buffer_size": 0, "episodes": 0, "held_actions": 0,
-        "batches_answered": 0, "fleet_received": 0, **{f"dropped_{cause}": 0 for cause in DROP_CAUSES}})
+        "batches_answered": 0, "stream_resyncs": 0, "fleet_received": 0, **{f"dropped_{cause}": 0 for cause in DROP_CAUSES}})
     assert not session.on_step_data(step_message(step(0, 0, cost=0.9, feature=(1.0, 0.0))))
     for bad in (Step(feature=[0.0], cost=0.5), Step(copy=1, feature=[0.0, 0.0])):  # b_t too short; a copy not served
         try:
@@ -207,7 +207,7 @@ def test_raw_inputs_are_counted_by_cause_and_reported():
     assert warn and message == ("8 input(s) dropped since the last report (in all: malformed_step 2, malformed_action 3, "
                                 "stale_action 1, duplicate_action 1, rejected_fleet 1)")
     assert counts == {"decisions": 1, "interventions": 0, "released": 0, "buffer_size": 2, "episodes": 1,
-                      "held_actions": 1, "batches_answered": 0, "fleet_received": 1, "dropped_malformed_step": 2, "dropped_malformed_action": 3,
+                      "held_actions": 1, "batches_answered": 0, "stream_resyncs": 0, "fleet_received": 1, "dropped_malformed_step": 2, "dropped_malformed_action": 3,
                       "dropped_stale_action": 1, "dropped_duplicate_action": 1, "dropped_rejected_fleet": 1,
                       **{f"dropped_{cause}": 0 for cause in DROP_CAUSES[5:]}}
     assert session.report()[:2] == (False, "ok")  # nothing new since

@@ -365,7 +365,7 @@ def test_diagnostics_count_every_dropped_input_by_cause(ros_context):
     counts = [{kv.key: kv.value for kv in r.status[0].values} for r in reports]
     final = final()
     assert counts[final] == {"decisions": "1", "interventions": "0", "released": "0", "buffer_size": "1", "episodes": "0",
-                             "held_actions": "0", "batches_answered": "1", "fleet_received": "0", "dropped_malformed_step": "1",
+                             "held_actions": "0", "batches_answered": "1", "stream_resyncs": "0", "fleet_received": "0", "dropped_malformed_step": "1",
                              "dropped_malformed_action": "2", "dropped_stale_action": "1", "dropped_duplicate_action": "1",
                              "dropped_rejected_fleet": "1", "dropped_replayed_step": "0", "dropped_out_of_order_step": "0",
                              "dropped_step_out_of_bounds": "0", "dropped_fleet_out_of_bounds": "0",

@@ -376,7 +376,7 @@ class ShieldSession:
         counts = {"decisions": sum(decisions.values()), "interventions": decisions["replaced"],
                   "released": decisions["released"], "buffer_size": len(self.shield.buffer),
                   "episodes": self.episodes_finished, "held_actions": len(self.early),
-                  "batches_answered": self.batches_answered,
+                  "batches_answered": self.batches_answered, "stream_resyncs": self.order.resyncs,
                   "fleet_received": self.fleet_received, **{f"dropped_{c}": n for c, n in self.dropped.items()}}
         new = sum(self.dropped.values()) - self._reported_drops
         self._reported_drops += new
