@@ -5,14 +5,17 @@ Drives the pure cores directly, for speed: the sim through ``messages.action_bat
 ``ShieldSession.on_step_batch / on_action_batch / on_fleet_data`` (what shield_node does), the
 policy through ``PolicyNode.answer`` (the node's own per-batch method; the node is built in an
 rclpy context but never spun) and cmd_vel through ``TwistFilter.on_state_batch / on_twist``.
-No live-node pass here (tests/test_hostile_inputs.py runs the nodes over DDS). The learner over
-corrupted episode files is not covered.
+The learner and replay read ``--files`` corrupted copies of recorded episode files (truncated,
+1 and 16 flipped bytes: bench/file_fuzz.py): "rejected" there also counts replay's partial
+reads of a truncated file (only CRC-checked chunks, each message as recorded, with a warning
+naming the file), and "applied" is data silently different from the original. No live-node pass
+here (tests/test_hostile_inputs.py runs the nodes over DDS).
 
 Every message sent is invalid; between them, valid batches keep each stream moving (not counted).
 "rejected": refused and counted by a cause; "applied": answered, applied, stored or taken as
 valid (must be 0). Prints a table, then one JSON line {"nodes": {NODE: {CLASS: {...}}}}.
 
-    ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=81 python bench/fuzz_bench.py [--n 10000] [--seed 0]
+    ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=81 python bench/fuzz_bench.py [--n 10000] [--files 300] [--seed 0]
 """
 from __future__ import annotations
 
@@ -268,15 +271,38 @@ def fuzz_cmd_vel(tally, rng, n):
             current = nxt
 
 
+def fuzz_episode_files(tally, seed: int, n: int) -> None:
+    """The learner and replay over n corrupted copies of 4 recorded goal_nav episodes (2 copies)."""
+    import sys
+    import tempfile
+    from pathlib import Path
+    here = Path(__file__).resolve().parent
+    sys.path[:0] = [str(here), str(here.parent / "tests")]
+    from episode_helpers import record_episodes
+    from file_fuzz import fuzz_files
+    with tempfile.TemporaryDirectory() as tmp:
+        good = record_episodes(Path(tmp) / "good", episodes=4, max_episode_steps=150, copies=2, seed=seed)
+        table = fuzz_files(good, n, seed, Path(tmp) / "bad")
+    for reader, rows in table.items():
+        for kind, row in rows.items():
+            out = tally.rows[reader][f"file/{kind}"]
+            out["sent"] += row["sent"]
+            out["rejected"] += row["rejected"] + row["partial"] + row["identical"]  # identical: nothing was changed
+            out["applied"] += row["applied"]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--n", type=int, default=10000)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--files", type=int, default=300, help="corrupted episode files for the learner and replay (0 = none)")
     args = parser.parse_args()
     warnings.filterwarnings("ignore", "overflow encountered in cast", RuntimeWarning)  # 1e308 -> float32 inf: refused
     tally = Tally()
     for k, fuzz in enumerate((fuzz_sim, fuzz_shield, fuzz_policy, fuzz_cmd_vel)):
         fuzz(tally, np.random.default_rng([args.seed, k]), args.n)
+    if args.files:
+        fuzz_episode_files(tally, args.seed, args.files)
     print(f"{'node':8} {'class':28} {'sent':>6} {'rejected':>8} {'applied':>7}")
     for node, rows in tally.rows.items():
         for kind, row in sorted(rows.items()):
