@@ -18,6 +18,7 @@
     release_prob: 0.0         # beyond the paper: chance a replacement lets the proposal through, [0, 1) (0 = off)
     feature_low: -1000.0      # b_t entries below this are refused (set the task's range: navigation -1.0)
     feature_high: 1000.0      # b_t entries above this are refused (navigation 1.0; egg 10 x force_limit)
+    plan_horizon: 1           # beyond the paper: store and follow recovery plans of up to H actions (1 = off, the paper)
     feature_dim: 64
     action_kind: discrete     # discrete | continuous
     n_actions: 5

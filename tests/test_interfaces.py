@@ -49,9 +49,9 @@ def test_every_message_round_trips_exactly(message):
 
 def test_intervention_reason_constants_name_every_shield_reason_in_order():
     constants = {name: getattr(Intervention, name) for name in
-                 ("NOT_IN_DANGER", "PROPOSED_KEPT", "REPLACED", "NO_CANDIDATE", "RELEASED")}
+                 ("NOT_IN_DANGER", "PROPOSED_KEPT", "REPLACED", "NO_CANDIDATE", "RELEASED", "PLAN_STEP")}
     assert list(constants) == [reason.name for reason in Reason]
-    assert list(constants.values()) == [0, 1, 2, 3, 4]
+    assert list(constants.values()) == [0, 1, 2, 3, 4, 5]
 
 
 @pytest.mark.parametrize("name", ["Step", "StepBatch", "ActionBatch", "InterventionBatch", "Recovery", "PolicyInfoBatch"])

@@ -74,7 +74,7 @@ def test_interventions_carry_each_reason_as_its_constant(reason):
 
 
 def test_an_unknown_reason_code_is_refused():
-    with pytest.raises(ValueError, match=r"reason must be one of \[0, 1, 2, 3, 4\], got 9"):
+    with pytest.raises(ValueError, match=r"reason must be one of \[0, 1, 2, 3, 4, 5\], got 9"):
         intervention_record(Intervention(reason=9))
 
 

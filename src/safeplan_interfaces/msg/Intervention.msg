@@ -6,6 +6,7 @@ uint8 PROPOSED_KEPT=1    # a_t is in its cluster's candidate set A
 uint8 REPLACED=2         # a_t is not in A: A's highest-reward action is executed
 uint8 NO_CANDIDATE=3     # the buffer or the cluster is empty: a_t is executed
 uint8 RELEASED=4         # beyond the paper (release_after / release_prob): a_t is let through
+uint8 PLAN_STEP=5  # beyond the paper (plan_horizon > 1): step plan_step of stored plan plan_id
 
 uint32 copy
 uint64 episode

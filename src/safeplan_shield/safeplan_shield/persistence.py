@@ -4,6 +4,12 @@ Writes are atomic: the data goes to a temporary file in the target folder, is
 flushed to disk, and is renamed over the target, so a crash never leaves a
 half-written buffer behind. A load validates everything before it touches the
 shield, so a bad file leaves the in-memory buffer unchanged.
+
+Version 2 adds the multi-step recovery plans (plan_horizon > 1, beyond the paper):
+``plan_features`` (P, d) float32, ``plan_actions`` (P, H, action_dim) float64 (zero past
+each plan's length), ``plan_lengths`` (P,) int64 in [1, H] and ``plan_returns`` (P,)
+float64; meta ``plan_horizon`` is H. Plan clusters are not saved: they are refit on load.
+Version 1 files (no plan arrays) are still read, as holding no plans.
 """
 from __future__ import annotations
 
@@ -21,7 +27,9 @@ from .actions import action_space_from_dict
 from .buffer import features_in_bounds
 
 FORMAT_NAME = "safeplan-safety-buffer"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READ_VERSIONS = (1, 2)  # version 1: no plans
+PLAN_ARRAYS = ("plan_features", "plan_actions", "plan_lengths", "plan_returns")
 
 
 class BufferFileError(ValueError):
@@ -59,13 +67,15 @@ def save_shield(shield, path) -> Path:
     meta = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "feature_dim": shield.feature_dim,
             "action_space": shield.action_space.to_dict(), "cluster_rule": shield.config.cluster_rule,
             "rank_horizon": shield.config.rank_horizon,  # what the rewards field holds: H-step scores (informative)
+            "plan_horizon": shield.plans.horizon,
             "clustered_rows": int(getattr(clusters, "n_seen_", 0)) if clusters is not None else shield._n_indexed}
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(handle, "wb") as stream:
             np.savez(stream, meta=np.array(json.dumps(meta)), features=stored.features,
-                     actions=stored.actions, rewards=stored.rewards, centers=centers)
+                     actions=stored.actions, rewards=stored.rewards, centers=centers,
+                     **dict(zip(PLAN_ARRAYS, shield.plans.view())))
             stream.flush()
             os.fsync(stream.fileno())
         os.replace(temporary, path)
@@ -85,6 +95,7 @@ def read_buffer_file(path, feature_dim: int, action_space, feature_bounds: tuple
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {name: data[name] for name in ("meta", "features", "actions", "rewards", "centers")}
+            plan_arrays = {name: data[name] for name in PLAN_ARRAYS if name in data.files}
         meta = json.loads(str(arrays["meta"]))
     except FileNotFoundError:
         raise BufferFileError(f"{path}: no such safety buffer file") from None
@@ -92,8 +103,9 @@ def read_buffer_file(path, feature_dim: int, action_space, feature_bounds: tuple
         raise BufferFileError(f"{path}: not a readable safety buffer file ({type(error).__name__}: {error})".replace("\n", " ")) from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
         raise BufferFileError(f"{path}: not a {FORMAT_NAME} file")
-    if meta.get("version") != FORMAT_VERSION:
-        raise BufferFileError(f"{path}: safety buffer format version {meta.get('version')!r}, this safeplan reads version {FORMAT_VERSION}")
+    if meta.get("version") not in READ_VERSIONS:
+        raise BufferFileError(f"{path}: safety buffer format version {meta.get('version')!r}, this safeplan reads versions "
+                              f"{', '.join(map(str, READ_VERSIONS))}")
     if meta.get("feature_dim") != feature_dim:
         raise BufferFileError(f"{path}: stores features of size {meta.get('feature_dim')}, the shield expects {feature_dim}")
     try:
@@ -119,5 +131,46 @@ def read_buffer_file(path, feature_dim: int, action_space, feature_bounds: tuple
         if dropped:
             features, actions, rewards = features[keep], actions[keep], rewards[keep]
             centers = np.zeros((0, feature_dim), np.float32)  # fitted with the dropped tuples: refit
+    plans = _read_plans(path, meta, plan_arrays, feature_dim, action_space, feature_bounds)
     return {"meta": meta, "features": features, "actions": actions, "rewards": rewards, "centers": centers,
-            "dropped": dropped}
+            "dropped": dropped, "plans": plans}
+
+
+def _read_plans(path: Path, meta: dict, arrays: dict, feature_dim: int, action_space, feature_bounds) -> dict:
+    """The validated plan section: features, actions (P, H, action_dim), lengths, returns, horizon H.
+
+    Version 1 files have none (P = 0, H = 1). Plans whose start feature leaves ``feature_bounds``
+    are dropped (``dropped`` counts them). A bad section raises BufferFileError (one line)."""
+    if meta.get("version") == 1:
+        return {"features": np.zeros((0, feature_dim), np.float32), "actions": np.zeros((0, 1, action_space.dim)),
+                "lengths": np.zeros(0, np.int64), "returns": np.zeros(0), "horizon": 1, "dropped": 0}
+    missing = [name for name in PLAN_ARRAYS if name not in arrays]
+    horizon = meta.get("plan_horizon")
+    if missing or not isinstance(horizon, int) or isinstance(horizon, bool) or horizon < 1:
+        raise BufferFileError(f"{path}: bad plan section (missing {', '.join(missing) or 'nothing'}, plan_horizon {horizon!r})")
+    features, actions, lengths, returns = (arrays[name] for name in PLAN_ARRAYS)
+    p = returns.shape[0] if returns.ndim == 1 else -1
+    if (p < 0 or features.shape != (p, feature_dim) or actions.shape != (p, horizon, action_space.dim)
+            or lengths.shape != (p,)):
+        raise BufferFileError(f"{path}: inconsistent plan array shapes plan_features {features.shape}, plan_actions "
+                              f"{actions.shape}, plan_lengths {lengths.shape}, plan_returns {returns.shape} (plan_horizon {horizon})")
+    if not all(np.issubdtype(a.dtype, np.number) for a in (features, actions, lengths, returns)):
+        raise BufferFileError(f"{path}: plan arrays must be numeric")
+    if not (np.all(np.isfinite(features)) and np.all(np.isfinite(actions)) and np.all(np.isfinite(returns))):
+        raise BufferFileError(f"{path}: plan arrays contain NaN or Inf values")
+    if p and not (np.all(lengths == np.round(lengths)) and lengths.min() >= 1 and lengths.max() <= horizon):
+        raise BufferFileError(f"{path}: plan lengths outside [1, {horizon}]")
+    lengths = lengths.astype(np.int64)
+    used = np.arange(horizon)[None, :] < lengths[:, None]  # (P, H): the steps each plan has
+    if p and hasattr(action_space, "n"):
+        steps = actions[used]
+        if not (np.all(steps == np.round(steps)) and steps.min() >= 0 and steps.max() < action_space.n):
+            raise BufferFileError(f"{path}: stores plan actions outside {action_space.describe()}")
+    actions = np.where(used[:, :, None], actions, 0.0).astype(np.float64)
+    dropped = 0
+    if feature_bounds is not None and p:
+        keep = features_in_bounds(features.astype(np.float32), feature_bounds)
+        dropped = int(p - keep.sum())
+        features, actions, lengths, returns = features[keep], actions[keep], lengths[keep], returns[keep]
+    return {"features": features.astype(np.float32), "actions": actions, "lengths": lengths,
+            "returns": returns.astype(np.float64), "horizon": horizon, "dropped": dropped}

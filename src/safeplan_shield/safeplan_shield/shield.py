@@ -8,8 +8,38 @@ copies ("streams", numbered 0..K-1; stream 0 when there is one), all sharing D::
     shield.record(feature, decision.action, reward, cost, next_cost, stream=k)  # lines 12-13
     if episode_over: shield.end_episode(k)                             # line 17
 
-``release_after`` and ``rank_horizon`` go beyond the paper; their defaults (0 and 1) are
-the paper's Algorithms 1 and 2 exactly.
+``release_after``, ``rank_horizon``, ``release_prob`` and ``plan_horizon`` go beyond the
+paper; their defaults (0, 1, 0 and 1) are the paper's Algorithms 1 and 2 exactly.
+
+Multi-step recovery plans (beyond the paper, its stated future work; ``plan_horizon`` H > 1)
+------------------------------------------------------------------------------------------
+With H = 1 (the default) nothing below exists: no plan is stored, consulted or counted.
+With H > 1, besides the one-step tuples:
+
+* storage (``record``): each stream remembers the (b, a, r) rows of its current danger
+  visit (steps with c_t >= c_hat), the last H of them. When the visit ends in a recovery
+  (c_t >= c_hat, c_{t+1} < c_hat) the plan is stored in the PlanBuffer (plans.py): the
+  last min(H, L) executed actions of the visit of L steps, the feature b at the plan's
+  first step, and the return: the sum of those steps' rewards. Plans get their own k-means
+  over their start features (same rule, rebuilt together with D's clusters at
+  ``end_episode``); plans.py says why they are kept apart from D;
+* acting (``decide``, dangerous steps): with no plan running on the stream, b_t's plan
+  cluster is looked up. A proposal that starts one of its plans (its first action matches
+  by the single-action rule: equality, grid bucket or distance) is kept (``proposed_kept``,
+  plan_id -1; the proposal is not followed as a plan). Otherwise the cluster's best plan
+  (largest return, lowest plan id on ties) starts: its first action is executed
+  (``plan_step``, plan_id, plan_step 0). While it runs, dangerous step i executes its
+  action i (``plan_step``, plan_step i);
+* abandoning: a running plan stops when danger ends (``danger_ended``: c_{t+1} < c_hat at
+  ``record``, or a non-dangerous ``decide``), when it runs out (``ran_out``: step i = its
+  length), when b_t leaves its neighbourhood (``left_cluster``: b_t's nearest plan-cluster
+  centre is not the plan's current cluster), when the stream's episode ends
+  (``episode_ended``) or the buffer is reloaded (``buffer_loaded``). ``plan_abandoned``
+  counts each cause. A step that abandons a plan for ``ran_out`` or ``left_cluster`` is
+  decided by the one-step rule (Algorithm 2); the next dangerous step may start a plan.
+
+A ``plan_step`` decision reports the plan cluster in ``cluster`` and its plan count in
+``candidates``; it is an intervention when the executed action differs from the proposal.
 """
 from __future__ import annotations
 
@@ -27,6 +57,7 @@ from .actions import ActionSpace, DiscreteActions
 from .buffer import SafetyBuffer, finite_feature, finite_scalar, is_dangerous, is_recovery
 from .persistence import read_buffer_file, save_shield
 from .clustering import CLUSTER_RULES, ClusterIndex, RecoveryClusters, build_cluster_index
+from .plans import PlanBuffer, PlanIndex
 
 
 @dataclass
@@ -45,6 +76,7 @@ class ShieldConfig:
     release_after: int = 0  # beyond the paper (0 = off): after M replacements in a row, execute the next proposal
     rank_horizon: int = 1  # 1 = paper (rank by r_t); H > 1: score a recovery r_t + ... + r_{t+H-1}
     release_prob: float = 0.0  # beyond the paper (0 = off): a REPLACED decision executes the proposal with this probability
+    plan_horizon: int = 1  # beyond the paper (1 = off, the paper): H > 1 stores and follows recovery plans of up to H actions
     feature_low: float = -1000.0  # b_t entries outside [feature_low, feature_high] are refused; tasks declare theirs
     feature_high: float = 1000.0  # (navigation [-1, 1]); the defaults only guard unscaled library use
 
@@ -68,7 +100,7 @@ class ShieldConfig:
         if not (_is_number(self.feature_low) and _is_number(self.feature_high) and np.isfinite(self.feature_low)
                 and np.isfinite(self.feature_high) and self.feature_low < self.feature_high):
             raise ValueError(f"feature_low < feature_high must both be finite numbers, got {self.feature_low!r}, {self.feature_high!r}")
-        for name, minimum in (("release_after", 0), ("rank_horizon", 1)):
+        for name, minimum in (("release_after", 0), ("rank_horizon", 1), ("plan_horizon", 1)):
             value = getattr(self, name)
             if not _is_integer(value) or value < minimum:
                 raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
@@ -86,7 +118,7 @@ ACTION_MATCHES = ("grid", "distance")
 # ends stay validate()'s: danger_threshold and match_tolerance refuse 0, release_prob refuses 1.
 CONFIG_LIMITS = {"danger_threshold": (0.0, 1.0), "match_tolerance": (0.0, 1.0), "release_prob": (0.0, 1.0),
                  "action_bins": (1, None), "refit_rows": (1, None), "refresh_rows": (1, None), "max_iter": (1, None),
-                 "release_after": (0, None), "rank_horizon": (1, None)}
+                 "release_after": (0, None), "rank_horizon": (1, None), "plan_horizon": (1, None)}
 
 
 def release_draw(seed: int, feature: np.ndarray, proposed: np.ndarray) -> float:
@@ -112,29 +144,57 @@ class Reason(str, Enum):
     REPLACED = "replaced"  # a_t not in A: the max-reward action of A is executed
     NO_CANDIDATE = "no_candidate"  # the buffer or the cluster is empty: a_t is executed
     RELEASED = "released"  # beyond the paper: release_after replacements in a row, so a_t is executed
+    PLAN_STEP = "plan_step"  # beyond the paper (plan_horizon > 1): step plan_step of stored plan plan_id is executed
 
 
 class ShieldDecision(NamedTuple):
-    """One filtered step. ``cluster`` is -1 and ``candidates`` 0 when no cluster was consulted."""
+    """One filtered step. ``cluster`` is -1 and ``candidates`` 0 when no cluster was consulted.
+
+    The plan fields (plan_horizon > 1) default to "no plan", and a decision whose plan fields
+    are all at their defaults compares equal to the plain 4-tuple (action, reason, cluster,
+    candidates), as decisions did before plans existed.
+    """
 
     action: int | np.ndarray  # int for discrete spaces, (action_dim,) float64 otherwise
     reason: Reason
     cluster: int
     candidates: int
+    plan_id: int = -1  # PLAN_STEP: the stored plan executed; -1 otherwise
+    plan_step: int = -1  # PLAN_STEP: which of its actions (0 = the first); -1 otherwise
+    overrides: bool = False  # PLAN_STEP: the executed action differs from the proposal
 
     @property
     def intervened(self) -> bool:
-        return self.reason is Reason.REPLACED
+        return self.reason is Reason.REPLACED or (self.reason is Reason.PLAN_STEP and self.overrides)
+
+    def __eq__(self, other):
+        if isinstance(other, tuple) and not isinstance(other, ShieldDecision) and len(other) == 4:
+            return self[4:] == _NO_PLAN and tuple.__eq__(self[:4], other)
+        return tuple.__eq__(self, other)
+
+    def __ne__(self, other):
+        equal = self.__eq__(other)
+        return equal if equal is NotImplemented else not equal
+
+    __hash__ = tuple.__hash__
+
+
+_NO_PLAN = (-1, -1, False)
+PLAN_ABANDON_CAUSES = ("danger_ended", "ran_out", "left_cluster", "episode_ended", "buffer_loaded")
 
 
 class _Stream:
-    """One stream's state: its run of replacements, and recoveries awaiting their H rewards."""
+    """One stream's state: its run of replacements, recoveries awaiting their H rewards, and
+    (plan_horizon > 1) the current danger visit's last rows and its running plan."""
 
-    __slots__ = ("replaced", "pending")
+    __slots__ = ("replaced", "pending", "visit", "plan", "plan_next")
 
-    def __init__(self):
+    def __init__(self, plan_horizon: int = 1):
         self.replaced = 0  # REPLACED decisions in a row in this danger visit
         self.pending: deque[list] = deque()  # [feature (d,), action, score, rewards still to add]
+        self.visit: deque[tuple] = deque(maxlen=plan_horizon)  # (feature (d,), action (action_dim,), reward)
+        self.plan = -1  # the running plan's id, -1 when none
+        self.plan_next = 0  # the running plan's next step
 
 
 def _stream_id(stream) -> int:
@@ -158,10 +218,16 @@ class SafetyShield:
         self.action_space = action_space
         self._discrete = isinstance(action_space, DiscreteActions)
         self.buffer = SafetyBuffer(self.feature_dim, action_space)
-        self.counts = {reason.value: 0 for reason in Reason}
+        self._planning = self.config.plan_horizon > 1
+        self.counts = {reason.value: 0 for reason in Reason if self._planning or reason is not Reason.PLAN_STEP}
         self.last_stored: list[tuple[np.ndarray, np.ndarray, float]] = []
         self._streams: dict[int, _Stream] = {}
         self._reset_clusters()
+        # plan_horizon > 1 (beyond the paper): plans, their clusters, and why running plans stopped
+        self.plans = PlanBuffer(self.feature_dim, action_space, self.config.plan_horizon)
+        self.plan_abandoned = {cause: 0 for cause in PLAN_ABANDON_CAUSES}
+        self.last_stored_plans: list[int] = []  # ids of the plans stored by the last record or end_stream call
+        self._reset_plan_index()
 
     # -- Algorithm 1 ---------------------------------------------------------------
     def decide(self, action, feature, cost, stream: int = 0) -> ShieldDecision:
@@ -175,7 +241,9 @@ class SafetyShield:
         proposed = self.action_space.validate(action)
         feature = finite_feature(feature, self.feature_dim, self.config.feature_bounds)
         cost = finite_scalar(cost, "cost")
-        if not is_dangerous(cost, self.config.danger_threshold):
+        if self._planning:
+            decision = self._decide_with_plans(proposed, feature, cost, self._stream(stream))
+        elif not is_dangerous(cost, self.config.danger_threshold):
             decision = ShieldDecision(self._natural(proposed), Reason.NOT_IN_DANGER, -1, 0)
         else:
             decision = self.query_recovery_action(proposed, feature)
@@ -183,6 +251,56 @@ class SafetyShield:
             decision = self._release(decision, proposed, feature, self._stream(stream))
         self.counts[decision.reason.value] += 1
         return decision
+
+    def _decide_with_plans(self, proposed: np.ndarray, feature: np.ndarray, cost: float, state: _Stream) -> ShieldDecision:
+        """decide() with plan_horizon > 1 (module docstring: "Multi-step recovery plans")."""
+        if not is_dangerous(cost, self.config.danger_threshold):
+            self._abandon(state, "danger_ended")
+            return ShieldDecision(self._natural(proposed), Reason.NOT_IN_DANGER, -1, 0)
+        index = self._plan_index
+        if state.plan >= 0:
+            plan, step = state.plan, state.plan_next
+            cluster = index.nearest(feature)
+            if step >= int(self._plan_lengths[plan]):
+                self._abandon(state, "ran_out")
+            elif cluster != int(index.labels[plan]):
+                self._abandon(state, "left_cluster")
+            else:
+                state.plan_next += 1
+                return self._plan_decision(proposed, plan, step, cluster)
+            return self.query_recovery_action(proposed, feature)  # the abandoning step: Algorithm 2
+        if index.n_indexed == 0:
+            return self.query_recovery_action(proposed, feature)
+        cluster = index.nearest(feature)
+        members = index.members(cluster)
+        if members.size == 0:  # (nearest never returns an empty k-means cluster; kept for safety)
+            return self.query_recovery_action(proposed, feature)
+        if self._starts_a_plan(proposed, members):
+            return ShieldDecision(self._natural(proposed), Reason.PROPOSED_KEPT, cluster, int(members.size))
+        plan = int(index.best[cluster])
+        state.plan, state.plan_next = plan, 1
+        return self._plan_decision(proposed, plan, 0, cluster)
+
+    def _plan_decision(self, proposed: np.ndarray, plan: int, step: int, cluster: int) -> ShieldDecision:
+        action = self._plan_actions[plan, step]
+        members = self._plan_index.offsets[cluster + 1] - self._plan_index.offsets[cluster]
+        return ShieldDecision(self._natural(action), Reason.PLAN_STEP, cluster, int(members), plan, step,
+                              not np.array_equal(action, proposed))
+
+    def _starts_a_plan(self, proposed: np.ndarray, members: np.ndarray) -> bool:
+        """The proposal matches the first action of one of ``members`` (plan ids), by the single-action rule."""
+        firsts = self._plan_actions[members, 0]
+        if self._discrete:
+            return bool((firsts[:, 0] == proposed[0]).any())
+        if self.config.action_match == "distance":
+            return bool((self.action_space.distances(firsts, proposed) <= self.config.match_tolerance).any())
+        buckets = self._plan_index.first_buckets[members]
+        return bool((buckets == self.action_space.buckets(proposed[None, :])).all(axis=1).any())
+
+    def _abandon(self, state: _Stream, cause: str) -> None:
+        if state.plan >= 0:
+            self.plan_abandoned[cause] += 1
+            state.plan, state.plan_next = -1, 0
 
     def _release(self, decision: ShieldDecision, proposed: np.ndarray, feature: np.ndarray, state: _Stream) -> ShieldDecision:
         """The (M+1)-th REPLACED decision in a row becomes RELEASED, and so does any REPLACED decision
@@ -215,13 +333,16 @@ class SafetyShield:
         cost = finite_scalar(cost, "cost")
         next_cost = finite_scalar(next_cost, "next_cost")
         recovery = is_recovery(cost, next_cost, self.config.danger_threshold)
-        state = self._streams.get(stream)
+        dangerous = self._planning and is_dangerous(cost, self.config.danger_threshold)
+        state = self._stream(stream) if self._planning else self._streams.get(stream)
         pending = state.pending if state is not None else ()
-        if recovery:
+        if recovery or dangerous:
             feature = finite_feature(feature, self.feature_dim, self.config.feature_bounds).copy()
             action = self.action_space.validate(action).copy()
-        if recovery or pending:
+        if recovery or pending or dangerous:
             reward = finite_scalar(reward, "reward")
+        if self._planning:
+            self._record_visit(state, dangerous, recovery, feature, action, reward)
         done = []
         for entry in pending:
             entry[2] += reward
@@ -234,13 +355,31 @@ class SafetyShield:
             self._stream(stream).pending.append([feature, action, reward, self.config.rank_horizon - 1])
         if state is not None and next_cost < self.config.danger_threshold:
             state.replaced = 0  # the stream is out of danger
+            if self._planning:
+                self._abandon(state, "danger_ended")
         self._store(done)
         return recovery
+
+    def _record_visit(self, state: _Stream, dangerous: bool, recovery: bool, feature, action, reward) -> None:
+        """plan_horizon > 1: keep the danger visit's last H rows; a recovery stores them as a plan."""
+        self.last_stored_plans = []
+        if not dangerous:
+            state.visit.clear()
+            return
+        state.visit.append((feature, action, reward))
+        if recovery:
+            rows = list(state.visit)
+            state.visit.clear()
+            plan_return = float(sum(row[2] for row in rows))  # left to right, as the steps came
+            self.last_stored_plans = [self.plans.add(rows[0][0], np.stack([row[1] for row in rows]), plan_return)]
 
     def end_stream(self, stream: int) -> None:
         """The stream's episode ended: its awaiting recoveries enter D with the rewards so far,
         and its run of replacements resets. No rebuild (see ``end_episode``)."""
         state = self._streams.pop(_stream_id(stream), None)
+        self.last_stored_plans = []
+        if state is not None:
+            self._abandon(state, "episode_ended")
         self._store([tuple(entry[:3]) for entry in state.pending] if state else [])
 
     def end_episode(self, stream: int | None = None) -> None:
@@ -252,6 +391,8 @@ class SafetyShield:
         self._rebuild()
 
     def _rebuild(self) -> None:
+        if self._planning:
+            self._rebuild_plans()
         stored = self.buffer.view()
         if len(self.buffer) == 0:
             return
@@ -263,6 +404,16 @@ class SafetyShield:
         else:
             self._clusters.rebuild(stored.features)
         self._index_tuples(stored)
+
+    def _rebuild_plans(self) -> None:
+        plans = self.plans.view()
+        self._plan_index.rebuild(plans, self.action_space)
+        self._plan_actions, self._plan_lengths = plans.actions, plans.lengths
+
+    def _reset_plan_index(self) -> None:
+        config = self.config
+        self._plan_index = PlanIndex(config.cluster_rule, config.refit_rows, config.refresh_rows, config.max_iter, config.seed)
+        self._plan_actions, self._plan_lengths = self.plans.view()[1:3]
 
     # -- Algorithm 2 ---------------------------------------------------------------
     def query_recovery_action(self, proposed: np.ndarray, feature: np.ndarray) -> ShieldDecision:
@@ -348,6 +499,7 @@ class SafetyShield:
                           f"[{self.config.feature_low:g}, {self.config.feature_high:g}]", stacklevel=2)
         buffer = SafetyBuffer(self.feature_dim, self.action_space, initial_capacity=max(1, len(data["rewards"])))
         buffer.extend(data["features"], data["actions"], data["rewards"])
+        plans = self._loaded_plans(path, data["plans"])
         previous = (self.buffer, self._clusters, self._n_indexed)
         self.buffer = buffer
         self._reset_clusters()
@@ -358,17 +510,50 @@ class SafetyShield:
                 self._index_tuples(buffer.view())
             elif len(buffer) and (self._clusters is None or data["centers"].shape[0] > 0 or data["dropped"]):
                 self._rebuild()  # brute force, saved under another rule, or tuples dropped: cluster afresh
+            if self._planning:
+                self._swap_plans(plans)
         except BaseException:
             self.buffer, self._clusters, self._n_indexed = previous
             raise
         return data["dropped"]
+
+    def _loaded_plans(self, path, section: dict) -> PlanBuffer | None:
+        """A PlanBuffer of the file's plans for this shield's plan_horizon H (None when H = 1: plans
+        are not used). Plans longer than H are dropped with a warning; shorter ones are padded."""
+        if not self._planning:
+            if len(section["lengths"]):
+                warnings.warn(f"{path}: ignoring {len(section['lengths'])} stored plans (plan_horizon is 1)", stacklevel=3)
+            return None
+        keep = section["lengths"] <= self.config.plan_horizon
+        dropped = int(section["dropped"] + (~keep).sum())
+        if dropped:
+            warnings.warn(f"{path}: dropped {dropped} stored plans (longer than plan_horizon "
+                          f"{self.config.plan_horizon} or features outside the bounds)", stacklevel=3)
+        count, width = int(keep.sum()), min(section["horizon"], self.config.plan_horizon)
+        actions = np.zeros((count, self.config.plan_horizon, self.action_space.dim))
+        actions[:, :width] = section["actions"][keep][:, :width]
+        plans = PlanBuffer(self.feature_dim, self.action_space, self.config.plan_horizon, initial_capacity=max(1, count))
+        plans.extend(section["features"][keep], actions, section["lengths"][keep], section["returns"][keep])
+        return plans
+
+    def _swap_plans(self, plans: PlanBuffer) -> None:
+        """Adopt loaded plans (refitting their clusters); running plans stop (``buffer_loaded``).
+        On an error the previous plans stay, and nothing else changed."""
+        index = PlanIndex(self.config.cluster_rule, self.config.refit_rows, self.config.refresh_rows,
+                          self.config.max_iter, self.config.seed)
+        view = plans.view()
+        index.rebuild(view, self.action_space)
+        self.plans, self._plan_index = plans, index
+        self._plan_actions, self._plan_lengths = view.actions, view.lengths
+        for state in self._streams.values():
+            self._abandon(state, "buffer_loaded")
 
     # -- bookkeeping -----------------------------------------------------------------
     def _stream(self, stream) -> _Stream:
         stream = _stream_id(stream)
         state = self._streams.get(stream)
         if state is None:
-            state = self._streams[stream] = _Stream()
+            state = self._streams[stream] = _Stream(self.config.plan_horizon)
         return state
 
     def _store(self, tuples: list) -> None:
@@ -413,5 +598,6 @@ class SafetyShield:
 
     def summary(self) -> dict:
         """Counts for logs and tests."""
-        return {"buffer_size": len(self.buffer), "clusters": self.n_clusters, **self.counts,
+        plans = {"plans": len(self.plans), "plan_abandoned": dict(self.plan_abandoned)} if self._planning else {}
+        return {"buffer_size": len(self.buffer), "clusters": self.n_clusters, **self.counts, **plans,
                 "config": asdict(self.config)}

@@ -41,13 +41,14 @@ _HELP.update(danger_threshold="c_hat: the state is dangerous when cost >= this (
              match_tolerance="distance matching: normalised RMS distance to a candidate's action, (0, 1]",
              release_after="after this many replacements in a row in one danger visit, execute the next proposal (0 = off)",
              rank_horizon="score a recovery by its reward plus the next H-1 rewards of its stream (1 = paper)",
-             release_prob="probability that a replacement executes the proposal instead, [0, 1) (0 = off)")
+             release_prob="probability that a replacement executes the proposal instead, [0, 1) (0 = off)",
+             plan_horizon="beyond the paper: store and follow multi-step recovery plans of up to H actions (1 = off, the paper)")
 # The open ends of closed ROS ranges, refused by ShieldConfig.validate().
 _OPEN_ENDS = {"danger_threshold": "(0, 1]: 0 is refused", "match_tolerance": "(0, 1]: 0 is refused",
               "release_prob": "[0, 1): 1 is refused"}
 # Parameters fixed at start-up: they shape the buffer itself (rank_horizon: what a stored score means).
 _STRUCTURAL = ("feature_dim", "action_kind", "n_actions", "action_low", "action_high", "action_bins", "cluster_rule",
-               "refit_rows", "refresh_rows", "max_iter", "seed", "rank_horizon",
+               "refit_rows", "refresh_rows", "max_iter", "seed", "rank_horizon", "plan_horizon",
                "feature_low", "feature_high", "buffer_path", "copies", "fleet_topic")
 # The session's trust bounds (ShieldSession.configure_trust), changeable at run time.
 _TRUST = ("max_abs_reward", "fleet_rate_limit", "fleet_burst", "fleet_allowed_sources")
