@@ -11,10 +11,13 @@ reports per task and algorithm, failures and return side by side:
   * D's action histogram (discrete tasks) and its entropy in bits (log2(5) = 2.32 max).
 Targets (issue 10, goal_nav and push_nav): the best PPO-Buffer configuration's failures
 <= 0.5x PPO's with final return >= 0.9x PPO's.
+``--plan-horizon 1 3 5 10`` (issue 13) runs PPO and PPO-Buffer at each shield.plan_horizon
+(labels ppo_buffer_h<H>; 1 = the paper's one-step shield) and adds plan_st (plan steps
+executed per run) and plan_out (the share of plan executions that ended by leaving danger).
 
 Usage: python bench/learning_bench.py [--tasks goal_nav push_nav] [--steps 200000] [--seeds 0 1 2]
        [--algos ppo ppo_buffer ppo_buffer_plus] [--set train.pretrain_epochs=3 ...] [--out runs/learning]
-       (overrides apply to every run; shield.* only to buffer runs)
+       [--plan-horizon 1 3 5 10] (overrides apply to every run; shield.* only to buffer runs)
 Prints a table per task, then one JSON line as the last line. Finished runs are reused.
 """
 from __future__ import annotations
@@ -31,16 +34,25 @@ import numpy as np
 ALGOS = ["ppo", "ppo_buffer", "ppo_buffer_plus"]
 
 
+def resolve_label(label: str, overrides: dict) -> tuple[str, dict]:
+    """``ppo_buffer_h5`` (the --plan-horizon sweep) -> ("ppo_buffer", overrides + shield.plan_horizon 5)."""
+    algo, marker, horizon = label.rpartition("_h")
+    if marker and horizon.isdigit() and "buffer" in algo:
+        return algo, {**overrides, "shield.plan_horizon": int(horizon)}
+    return label, overrides
+
+
 def run_one(job) -> str:
-    task, algo, seed, steps, out, overrides = job
+    task, label, seed, steps, out, overrides = job
     from safeplan_learner.training import train
-    folder = Path(out) / f"{task}-{algo}-s{seed}"
+    folder = Path(out) / f"{task}-{label}-s{seed}"
+    algo, overrides = resolve_label(label, overrides)
     overrides = {k: v for k, v in overrides.items() if not k.startswith("shield.") or "buffer" in algo}
     if (folder / "checkpoint.pt").exists():
         train(task, algo, steps, seed, folder, resume=True, overrides=overrides, quiet=True)
     else:
         train(task, algo, steps, seed, folder, overrides=overrides, quiet=True)
-    print(f"done {algo} seed {seed}", file=sys.stderr, flush=True)
+    print(f"done {label} seed {seed}", file=sys.stderr, flush=True)
     return str(folder)
 
 
@@ -83,7 +95,11 @@ def summarise(task: str, algo: str, args) -> dict:
             "escape_within_5": sum(total(run, "replacements_escaped") for run in runs) / resolved if resolved else None,
             "buffer_size": float(np.mean([run[-1]["buffer_size"] for run in runs])),
             "buffer_actions": np.sum([h[0] for h in histograms], axis=0).tolist() if histograms else None,
-            "buffer_entropy_bits": float(np.mean([h[1] for h in histograms])) if histograms else None}
+            "buffer_entropy_bits": float(np.mean([h[1] for h in histograms])) if histograms else None,
+            "plan_steps": float(np.mean([total(run, "plan_steps") for run in runs])),
+            "plans_left_danger": (sum(total(run, "plans_left_danger") for run in runs)
+                                  / max(1.0, sum(total(run, "plans_ended") for run in runs)))
+            if any(total(run, "plans_ended") for run in runs) else None}
 
 
 def fmt(value, spec: str) -> str:
@@ -98,10 +114,14 @@ def main(argv=None) -> int:
     parser.add_argument("--algos", nargs="+", default=ALGOS)
     parser.add_argument("--final-epochs", type=int, default=5)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--plan-horizon", type=int, nargs="+", default=[], metavar="H",
+                        help="sweep shield.plan_horizon over these values (replaces --algos with ppo + ppo_buffer_h<H>)")
     parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="config override for every run")
     parser.add_argument("--out", default="runs/learning")
     parser.add_argument("--figure", default="docs/figures/learning_{task}.png", help="learning-curve PNG ('' = none)")
     args = parser.parse_args(argv)
+    if args.plan_horizon:  # issue 13's sweep: PPO, then PPO-Buffer at each plan horizon (1 = the paper's one-step shield)
+        args.algos = ["ppo"] + [f"ppo_buffer_h{h}" for h in args.plan_horizon]
     import yaml
     overrides = {item.partition("=")[0]: yaml.safe_load(item.partition("=")[2]) for item in args.set}
     jobs = [(task, algo, seed, args.steps, args.out, overrides) for task in args.tasks for algo in args.algos for seed in args.seeds]
@@ -113,7 +133,7 @@ def main(argv=None) -> int:
         base = results.get("ppo")
         print(f"\n{task}: {args.steps} steps, seeds {args.seeds}")
         print(f"{'algo':>16} {'failures':>15} {'rel_f':>5} {'final_return':>14} {'rel_r':>5} {'interv':>6} {'released':>8} "
-              f"{'visit_len':>9} {'recov':>5} {'esc@5':>5} {'buffer':>6} {'H(D)':>5}  D actions")
+              f"{'visit_len':>9} {'recov':>5} {'esc@5':>5} {'buffer':>6} {'H(D)':>5} {'plan_st':>7} {'plan_out':>8}  D actions")
         for algo, r in results.items():
             if base:
                 r["relative_failures"] = r["cumulative_failures_mean"] / max(base["cumulative_failures_mean"], 1e-9)
@@ -122,7 +142,8 @@ def main(argv=None) -> int:
                   f"{fmt(r.get('relative_failures'), '.2f'):>5} {r['final_return_mean']:>6.2f} +- {r['final_return_std']:<5.2f}"
                   f"{fmt(r.get('relative_return'), '.2f'):>5} {r['intervention_rate']:>6.3f} {r['released']:>8.0f} "
                   f"{fmt(r['danger_visit_length'], '.2f'):>9} {fmt(r['visits_recovered'], '.2f'):>5} "
-                  f"{fmt(r['escape_within_5'], '.2f'):>5} {r['buffer_size']:>6.0f} {fmt(r['buffer_entropy_bits'], '.2f'):>5}  "
+                  f"{fmt(r['escape_within_5'], '.2f'):>5} {r['buffer_size']:>6.0f} {fmt(r['buffer_entropy_bits'], '.2f'):>5} "
+                  f"{r['plan_steps']:>7.0f} {fmt(r['plans_left_danger'], '.2f'):>8}  "
                   f"{r['buffer_actions'] or '-'}")
         everything[task] = results
         if args.figure:

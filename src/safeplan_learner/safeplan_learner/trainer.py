@@ -46,7 +46,8 @@ from .networks import ActorCritic
 
 METRICS = ["epoch", "env_steps", "episodes", "return_mean", "cost_mean", "failure_rate", "cumulative_failures",
            "interventions", "intervention_rate", "buffer_size", "steps_per_s", "lagrange_multiplier", "kl", "vf_loss",
-           "released", "danger_visits", "danger_steps", "recovered_visits", "replacements_escaped", "replacements_resolved"]
+           "released", "danger_visits", "danger_steps", "recovered_visits", "replacements_escaped", "replacements_resolved",
+           "plan_steps", "plans_ended", "plans_left_danger"]
 CHECKPOINT, BUFFER_FILE, METRICS_FILE = "checkpoint.pt", "shield_buffer.npz", "metrics.csv"
 
 
@@ -110,7 +111,8 @@ class Trainer:
         obs = np.array(obs)
         returns, episode_costs, lengths = np.zeros(n), np.zeros(n), np.zeros(n, dtype=int)
         finished = {"return": [], "cost": [], "length": [], "failure": []}
-        interventions = queries = released = 0
+        interventions = queries = released = plan_steps = 0
+        abandoned_before = dict(getattr(self.shield, "plan_abandoned", {}) or {})
         shielding, recording = self.shield_active(), self.recording_active()
         fear_stats, update_stats = {}, {}
         if self.ac is not None:
@@ -129,6 +131,7 @@ class Trainer:
                     queries += 1
                     replaced_now[k] = decision.intervened
                     released += decision.reason is Reason.RELEASED
+                    plan_steps += decision.reason is Reason.PLAN_STEP
             interventions += int(replaced_now.sum())
             costs_before = costs.copy()
             next_obs, rewards, step_costs = np.empty_like(obs), np.zeros(n), np.zeros(n)
@@ -195,7 +198,14 @@ class Trainer:
                 "steps_per_s": self.steps_per_env * n / elapsed,
                 "lagrange_multiplier": self.lagrange.multiplier if self.lagrange is not None else 0.0,
                 "kl": update_stats.get("kl", 0.0), "vf_loss": update_stats.get("vf_loss", fear_stats.get("q_loss", 0.0)),
-                "released": released, **self.danger.epoch_counts()}
+                "released": released, **self.danger.epoch_counts(), "plan_steps": plan_steps,
+                **self._plan_counts(abandoned_before)}
+
+    def _plan_counts(self, before: dict) -> dict:
+        """Plans that ended this epoch (issue 13), and how many of them by leaving danger."""
+        after = getattr(self.shield, "plan_abandoned", None) or {}
+        delta = {cause: after[cause] - before.get(cause, 0) for cause in after}
+        return {"plans_ended": sum(delta.values()), "plans_left_danger": delta.get("danger_ended", 0)}
 
     def _update(self, mean_episode_cost: float, mean_length: float) -> dict:
         # The epoch's last step is truncated or terminated in every copy, so no value follows it.
