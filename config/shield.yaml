@@ -28,6 +28,7 @@
     save_every_episodes: 10
     copies: 1                 # interleaved task copies K on the step topic (the sim node's copies)
     fleet_topic: ""           # e.g. /fleet/recoveries to share recoveries with other shields ("" = off)
+    fleet_plan_topic: ""      # plan_horizon > 1 and fleet_topic set: topic for recovery plans ("" = <fleet_topic>_plans)
     diagnostics_period: 1.0   # seconds between /diagnostics reports (0 = off)
     hardware_id: ""           # "" = the node's namespace (robot0), or "safeplan" at the root
     max_abs_reward: 1000.0    # step rewards and fleet scores with |r| above this are refused, > 0

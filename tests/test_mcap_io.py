@@ -124,6 +124,36 @@ def test_rclpy_bytes_decode_exactly():
                                                            cost_value=0.5, policy_version=4))) == (1, 2, 3, -1.5, 0.25, 0.5, 4)
 
 
+def test_intervention_plan_fields_match_rclpy_bytes_exactly():
+    serialization = pytest.importorskip("rclpy.serialization")
+    serialize = serialization.serialize_message
+    from safeplan_interfaces.msg import Intervention
+    for proposed, executed in (([1.0], [2.0]), ([], []), ([0.5, -0.5], [])):
+        msg = Intervention(copy=1, episode=2, step=3, reason=5, cluster=0, candidates=2, proposed=proposed,
+                           executed=executed, plan_id=7, plan_step=2)
+        data = mcap_io.InterventionData(1, 2, 3, 5, 0, 2, np.array(proposed), np.array(executed), 7, 2)
+        ours = mcap_io.encode_intervention(data)
+        # byte equality would compare padding, which rclpy leaves uninitialised: each side reads the other's instead
+        mine = serialization.deserialize_message(ours, Intervention)  # rclpy reads what the encoder writes
+        assert (mine.copy, mine.episode, mine.step, mine.reason, mine.cluster, mine.candidates, mine.plan_id,
+                mine.plan_step) == (1, 2, 3, 5, 0, 2, 7, 2)
+        assert list(mine.proposed) == proposed and list(mine.executed) == executed
+        back = mcap_io.decode_intervention(serialize(msg))
+        assert back[:6] == (1, 2, 3, 5, 0, 2) and (back.plan_id, back.plan_step) == (7, 2)
+        assert back.proposed.tolist() == proposed and back.executed.tolist() == executed
+    default = mcap_io.InterventionData(0, 0, 0, 2, 1, 3, np.array([1.0]), np.array([2.0]))
+    assert mcap_io.decode_intervention(mcap_io.encode_intervention(default))[-2:] == (-1, -1)
+    assert mcap_io.REASON_NAMES[5] == "plan_step"
+    # an Intervention recorded before plan_id / plan_step (its file's schema has neither): both read as -1,
+    # whatever padding follows executed
+    old = mcap_io.encode_intervention(default)[:-8] + b"c.so\x00\xdc\xb3\x93"
+    assert mcap_io.decode_intervention(old, plan_fields=False)[-2:] == (-1, -1)
+    raw = mcap_io.RawMessage("/intervention", mcap_io.INTERVENTION, 0, old, 0, plan_fields=False)
+    assert mcap_io.decode_message("old.mcap", raw)[:6] == (0, 0, 0, 2, 1, 3)
+    with pytest.raises(ValueError, match="plan_id and plan_step must both be -1 or both >= 0, got -1, 4"):
+        mcap_io.decode_intervention(mcap_io.encode_intervention(default._replace(plan_step=4)))
+
+
 def test_invalid_values_are_refused_by_field():
     good = StepData(0, 0, 0, 0.0, 0.5, False, False, np.zeros(2), np.zeros(1))
     for bad, field in ((good._replace(cost=1.5), "cost must be in"), (good._replace(reward=float("nan")), "finite"),

@@ -100,3 +100,39 @@ def test_a_decoded_step_is_always_finite_with_cost_in_range(feature, cost):
     except ValueError:
         return
     assert 0.0 <= rec.cost <= 1.0 and np.all(np.isfinite(rec.feature))
+
+
+def test_interventions_carry_plan_id_and_plan_step_and_default_to_none():
+    from safeplan_interfaces.msg import Intervention as Msg
+    plan = InterventionRecord(1, 2, Reason.PLAN_STEP, 4, 2, np.array([1.0]), np.array([3.0]), 0, 7, 2)
+    msg = intervention_batch_message([plan]).interventions[0]
+    assert (msg.reason, msg.plan_id, msg.plan_step) == (Msg.PLAN_STEP, 7, 2)
+    assert intervention_record(msg) == plan._replace(proposed=msg.proposed, executed=msg.executed)
+    assert intervention_record(msg)[-2:] == (7, 2)
+    plain = intervention_batch_message([InterventionRecord(1, 2, Reason.REPLACED, 4, 9, np.array([1.0]),
+                                                           np.array([2.0]))]).interventions[0]
+    assert (plain.plan_id, plain.plan_step) == (-1, -1) and intervention_record(plain)[-2:] == (-1, -1)
+    assert (Msg().plan_id, Msg().plan_step) == (0, 0)  # a bare message: 0 / 0 is a valid plan step
+    for bad in ((-1, 0), (3, -1), (-2, -2)):
+        with pytest.raises(ValueError, match=f"plan_id and plan_step must both be -1 or both >= 0, got {bad[0]}, {bad[1]}"):
+            intervention_record(Msg(reason=5, plan_id=bad[0], plan_step=bad[1]))
+
+
+def test_recovery_plans_round_trip_and_refuse_malformed_ones():
+    from safeplan_interfaces.msg import RecoveryPlan
+    from safeplan_shield.messages import RecoveryPlanRecord, recovery_plan_message, recovery_plan_record
+    rec = RecoveryPlanRecord(2**48 - 1, -0.5, np.array([0.25, 0.75]), np.array([[1.0, -1.0], [0.5, 0.0], [0.0, 1.0]]))
+    msg = recovery_plan_message(rec)
+    assert (msg.source, msg.plan_return, msg.length) == (2**48 - 1, -0.5, 3)
+    assert msg.actions.tolist() == [1.0, -1.0, 0.5, 0.0, 0.0, 1.0]  # row-major
+    back = recovery_plan_record(msg, feature_dim=2, action_dim=2)
+    assert (back.source, back.plan_return, back.feature.tolist(), back.actions.tolist()) == (
+        2**48 - 1, -0.5, [0.25, 0.75], [[1.0, -1.0], [0.5, 0.0], [0.0, 1.0]])
+    good = dict(source=1, plan_return=0.0, length=2, start_feature=[0.0, 0.0], actions=[0.0, 1.0])
+    for change, message in (({"length": 0}, "length must be >= 1, got 0"),
+                            ({"length": 3}, "actions must have 3 values, got 2"),
+                            ({"start_feature": [0.0]}, "start_feature must have 2 values, got 1"),
+                            ({"plan_return": math.inf}, "plan_return must be finite"),
+                            ({"actions": [0.0, math.nan]}, "actions must be finite")):
+        with pytest.raises(ValueError, match=message):
+            recovery_plan_record(RecoveryPlan(**{**good, **change}), feature_dim=2, action_dim=1)

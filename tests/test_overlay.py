@@ -27,6 +27,8 @@ def test_caption_names_the_step_cost_and_decision():
     assert caption(2, 0.0, calm, ACTION_NAMES) == "step 2 | cost 0.00 | not_in_danger | forward"
     assert caption(4, 0.0) == "step 4 | cost 0.00"  # nothing recorded for this step
     assert caption(40, 1.0, end="FAILURE") == "step 40 | cost 1.00 | FAILURE"
+    plan = Decision(9, "plan_step", 1, 2, (1.0,), (0.0,), 4, 1)
+    assert caption(9, 0.9, plan, ACTION_NAMES) == "step 9 | cost 0.90 | plan_step | cluster 1 | candidates 2 | plan 4 step 1 | forward -> stop"
 
 
 def test_intervention_json_becomes_a_decision_and_its_colour():

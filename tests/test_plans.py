@@ -321,3 +321,38 @@ def test_every_executed_action_is_the_proposal_a_plan_step_or_the_one_step_fallb
                 assert decision.action == proposal
         if next_cost < 0.5:
             running[stream] = None  # danger ended: the plan was abandoned
+
+
+# -- plans found elsewhere (the fleet) -----------------------------------------------------
+def test_add_plan_stores_a_validated_plan_that_is_followed_after_the_rebuild():
+    shield = SafetyShield(1, DiscreteActions(5), ShieldConfig(plan_horizon=3))
+    assert shield.add_plan([0.5], [[2], [4]], 1.5) == 0 and shield.last_stored_plans == []
+    plans = shield.plans.view()
+    assert (plans.features.tolist(), plans.actions.tolist(), plans.lengths.tolist(), plans.returns.tolist()) == (
+        [[0.5]], [[[2.0], [4.0], [0.0]]], [2], [1.5])
+    assert shield.decide(0, [0.5], DANGER).reason is Reason.NO_CANDIDATE  # not indexed before the rebuild
+    shield.end_episode()
+    assert plan_fields(shield.decide(0, [0.5], DANGER, stream=1)) == (2, Reason.PLAN_STEP, 0, 0)
+    assert plan_fields(shield.decide(0, [0.5], DANGER, stream=1)) == (4, Reason.PLAN_STEP, 0, 1)
+    assert shield.add_plan([0.25], [3], -1.0) == 1  # (L,) actions with action_dim 1
+
+
+@pytest.mark.parametrize("feature, actions, plan_return, message", [
+    ([2.0], [[1]], 0.0, r"feature must lie in \[0, 1\]"),
+    ([0.0, 0.0], [[1]], 0.0, r"feature must have shape \(1,\)"),
+    ([0.5], [[1], [5]], 0.0, r"actions\[1\]"),
+    ([0.5], [[1], [2], [3], [4]], 0.0, r"a plan needs 1..3 actions, got 4"),
+    ([0.5], np.zeros((0, 1)), 0.0, r"a plan needs 1..3 actions, got 0"),
+    ([0.5], [[1, 2]], 0.0, r"actions must have shape \(L, 1\), got \(1, 2\)"),
+    ([0.5], [[1]], float("nan"), r"plan_return"),
+])
+def test_add_plan_refuses_a_bad_plan_and_changes_nothing(feature, actions, plan_return, message):
+    shield = SafetyShield(1, DiscreteActions(5), ShieldConfig(plan_horizon=3, feature_low=0.0, feature_high=1.0))
+    with pytest.raises(ValueError, match=message):
+        shield.add_plan(feature, actions, plan_return)
+    assert len(shield.plans) == 0
+
+
+def test_add_plan_is_refused_with_plans_off():
+    with pytest.raises(ValueError, match=r"plans are off \(plan_horizon is 1\)"):
+        SafetyShield(1, DiscreteActions(5)).add_plan([0.5], [[1]], 0.0)

@@ -1,6 +1,6 @@
 import numpy as np
 
-from safeplan_shield import DiscreteActions, SafetyShield, ShieldConfig
+from safeplan_shield import DiscreteActions, Reason, SafetyShield, ShieldConfig
 from safeplan_shield.session import DROP_CAUSES, ShieldSession
 from safeplan_interfaces.msg import Action, ActionBatch, Recovery, Step
 from safeplan_shield.messages import (ActionRecord, RecoveryRecord, StepRecord, action_batch_message, action_message,
@@ -324,3 +324,74 @@ def test_stale_entries_never_complete_a_batch():
     assert session.on_action_batch(answers(first, [1, 1])) is None
     assert session.dropped == drops(stale_action=2) and session.batches_answered == 0
     assert keys(session.on_action_batch(answers(second, [0, 0]))) == [(0, 0, 1, [0.0]), (1, 1, 1, [0.0])]
+
+
+# --- fleet plans (plan_horizon > 1) ------------------------------------------------------------
+def plan_session(**trust):
+    return ShieldSession(SafetyShield(2, DiscreteActions(3), ShieldConfig(plan_horizon=3, feature_low=-1.0,
+                                                                          feature_high=1.0)), **trust)
+
+
+def test_a_fleet_plan_round_trips_between_sessions_and_hostile_plans_are_refused_by_cause():
+    import pytest
+    from safeplan_interfaces.msg import RecoveryPlan
+    from safeplan_shield.messages import RecoveryPlanRecord, recovery_plan_message
+    from safeplan_shield.session import DroppedInput
+    a, b = plan_session(), plan_session(fleet_burst=8, fleet_allowed_sources=(7, 9))
+    a.on_step(step(0, 0, cost=0.9, feature=(0.5, 0.5)))
+    a.on_action(act(0, 0, 2))
+    a.on_step(step(0, 1, cost=0.9, reward=1.0, feature=(0.25, 0.5)))
+    a.on_action(act(0, 1, 1))
+    assert a.last_stored_plans == []
+    a.on_step(step(0, 2, cost=0.1, reward=2.0))  # the recovery: a plan of 2 actions, return 1 + 2
+    assert a.last_stored_plans == [0] and a.plans_stored == 1
+    plans = a.shield.plans.view()
+    shared = recovery_plan_message(RecoveryPlanRecord(7, float(plans.returns[0]), plans.features[0],
+                                                      plans.actions[0, :plans.lengths[0]]))
+    assert (shared.length, shared.plan_return, shared.start_feature.tolist(), shared.actions.tolist()) == (
+        2, 3.0, [0.5, 0.5], [2.0, 1.0])
+    assert a.on_fleet_plan_data(shared, own_source=7) is None and a.fleet_plans_received == 0  # its own: skipped
+    assert b.on_fleet_plan_data(shared, own_source=1, now=0.0) == 0 and b.fleet_plans_received == 1
+    stored = b.shield.plans.view()
+    assert (stored.features.tolist(), stored.actions.tolist(), stored.lengths.tolist(), stored.returns.tolist()) == (
+        [[0.5, 0.5]], [[[2.0], [1.0], [0.0]]], [2], [3.0])
+    good = dict(source=9, plan_return=0.0, length=1, start_feature=[0.0, 0.0], actions=[1.0])
+    hostile = [({"start_feature": [0.0]}, "rejected_fleet"), ({"actions": [float("nan")]}, "rejected_fleet"),
+               ({"length": 0}, "rejected_fleet"), ({"source": 3}, "fleet_not_allowed"),
+               ({"start_feature": [0.0, 5.0]}, "fleet_out_of_bounds"), ({"actions": [3.0]}, "fleet_out_of_bounds"),
+               ({"length": 4, "actions": [1.0] * 4}, "fleet_out_of_bounds"), ({"plan_return": 1e4}, "fleet_out_of_bounds")]
+    for change, cause in hostile:
+        before = b.dropped[cause]
+        with pytest.raises(ValueError):
+            b.on_fleet_plan_data(RecoveryPlan(**{**good, **change}), own_source=1, now=0.0)
+        assert b.dropped[cause] == before + 1, change
+    assert b.on_fleet_plan_data(RecoveryPlan(**good), own_source=1, now=0.0) == 1  # source 9's 5th token of 8
+    for _ in range(3):
+        b.on_fleet_plan_data(RecoveryPlan(**good), own_source=1, now=0.0)  # tokens 6..8
+    with pytest.raises(DroppedInput, match="fleet_rate_limited"):
+        b.on_fleet_plan_data(RecoveryPlan(**good), own_source=1, now=0.0)
+    assert b.dropped == drops(rejected_fleet=3, fleet_not_allowed=1, fleet_out_of_bounds=4, fleet_rate_limited=1)
+    assert len(b.shield.plans) == 5 and b.fleet_plans_received == 5 and len(b.shield.buffer) == 0
+    b.shield.end_episode()
+    decision = b.shield.decide(0, [0.5, 0.5], 0.9)
+    assert (decision.reason.value, decision.plan_id, decision.plan_step, int(decision.action)) == ("plan_step", 0, 0, 2)
+
+
+def test_plan_steps_that_override_count_as_interventions_and_plan_counts_are_reported():
+    session = plan_session()
+    session.on_step(step(0, 0, cost=0.9))
+    session.on_action(act(0, 0, 2))
+    session.on_step(step(0, 1, cost=0.9, reward=1.0))
+    session.on_action(act(0, 1, 1))
+    session.on_step(step(0, 2, cost=0.1, reward=1.0, terminated=True))  # stores plan (2, 1); the episode ends
+    session.on_step(step(1, 0, cost=0.9))
+    assert session.on_action(act(1, 0, 0)).decision[1:] == (Reason.PLAN_STEP, 0, 1, 0, 0, True)
+    session.on_step(step(1, 1, cost=0.9))
+    assert session.on_action(act(1, 1, 1)).decision[1:] == (Reason.PLAN_STEP, 0, 1, 0, 1, False)  # agreed
+    session.on_step(step(1, 2, cost=0.1, truncated=True))
+    assert session.report() == (False, "ok", {
+        "decisions": 4, "interventions": 1, "released": 0, "buffer_size": 2, "episodes": 2, "held_actions": 0,
+        "batches_answered": 0, "stream_resyncs": 0, "fleet_received": 0, **{f"dropped_{c}": 0 for c in DROP_CAUSES},
+        "plan_steps": 2, "plan_overrides": 1, "plans": 2, "plans_stored": 2, "fleet_plans_received": 0,
+        "plan_abandoned_danger_ended": 1, "plan_abandoned_ran_out": 0, "plan_abandoned_left_cluster": 0,
+        "plan_abandoned_episode_ended": 0, "plan_abandoned_buffer_loaded": 0})

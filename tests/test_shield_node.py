@@ -444,3 +444,72 @@ def test_a_proposal_batch_ahead_of_its_step_batch_is_answered_when_the_steps_arr
         assert [s.current.step for s in session.streams] == [0, 0]
     finally:
         harness.close()
+
+
+# --- plans (plan_horizon > 1) ----------------------------------------------------------------
+def learn_a_plan(harness):
+    """Episode 0: two dangerous steps (actions 2 then 1) and a recovery, then the episode ends: one plan, return 1 + 2."""
+    for index, action in ((0, 2), (1, 1)):
+        harness.send_step(0, index, cost=0.9, reward=float(index))
+        harness.send_action([0, index, action])
+        harness.spin_until(lambda: len(harness.executed) == index + 1)
+    harness.send_step(0, 2, cost=0.1, reward=2.0, terminated=True)
+
+
+def test_a_plan_shield_saves_its_plans_on_shutdown_and_a_new_node_loads_and_follows_them(ros_context, tmp_path):
+    from safeplan_shield.shield_node import _shutdown
+    path = str(tmp_path / "plans.npz")
+    harness = Harness(ros_context, make_node(ros_context, buffer_path=path, plan_horizon=3, save_every_episodes=0))
+    try:
+        learn_a_plan(harness)
+        harness.send_step(1, 0, cost=0.9)
+        harness.send_action([1, 0, 0])  # the plan's first action is 2: the plan runs
+        harness.spin_until(lambda: len(harness.intervention_batches) == 3)
+        entry = harness.intervention_batches[-1].interventions[0]
+        assert (entry.reason, entry.plan_id, entry.plan_step, list(entry.executed)) == (5, 0, 0, [2.0])
+        assert [(e.plan_id, e.plan_step) for b in harness.intervention_batches[:2] for e in b.interventions] == [(-1, -1)] * 2
+        counts = harness.shield.session.report()[2]
+        assert (counts["interventions"], counts["plan_steps"], counts["plans"], counts["plans_stored"]) == (1, 1, 1, 1)
+        assert not Path(path).exists()
+        _shutdown(harness.shield)  # what main() does on shutdown
+    finally:
+        harness.close()
+    restarted = make_node(ros_context, buffer_path=path, plan_horizon=3)
+    try:
+        plans = restarted.shield.plans.view()
+        assert (plans.features.tolist(), plans.actions.tolist(), plans.lengths.tolist(), plans.returns.tolist()) == (
+            [[0.0, 0.0]], [[[2.0], [1.0], [0.0]]], [2], [3.0])
+        decision = restarted.shield.decide(0, [0.0, 0.0], 0.9)
+        assert (decision.reason.value, decision.plan_id, decision.plan_step, decision.action) == ("plan_step", 0, 0, 2)
+    finally:
+        restarted.destroy_node()
+
+
+def test_two_plan_shields_share_their_plans_and_a_hostile_plan_is_counted(ros_context):
+    from safeplan_interfaces.msg import RecoveryPlan
+    fleet = {"fleet_topic": "/fleet/recoveries", "plan_horizon": 3}
+    a = make_node(ros_context, **fleet)
+    b = ShieldNode(context=ros_context, namespace="robot1", parameter_overrides=[
+        Parameter(k, value=v) for k, v in {"feature_dim": 2, "n_actions": 3, **fleet}.items()])
+    harness = Harness(ros_context, a)
+    harness.executor.add_node(b)
+    try:
+        assert a.fleet_plan_topic == "/fleet/recoveries_plans"
+        harness.spin_until(lambda: a._fleet_plan_pub.get_subscription_count() == 2)
+        learn_a_plan(harness)
+        harness.spin_until(lambda: b.session.fleet_plans_received == 1)
+        plans = b.shield.plans.view()
+        assert (plans.actions.tolist(), plans.lengths.tolist(), plans.returns.tolist()) == ([[[2.0], [1.0], [0.0]]], [2], [3.0])
+        assert a.session.fleet_plans_received == 0 and len(a.shield.plans) == 1  # A skipped its own plan
+        bad = harness.peer.create_publisher(RecoveryPlan, "/fleet/recoveries_plans", 10)
+        harness.spin_until(lambda: bad.get_subscription_count() == 2)
+        bad.publish(RecoveryPlan(source=1, plan_return=0.0, length=4, start_feature=[0.0, 0.0], actions=[0.0] * 4))
+        harness.spin_until(lambda: b.session.dropped["fleet_out_of_bounds"] == 1)  # longer than plan_horizon 3
+        bad.publish(RecoveryPlan(source=1, plan_return=0.0, length=2, start_feature=[0.0, 0.0], actions=[0.0]))
+        harness.spin_until(lambda: b.session.dropped["rejected_fleet"] == 1)  # 2 x 1 actions claimed, 1 sent
+        harness.spin_until(lambda: a.session.dropped["rejected_fleet"] == 1)  # A takes the same checks
+        assert len(b.shield.plans) == 1 and a.session.dropped["fleet_out_of_bounds"] == 1
+    finally:
+        harness.executor.remove_node(b)
+        b.destroy_node()
+        harness.close()

@@ -281,3 +281,20 @@ def test_the_intervention_penalty_lowers_only_the_learners_reward_and_only_at_re
     assert set(np.round(np.unique(difference), 12)) <= {0.0, penalty}
     assert np.isclose(difference, penalty).sum() == (row["interventions"] if penalty else difference.size)
     trainer.close()
+
+
+def test_evaluate_runs_the_runs_shield_config_with_its_plans(tmp_path):
+    """plan_horizon set at training (--set shield.plan_horizon=3) carries over to evaluate, with the saved plans."""
+    from safeplan_learner.experiments.evaluate import evaluate, load_trained
+    train("goal_nav", "ppo_buffer", 400, 0, tmp_path / "run", overrides={**SMALL, "shield.plan_horizon": 3}, quiet=True)
+    trained = load_trained(tmp_path / "run" / "checkpoint.pt")
+    try:
+        assert trained.shield.config.plan_horizon == 3
+        saved_plans = len(trained.shield.plans)
+    finally:
+        trained.close()
+    result = evaluate(tmp_path / "run" / "checkpoint.pt", 2)
+    assert result["shield"] and result["plan_horizon"] == 3 and 0 <= result["plan_steps"] <= 2 * 1000
+    assert result["interventions"] <= result["length_mean"] * 2 and saved_plans >= 0
+    plain = evaluate(tmp_path / "run" / "checkpoint.pt", 1, shield=False)
+    assert "plan_steps" not in plain and "plan_horizon" not in plain

@@ -16,6 +16,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Intervention.msg"
   "msg/InterventionBatch.msg"
   "msg/Recovery.msg"
+  "msg/RecoveryPlan.msg"
   "msg/PolicyInfo.msg"
   "msg/PolicyInfoBatch.msg"
   DEPENDENCIES std_msgs

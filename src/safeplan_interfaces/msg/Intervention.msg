@@ -16,3 +16,5 @@ int32 cluster            # the cluster of b_t consulted; -1 when none was
 uint32 candidates        # |A|: stored recoveries in that cluster
 float64[] proposed       # the policy's a_t
 float64[] executed       # what the shield let through
+int32 plan_id            # PLAN_STEP (plan_horizon > 1): the stored plan executed; -1 for every other reason
+int32 plan_step          # PLAN_STEP: which of the plan's actions was executed (0 = the first); -1 otherwise

@@ -48,6 +48,7 @@ SHIELD_PARAMETERS = {
     "release_prob": ("probability that a replacement executes the proposal instead, [0, 1)", False),
     "feature_low": ("b_t entries below this are refused", False),
     "feature_high": ("b_t entries above this are refused", False),
+    "plan_horizon": ("beyond the paper: recovery plans of up to H steps (1 = the paper's one-step method)", True),
 }
 _OPEN_ENDS = {"danger_threshold": "(0, 1]: 0 is refused", "match_tolerance": "(0, 1]: 0 is refused",
               "release_prob": "[0, 1): 1 is refused", "state_timeout": "(0, 3600]: 0 is refused"}

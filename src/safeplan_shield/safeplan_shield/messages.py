@@ -6,7 +6,8 @@ Every live topic and every recorded file carries these typed messages (docs/inte
 * ``proposed_action`` / ``executed_action`` (ActionBatch): the K answers to one StepBatch;
 * ``intervention`` (InterventionBatch): the shield's decision per copy, with its reason;
 * ``policy_info`` (PolicyInfoBatch): log-prob, V and V_c of each proposal;
-* the fleet topic (Recovery): one tuple a shield just stored in D.
+* the fleet topic (Recovery): one tuple a shield just stored in D;
+* the fleet plan topic (RecoveryPlan, plan_horizon > 1): one plan a shield just stored.
 
 Decoding refuses anything non-finite, out of range, of the wrong size or out of copy order
 with a ValueError naming the field, so a refused message is never stored or answered.
@@ -17,7 +18,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 from safeplan_interfaces.msg import (Action, ActionBatch, Intervention, InterventionBatch, PolicyInfo,
-                                     PolicyInfoBatch, Recovery, Step, StepBatch)
+                                     PolicyInfoBatch, Recovery, RecoveryPlan, Step, StepBatch)
 
 from .shield import Reason
 
@@ -63,6 +64,15 @@ class InterventionRecord(NamedTuple):
     proposed: np.ndarray  # (action_dim,)
     executed: np.ndarray  # (action_dim,)
     copy: int = 0
+    plan_id: int = -1  # PLAN_STEP (plan_horizon > 1): the stored plan executed; -1 otherwise
+    plan_step: int = -1  # PLAN_STEP: which of its actions (0 = the first); -1 otherwise
+
+
+class RecoveryPlanRecord(NamedTuple):
+    source: int  # the sending shield's id, so it can skip its own plans
+    plan_return: float  # the sum of the plan's rewards (its score)
+    feature: np.ndarray  # (feature_dim,) b at the plan's first step
+    actions: np.ndarray  # (length, action_dim) the plan's actions in order
 
 
 class PolicyInfoRecord(NamedTuple):
@@ -164,14 +174,18 @@ def intervention_message(record: InterventionRecord) -> Intervention:
     return Intervention(copy=int(record.copy), episode=int(record.episode), step=int(record.step),
                         reason=REASON_CODES[Reason(record.reason)], cluster=int(record.cluster),
                         candidates=int(record.candidates), proposed=np.asarray(record.proposed, np.float64).ravel(),
-                        executed=np.asarray(record.executed, np.float64).ravel())
+                        executed=np.asarray(record.executed, np.float64).ravel(), plan_id=int(record.plan_id),
+                        plan_step=int(record.plan_step))
 
 
 def intervention_record(msg: Intervention) -> InterventionRecord:
     if msg.reason not in REASONS:
         raise ValueError(f"reason must be one of {sorted(REASONS)}, got {msg.reason}")
+    if msg.plan_id < -1 or msg.plan_step < -1 or (msg.plan_id == -1) != (msg.plan_step == -1):
+        raise ValueError(f"plan_id and plan_step must both be -1 or both >= 0, got {msg.plan_id}, {msg.plan_step}")
     return InterventionRecord(msg.episode, msg.step, REASONS[msg.reason], msg.cluster, msg.candidates,
-                              _vector(msg.proposed, "proposed"), _vector(msg.executed, "executed"), msg.copy)
+                              _vector(msg.proposed, "proposed"), _vector(msg.executed, "executed"), msg.copy,
+                              msg.plan_id, msg.plan_step)
 
 
 def intervention_batch_message(records: Sequence[InterventionRecord], stamp=None) -> InterventionBatch:
@@ -209,3 +223,21 @@ def recovery_message(record: RecoveryRecord) -> Recovery:
 def recovery_record(msg: Recovery, feature_dim: int, action_dim: int) -> RecoveryRecord:
     return RecoveryRecord(msg.source, _finite(msg.reward, "reward"), _vector(msg.feature, "feature", feature_dim),
                           _vector(msg.action, "action", action_dim))
+
+
+# --- fleet plans (plan_horizon > 1) -------------------------------------------------------------
+def recovery_plan_message(record: RecoveryPlanRecord) -> RecoveryPlan:
+    actions = np.asarray(record.actions, np.float64)
+    return RecoveryPlan(source=int(record.source), plan_return=float(record.plan_return), length=int(actions.shape[0]),
+                        start_feature=np.asarray(record.feature, np.float64).ravel(), actions=actions.ravel())
+
+
+def recovery_plan_record(msg: RecoveryPlan, feature_dim: int, action_dim: int) -> RecoveryPlanRecord:
+    """RecoveryPlan -> RecoveryPlanRecord (actions (length, action_dim)); ValueError naming the field
+    when it is malformed (length 0, actions not length x action_dim values, non-finite)."""
+    length = int(msg.length)
+    if length < 1:
+        raise ValueError(f"length must be >= 1, got {length}")
+    actions = _vector(msg.actions, "actions", length * action_dim).reshape(length, action_dim)
+    return RecoveryPlanRecord(msg.source, _finite(msg.plan_return, "plan_return"),
+                              _vector(msg.start_feature, "start_feature", feature_dim), actions)

@@ -35,6 +35,17 @@ invalid). On the data entry points (``on_step_batch``, ``on_step_data``, ``on_fl
   (token bucket, times passed in) ``fleet_rate_limited``; b_t outside the feature bounds,
   an action outside the action space or |r| > ``max_abs_reward`` ``fleet_out_of_bounds``.
   None of them reaches D.
+* a fleet plan (RecoveryPlan, plan_horizon > 1; ``on_fleet_plan_data``) goes through the same
+  checks and is counted under the same causes: malformed (length 0, actions not length x
+  action_dim values, non-finite) ``rejected_fleet``; ``fleet_not_allowed``; one token of its
+  source's bucket (shared with its tuples) else ``fleet_rate_limited``; start feature outside
+  the bounds, an action outside the action space, length > plan_horizon or |return| >
+  ``max_abs_reward`` ``fleet_out_of_bounds``. None of them reaches the PlanBuffer.
+
+Plans (plan_horizon > 1): ``report()`` counts PLAN_STEP decisions that executed something other
+than the proposal (``plan_overrides``) as interventions too (``ShieldDecision.intervened``), and
+adds ``plan_steps``, ``plans``, ``plans_stored``, ``fleet_plans_received`` and
+``plan_abandoned_<cause>``. With plan_horizon 1 the report is exactly the paper's keys.
 """
 from __future__ import annotations
 
@@ -45,8 +56,8 @@ import numpy as np
 import time
 
 from .buffer import finite_feature
-from .messages import (ActionRecord, StepRecord, action_batch_records, action_record, recovery_record,
-                       step_batch_records, step_record)
+from .messages import (ActionRecord, StepRecord, action_batch_records, action_record, recovery_plan_record,
+                       recovery_record, step_batch_records, step_record)
 from .shield import SafetyShield, ShieldDecision
 from .step_order import StepOrder, TokenBucket
 
@@ -113,6 +124,10 @@ class ShieldSession:
         self.episodes_finished = 0
         self.dropped = dict.fromkeys(DROP_CAUSES, 0)
         self.fleet_received = 0  # recoveries of other shields stored in D
+        self.fleet_plans_received = 0  # plans of other shields stored in the PlanBuffer (plan_horizon > 1)
+        self.plan_overrides = 0  # PLAN_STEP decisions whose executed action is not the proposal
+        self.plans_stored = 0  # plans this shield's own recoveries stored (plan_horizon > 1)
+        self.last_stored_plans: list[int] = []  # ids of the plans the last on_step (or flush) stored
         self._reported_drops = 0  # sum(dropped) at the last report()
         self.early: dict[tuple[int, int], ActionRecord] = {}  # actions that overtook their step record
         self.last_stored: list[Recovery] = []  # the tuples the last on_step (or flush) put in D
@@ -185,7 +200,7 @@ class ShieldSession:
         self._last_stream = index = self._stream(step.copy)
         stream = self.streams[index]
         previous, executed = stream.current, stream.executed
-        self.last_stored = []
+        self.last_stored, self.last_stored_plans = [], []
         if previous is not None and executed is not None and step.episode == previous.episode and step.step == previous.step + 1:
             self.shield.record(previous.feature, executed.action_row, step.reward, previous.cost, step.cost, index)
             self._collect()
@@ -238,13 +253,7 @@ class ShieldSession:
         source = int(record.source)
         if source == own_source:
             return False
-        if self.fleet_allowed_sources and source not in self.fleet_allowed_sources:
-            self.dropped["fleet_not_allowed"] += 1
-            raise DroppedInput("fleet_not_allowed", f"source {source} is not in fleet_allowed_sources")
-        if not self._bucket(source, time.monotonic() if now is None else float(now)):
-            self.dropped["fleet_rate_limited"] += 1
-            raise DroppedInput("fleet_rate_limited", f"source {source} is over {self.fleet_rate_limit:g} tuples/s "
-                                                     f"(burst {self.fleet_burst:g})")
+        self._admit_fleet(source, now)
         try:
             self.add_shared(record.feature, record.action, record.reward)
         except ValueError as error:
@@ -252,6 +261,46 @@ class ShieldSession:
             raise DroppedInput("fleet_out_of_bounds", f"source {source}: {error}") from None
         self.fleet_received += 1
         return True
+
+    def on_fleet_plan_data(self, msg, own_source: int, now: float | None = None) -> int | None:
+        """Store another shield's RecoveryPlan message (plan_horizon > 1); returns its plan id, or
+        None for one of ours (source ``own_source``). Trust as ``on_fleet_data``, with the same
+        causes and the source's same token bucket (one token per plan); out of bounds also covers
+        a length above plan_horizon, and a ValueError is raised for every refused plan."""
+        try:
+            record = recovery_plan_record(msg, self.shield.feature_dim, self.shield.action_space.dim)
+        except ValueError:
+            self.dropped["rejected_fleet"] += 1
+            raise
+        source = int(record.source)
+        if source == own_source:
+            return None
+        self._admit_fleet(source, now)
+        try:
+            plan = self.add_shared_plan(record.feature, record.actions, record.plan_return)
+        except ValueError as error:
+            self.dropped["fleet_out_of_bounds"] += 1
+            raise DroppedInput("fleet_out_of_bounds", f"source {source}: {error}") from None
+        self.fleet_plans_received += 1
+        return plan
+
+    def _admit_fleet(self, source: int, now: float | None) -> None:
+        """The allowlist and the per-source rate limit; counts and raises DroppedInput on a refusal."""
+        if self.fleet_allowed_sources and source not in self.fleet_allowed_sources:
+            self.dropped["fleet_not_allowed"] += 1
+            raise DroppedInput("fleet_not_allowed", f"source {source} is not in fleet_allowed_sources")
+        if not self._bucket(source, time.monotonic() if now is None else float(now)):
+            self.dropped["fleet_rate_limited"] += 1
+            raise DroppedInput("fleet_rate_limited", f"source {source} is over {self.fleet_rate_limit:g} tuples/s "
+                                                     f"(burst {self.fleet_burst:g})")
+
+    def add_shared_plan(self, feature, actions, plan_return) -> int:
+        """Store a plan another shield found; ValueError when malformed or out of bounds (the shield's
+        ``add_plan`` checks, and |plan_return| <= max_abs_reward). Returns its plan id."""
+        plan_return = float(np.asarray(plan_return, dtype=np.float64).reshape(()))
+        if not abs(plan_return) <= self.max_abs_reward:  # NaN fails too
+            raise ValueError(f"plan_return must be finite with |plan_return| <= {self.max_abs_reward:g}, got {plan_return}")
+        return self.shield.add_plan(feature, actions, plan_return)
 
     def _bucket(self, source: int, now: float) -> bool:
         bucket = self._buckets.pop(source, None)  # re-inserted last: the dict is in order of last use
@@ -276,12 +325,13 @@ class ShieldSession:
             raise
         self._admit_steps(records)  # replayed, out of order or out of bounds: counted, DroppedInput raised
         self._batch, self._answered = [(r.episode, r.step) for r in records], False
-        ended, stored = False, []
+        ended, stored, plans = False, [], []
         for record in records:
             ended |= self.on_step(record)
             stored += self.last_stored
+            plans += self.last_stored_plans
             self.take_early_action()
-        self.last_stored = stored
+        self.last_stored, self.last_stored_plans = stored, plans
         return ended, self._answer()
 
     def on_action_batch(self, msg) -> list[Executed] | None:
@@ -345,6 +395,8 @@ class ShieldSession:
         except ValueError:
             self.dropped["malformed_action"] += 1
             return None
+        if decision.overrides:
+            self.plan_overrides += 1
         row = np.atleast_1d(np.asarray(decision.action, dtype=np.float64))
         stream.executed = Executed(record.episode, record.step, row, decision, proposed, index)
         return stream.executed
@@ -371,13 +423,20 @@ class ShieldSession:
     def report(self) -> tuple[bool, str, dict[str, int]]:
         """(warn, message, counts) for a diagnostics report: warn when inputs were dropped since
         the previous report. Counts: decisions and their outcomes, D, episodes, held actions,
-        fleet tuples received and ``dropped_<cause>`` for every cause."""
+        fleet tuples received and ``dropped_<cause>`` for every cause. With plan_horizon > 1,
+        ``interventions`` also counts the plan steps that overrode the proposal (``plan_overrides``),
+        and the plan counts follow (module docstring)."""
         decisions = self.shield.counts
-        counts = {"decisions": sum(decisions.values()), "interventions": decisions["replaced"],
+        counts = {"decisions": sum(decisions.values()), "interventions": decisions["replaced"] + self.plan_overrides,
                   "released": decisions["released"], "buffer_size": len(self.shield.buffer),
                   "episodes": self.episodes_finished, "held_actions": len(self.early),
                   "batches_answered": self.batches_answered, "stream_resyncs": self.order.resyncs,
                   "fleet_received": self.fleet_received, **{f"dropped_{c}": n for c, n in self.dropped.items()}}
+        if self.shield.config.plan_horizon > 1:
+            counts.update({"plan_steps": decisions["plan_step"], "plan_overrides": self.plan_overrides,
+                           "plans": len(self.shield.plans), "plans_stored": self.plans_stored,
+                           "fleet_plans_received": self.fleet_plans_received,
+                           **{f"plan_abandoned_{c}": n for c, n in self.shield.plan_abandoned.items()}})
         new = sum(self.dropped.values()) - self._reported_drops
         self._reported_drops += new
         if not new:
@@ -396,7 +455,7 @@ class ShieldSession:
 
     def flush(self) -> None:
         """End every stream's episode in the shield (shutdown: recoveries awaiting rewards enter D)."""
-        self.last_stored = []
+        self.last_stored, self.last_stored_plans = [], []
         for index in range(self.copies):
             self.shield.end_stream(index)
             self.rebuild_pending |= self._collect()
@@ -405,7 +464,9 @@ class ShieldSession:
         """Append what the shield's last call put in D to ``last_stored``; whether there was any."""
         stored = [Recovery(np.asarray(f, dtype=np.float64), a, float(r)) for f, a, r in self.shield.last_stored]
         self.last_stored += stored
-        return bool(stored)
+        self.last_stored_plans += self.shield.last_stored_plans
+        self.plans_stored += len(self.shield.last_stored_plans)
+        return bool(stored) or bool(self.shield.last_stored_plans)
 
     def _finish_episode(self, index: int) -> None:
         self.episodes_finished += 1

@@ -373,6 +373,28 @@ class SafetyShield:
             plan_return = float(sum(row[2] for row in rows))  # left to right, as the steps came
             self.last_stored_plans = [self.plans.add(rows[0][0], np.stack([row[1] for row in rows]), plan_return)]
 
+    def add_plan(self, feature, actions, plan_return) -> int:
+        """Store a plan found elsewhere (another shield, plan_horizon > 1); returns its plan id.
+
+        ``feature`` (d,) is b at the plan's first step and must lie in the feature bounds,
+        ``actions`` (L, action_dim) (or (L,) with action_dim 1) with 1 <= L <= plan_horizon, each
+        row valid for the action space, and ``plan_return`` finite. ValueError when any is
+        not, or when plan_horizon is 1 (plans are off); nothing changes then. Like a tuple
+        added to D between rebuilds, the plan is followed after the next ``end_episode``.
+        It is not listed in ``last_stored_plans`` (those are this shield's own)."""
+        if not self._planning:
+            raise ValueError("plans are off (plan_horizon is 1)")
+        feature = finite_feature(feature, self.feature_dim, self.config.feature_bounds)
+        rows = np.asarray(actions, dtype=np.float64)
+        rows = rows.reshape(-1, self.action_space.dim) if rows.ndim == 1 and self.action_space.dim == 1 else rows
+        if rows.ndim != 2 or rows.shape[1] != self.action_space.dim:
+            raise ValueError(f"actions must have shape (L, {self.action_space.dim}), got {rows.shape}")
+        if not 1 <= rows.shape[0] <= self.config.plan_horizon:
+            raise ValueError(f"a plan needs 1..{self.config.plan_horizon} actions, got {rows.shape[0]}")
+        rows = np.stack([self.action_space.validate(row, f"actions[{i}]").reshape(-1) for i, row in enumerate(rows)])
+        plan_return = finite_scalar(plan_return, "plan_return")
+        return self.plans.add(feature, rows, plan_return)
+
     def end_stream(self, stream: int) -> None:
         """The stream's episode ended: its awaiting recoveries enter D with the rewards so far,
         and its run of replacements resets. No rebuild (see ``end_episode``)."""

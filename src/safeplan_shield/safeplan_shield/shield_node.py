@@ -4,7 +4,9 @@ Subscribes ``step`` (StepBatch) and ``proposed_action`` (ActionBatch); publishes
 ``executed_action`` (ActionBatch) and one ``intervention`` (InterventionBatch: the copies
 decided, in copy order) per step batch, once all K copies of it are decided (the batching
 is ShieldSession's). With ``fleet_topic`` set, every recovery stored in D is also published
-there (Recovery), and recoveries other shields publish there are stored too (fleet memory). Every
+there (Recovery), and recoveries other shields publish there are stored too (fleet memory);
+with plan_horizon > 1 every plan it stores is also published on ``fleet_plan_topic`` (default
+``<fleet_topic>_plans``, RecoveryPlan) and other shields' plans there are stored too. Every
 ``diagnostics_period`` seconds it reports its counts (decisions, D, dropped inputs by cause)
 on ``/diagnostics``. Topics remap with ``--ros-args -r step:=/my/step``. Layouts and
 parameters: docs/interfaces.md.
@@ -20,12 +22,12 @@ from pathlib import Path
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
-from safeplan_interfaces.msg import ActionBatch, InterventionBatch, Recovery, StepBatch
+from safeplan_interfaces.msg import ActionBatch, InterventionBatch, Recovery, RecoveryPlan, StepBatch
 
 from .actions import DiscreteActions, GridActions
 from .node_main import run_node
-from .messages import (QUEUE_DEPTH, ActionRecord, InterventionRecord, RecoveryRecord, action_batch_message,
-                       intervention_batch_message, recovery_message)
+from .messages import (QUEUE_DEPTH, ActionRecord, InterventionRecord, RecoveryPlanRecord, RecoveryRecord,
+                       action_batch_message, intervention_batch_message, recovery_message, recovery_plan_message)
 from .node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
 from .persistence import remove_stale_temporaries
 from .session import DroppedInput, ShieldSession
@@ -49,7 +51,7 @@ _OPEN_ENDS = {"danger_threshold": "(0, 1]: 0 is refused", "match_tolerance": "(0
 # Parameters fixed at start-up: they shape the buffer itself (rank_horizon: what a stored score means).
 _STRUCTURAL = ("feature_dim", "action_kind", "n_actions", "action_low", "action_high", "action_bins", "cluster_rule",
                "refit_rows", "refresh_rows", "max_iter", "seed", "rank_horizon", "plan_horizon",
-               "feature_low", "feature_high", "buffer_path", "copies", "fleet_topic")
+               "feature_low", "feature_high", "buffer_path", "copies", "fleet_topic", "fleet_plan_topic")
 # The session's trust bounds (ShieldSession.configure_trust), changeable at run time.
 _TRUST = ("max_abs_reward", "fleet_rate_limit", "fleet_burst", "fleet_allowed_sources")
 ANY_SOURCE = -1  # fleet_allowed_sources [-1]: any source (a ROS integer array parameter cannot be empty)
@@ -75,6 +77,10 @@ class ShieldNode(Node):
         if self._value("fleet_topic"):
             self._fleet_pub = self.create_publisher(Recovery, self._value("fleet_topic"), QUEUE_DEPTH)
             self.create_subscription(Recovery, self._value("fleet_topic"), self._on_fleet, QUEUE_DEPTH)
+        self._fleet_plan_pub = None
+        if self._value("fleet_topic") and self.shield.config.plan_horizon > 1:
+            self._fleet_plan_pub = self.create_publisher(RecoveryPlan, self.fleet_plan_topic, QUEUE_DEPTH)
+            self.create_subscription(RecoveryPlan, self.fleet_plan_topic, self._on_fleet_plan, QUEUE_DEPTH)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_DEPTH)
         if self._value("diagnostics_period") > 0:
             self.create_timer(self._value("diagnostics_period"), self.publish_diagnostics)
@@ -84,6 +90,11 @@ class ShieldNode(Node):
     @property
     def shield(self) -> SafetyShield:
         return self.session.shield
+
+    @property
+    def fleet_plan_topic(self) -> str:
+        """``fleet_plan_topic``, or ``<fleet_topic>_plans`` when it is ''."""
+        return self._value("fleet_plan_topic") or f"{self._value('fleet_topic')}_plans"
 
     # -- parameters ---------------------------------------------------------------
     def _declare_parameters(self) -> None:
@@ -100,6 +111,8 @@ class ShieldNode(Node):
                 False, (0, None))
         declare(self, "copies", 1, "interleaved task copies K on the step topic (the sim node's copies)", True, (1, None))
         declare(self, "fleet_topic", "", "topic to share recoveries with other shields ('' = off)", True)
+        declare(self, "fleet_plan_topic", "", "topic to share recovery plans on when plan_horizon > 1 and "
+                "fleet_topic is set ('' = <fleet_topic>_plans)", True)
         declare(self, "diagnostics_period", 1.0, "seconds between /diagnostics reports (0 = off)", True, (0.0, None))
         declare(self, "hardware_id", "", "hardware_id of the /diagnostics status ('' = the namespace, or 'safeplan')")
         declare(self, "max_abs_reward", 1000.0, "step rewards and fleet scores with |r| above this are refused, > 0",
@@ -157,13 +170,15 @@ class ShieldNode(Node):
                                        f"of killed saves beside {path}")
         if path and Path(path).exists():
             self.shield.load(path)
-            self.get_logger().info(f"loaded {len(self.shield.buffer)} recoveries from {path}")
+            plans = f" and {len(self.shield.plans)} plans" if self.shield.config.plan_horizon > 1 else ""
+            self.get_logger().info(f"loaded {len(self.shield.buffer)} recoveries{plans} from {path}")
 
     def save_buffer(self) -> None:
         path = self._value("buffer_path")
         if path:
             self.shield.save(path)
-            self.get_logger().info(f"saved {len(self.shield.buffer)} recoveries to {path}")
+            plans = f" and {len(self.shield.plans)} plans" if self.shield.config.plan_horizon > 1 else ""
+            self.get_logger().info(f"saved {len(self.shield.buffer)} recoveries{plans} to {path}")
 
     # -- callbacks --------------------------------------------------------------------
     def _on_step(self, msg: StepBatch) -> None:
@@ -178,6 +193,7 @@ class ShieldNode(Node):
         for recovery in self.session.last_stored if self._fleet_pub is not None else ():
             self._fleet_pub.publish(recovery_message(RecoveryRecord(
                 self.fleet_id, recovery.reward, recovery.feature, recovery.action)))
+        self._publish_plans()
         every = self._value("save_every_episodes")
         if ended and every and self.session.episodes_finished % every == 0:
             self.save_buffer()
@@ -188,6 +204,22 @@ class ShieldNode(Node):
         answer = self.session.on_action_batch(msg)  # dropped entries are counted there
         if answer is not None:
             self._publish(answer)
+
+    def _publish_plans(self) -> None:
+        """Each plan the last step batch (or flush) stored, on the fleet plan topic."""
+        if self._fleet_plan_pub is None:
+            return
+        plans = self.shield.plans.view()
+        for plan in self.session.last_stored_plans:
+            actions = plans.actions[plan, :int(plans.lengths[plan])]
+            self._fleet_plan_pub.publish(recovery_plan_message(RecoveryPlanRecord(
+                self.fleet_id, float(plans.returns[plan]), plans.features[plan], actions)))
+
+    def _on_fleet_plan(self, msg: RecoveryPlan) -> None:
+        try:
+            self.session.on_fleet_plan_data(msg, self.fleet_id, time.monotonic())
+        except ValueError as error:
+            self.get_logger().warning(f"dropped fleet plan: {error}", throttle_duration_sec=5.0)
 
     def _on_fleet(self, msg: Recovery) -> None:
         try:
@@ -207,7 +239,8 @@ class ShieldNode(Node):
             [ActionRecord(e.episode, e.step, e.action_row, e.copy) for e in answer], stamp))
         self._intervention_pub.publish(intervention_batch_message(
             [InterventionRecord(e.episode, e.step, e.decision.reason, e.decision.cluster, e.decision.candidates,
-                                e.proposed, e.action_row, e.copy) for e in answer if e.decision is not None], stamp))
+                                e.proposed, e.action_row, e.copy, e.decision.plan_id, e.decision.plan_step)
+             for e in answer if e.decision is not None], stamp))
 
 
 def _shutdown(node: ShieldNode) -> None:

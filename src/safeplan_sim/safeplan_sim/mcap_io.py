@@ -236,6 +236,8 @@ class InterventionData(NamedTuple):
     candidates: int
     proposed: np.ndarray
     executed: np.ndarray
+    plan_id: int = -1  # PLAN_STEP (plan_horizon > 1): the stored plan executed; -1 otherwise
+    plan_step: int = -1  # PLAN_STEP: which of its actions (0 = the first); -1 otherwise
 
 
 class PolicyInfoData(NamedTuple):
@@ -248,7 +250,8 @@ class PolicyInfoData(NamedTuple):
     version: int
 
 
-REASON_NAMES = ("not_in_danger", "proposed_kept", "replaced", "no_candidate", "released")  # Intervention.msg codes
+REASON_NAMES = ("not_in_danger", "proposed_kept", "replaced", "no_candidate", "released",
+                "plan_step")  # Intervention.msg codes
 
 
 def encode_step(s: StepData) -> bytes:
@@ -332,10 +335,13 @@ def encode_intervention(i: InterventionData) -> bytes:
     out.put("I", i.copy, 4), out.put("Q", i.episode, 8), out.put("I", i.step, 4)
     out.put("B", i.reason, 1), out.put("i", i.cluster, 4), out.put("I", i.candidates, 4)
     out.doubles(i.proposed), out.doubles(i.executed)
+    out.put("i", i.plan_id, 4), out.put("i", i.plan_step, 4)
     return out.bytes()
 
 
-def decode_intervention(data: bytes) -> InterventionData:
+def decode_intervention(data: bytes, plan_fields: bool = True) -> InterventionData:
+    """``plan_fields`` False: a message of the schema recorded before plan_id / plan_step (both -1 then;
+    the bytes after ``executed`` are serialiser padding, which rclpy leaves uninitialised)."""
     cdr = _In(data, "intervention")
     copy, episode, step, reason = cdr.get("I", 4), cdr.get("Q", 8), cdr.get("I", 4), cdr.get("B", 1)
     if reason >= len(REASON_NAMES):
@@ -343,8 +349,13 @@ def decode_intervention(data: bytes) -> InterventionData:
     cluster, candidates = cdr.get("i", 4), cdr.get("I", 4)
     if cluster < -1:
         raise ValueError(f"intervention: cluster must be >= -1, got {cluster}")
-    return InterventionData(copy, episode, step, reason, cluster, candidates, cdr.doubles("proposed"),
-                            cdr.doubles("executed"))
+    proposed, executed = cdr.doubles("proposed"), cdr.doubles("executed")
+    plan_id = plan_step = -1
+    if plan_fields:
+        plan_id, plan_step = cdr.get("i", 4), cdr.get("i", 4)
+        if plan_id < -1 or plan_step < -1 or (plan_id == -1) != (plan_step == -1):
+            raise ValueError(f"intervention: plan_id and plan_step must both be -1 or both >= 0, got {plan_id}, {plan_step}")
+    return InterventionData(copy, episode, step, reason, cluster, candidates, proposed, executed, plan_id, plan_step)
 
 
 def encode_policy_info(p: PolicyInfoData) -> bytes:
@@ -484,6 +495,7 @@ class RawMessage(NamedTuple):
     log_time_ns: int
     cdr: bytes  # the serialised message, as recorded
     sequence: int = 0
+    plan_fields: bool = True  # Intervention: the recorded schema has plan_id / plan_step (False: recorded before them)
 
 
 class EpisodeFile(NamedTuple):
@@ -569,8 +581,9 @@ class _Records:
                 channel = channels.get(record.channel_id)
                 if channel is None:
                     raise ValueError(f"message on unknown channel {record.channel_id}")
-                messages.append(RawMessage(channel.topic, schemas[channel.schema_id].name, record.log_time,
-                                           bytes(record.data), record.sequence))
+                schema = schemas[channel.schema_id]
+                messages.append(RawMessage(channel.topic, schema.name, record.log_time, bytes(record.data),
+                                           record.sequence, schema.name != INTERVENTION or b"plan_id" in schema.data))
         self.schemas, self.channels = schemas, channels
         self.messages.extend(messages)
         self.chunks += 1
@@ -739,10 +752,17 @@ class Message(NamedTuple):
     data: object  # decoded: StepData / ActionData / InterventionData / PolicyInfoData
 
 
+def decode_raw(message: RawMessage):
+    """The decoded record of one raw message (no file context: errors are the decoder's)."""
+    if message.type == INTERVENTION:
+        return decode_intervention(message.cdr, message.plan_fields)
+    return DECODERS[message.type](message.cdr)
+
+
 def decode_message(path, message: RawMessage):
     """The decoded record; ValueError (one line, naming the file, topic and message) when it does not validate."""
     try:
-        return DECODERS[message.type](message.cdr)
+        return decode_raw(message)
     except Exception as error:  # noqa: BLE001 - any decoder failure is a bad record, never a crash
         text = str(error) if isinstance(error, ValueError) else _reason(error)
         raise ValueError(f"{path}: {message.topic} message {message.sequence}: {text}".splitlines()[0]) from None

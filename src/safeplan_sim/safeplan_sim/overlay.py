@@ -43,6 +43,8 @@ class Decision(NamedTuple):
     candidates: int = 0
     proposed: tuple = ()
     executed: tuple = ()
+    plan_id: int = -1  # plan_step decisions (plan_horizon > 1): the plan executed; -1 otherwise
+    plan_step: int = -1
 
     @property
     def shielded(self) -> bool:
@@ -88,6 +90,8 @@ def caption(step: int, cost: float, decision: Decision | None = None, action_nam
         parts.append(decision.reason)
         if decision.shielded:
             parts += [f"cluster {decision.cluster}", f"candidates {decision.candidates}"]
+        if decision.plan_id >= 0:
+            parts.append(f"plan {decision.plan_id} step {decision.plan_step}")
         proposed, executed = _action_text(decision.proposed, action_names), _action_text(decision.executed, action_names)
         if executed:
             parts.append(executed if proposed in ("", executed) else f"{proposed} -> {executed}")

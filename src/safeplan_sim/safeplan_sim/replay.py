@@ -22,7 +22,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .lockstep import episode_reset_seed, safe_default_action
-from .mcap_io import DECODERS, REASON_NAMES, RawMessage, read_file
+from .mcap_io import DECODERS, REASON_NAMES, RawMessage, decode_raw, read_file
 from .overlay import Decision, EpisodeOverlay
 
 
@@ -47,7 +47,7 @@ def read_recording(path) -> Recording:
 def decoded(recording: Recording, message: RecordedMessage):
     """The message's StepData / ActionData / InterventionData / PolicyInfoData; ValueError naming the file."""
     try:
-        return DECODERS[message.type](message.cdr)
+        return decode_raw(message)
     except Exception as error:  # noqa: BLE001 - a record that does not decode is a bad file, never a crash
         text = error if isinstance(error, ValueError) else f"{type(error).__name__}: {error}"
         raise ValueError(f"{recording.path}: {message.topic} at {message.log_time_ns} ns: {text}".splitlines()[0]) from None
@@ -128,7 +128,8 @@ def episode_decisions(recording: Recording) -> dict[int, Decision]:
         if message.topic.rsplit("/", 1)[-1] == "intervention":
             i = check(decoded(recording, message), "intervention")
             decisions.setdefault(i.step, Decision(i.step, REASON_NAMES[i.reason], i.cluster, i.candidates,
-                                                  tuple(i.proposed.tolist()), tuple(i.executed.tolist())))
+                                                  tuple(i.proposed.tolist()), tuple(i.executed.tolist()),
+                                                  i.plan_id, i.plan_step))
     return decisions
 
 

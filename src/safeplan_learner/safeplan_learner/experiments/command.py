@@ -112,6 +112,7 @@ def evaluate_main(argv) -> int:
     print(f"{result['algo']} on {result['task']}, {result['episodes']} episodes "
           f"({'with' if result['shield'] else 'without'} shield): return {result['return_mean']:.2f}"
           f"±{result['return_std']:.2f}, cost {result['cost_mean']:.2f}, failure rate {result['failure_rate']:.2f}, "
-          f"{result['interventions']} interventions")
+          f"{result['interventions']} interventions"
+          + (f" ({result['plan_steps']} plan steps, plan_horizon {result['plan_horizon']})" if "plan_steps" in result else ""))
     print(json.dumps(result))
     return 0

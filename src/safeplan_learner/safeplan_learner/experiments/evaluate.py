@@ -4,6 +4,13 @@ The shield is frozen at evaluation (D as saved with the checkpoint; Algorithm 1 
 8-10 on every dangerous step, no new recoveries stored), the policy samples from its
 distribution with a fixed generator, intrinsic fear acts greedily. Episode i is reset
 with seed ``EVAL_SEED_BASE + i``, so every policy meets the same worlds.
+
+The shield's config is the run's (the checkpoint's ``shield`` section, so a run trained with
+``--set shield.plan_horizon=3`` is evaluated with plans, loaded with D). With plan_horizon > 1,
+``plan_steps`` counts the plan-step decisions, and ``interventions`` counts the replacements plus
+the plan steps that overrode the proposal (``ShieldDecision.intervened``); since nothing is
+recorded at evaluation, a running plan is ended (``end_stream``, nothing stored) when danger
+ends and when the episode ends. With plan_horizon 1 this is exactly the paper's evaluation.
 """
 from __future__ import annotations
 
@@ -41,7 +48,8 @@ def evaluate(checkpoint, episodes: int, shield: bool = True, seed: int = 0) -> d
     generator = torch.Generator().manual_seed(seed)
     use_shield = shield and trainer.shield is not None
     returns, costs, failures, lengths = [], [], [], []
-    interventions = steps = 0
+    interventions = plan_steps = steps = 0
+    planning = use_shield and trainer.shield.config.plan_horizon > 1
     try:
         for i in range(episodes):
             obs, info = env.reset(seed=EVAL_SEED_BASE + i)
@@ -56,7 +64,10 @@ def evaluate(checkpoint, episodes: int, shield: bool = True, seed: int = 0) -> d
                 if use_shield and cost >= trainer.shield.config.danger_threshold:
                     decision = trainer.shield.decide(action, feature, cost)
                     interventions += decision.intervened
+                    plan_steps += decision.plan_id >= 0
                     action = decision.action
+                elif planning:
+                    trainer.shield.end_stream(0)  # out of danger: a running plan stops (record would do it)
                 obs, reward, terminated, truncated, info = env.step(int(action) if trainer.discrete else np.asarray(action))
                 cost, feature = info["cost"], info["feature"]
                 total_return += reward
@@ -64,6 +75,8 @@ def evaluate(checkpoint, episodes: int, shield: bool = True, seed: int = 0) -> d
                 length += 1
                 failed = failed or bool(info["failure"])
                 if terminated or truncated:
+                    if planning:
+                        trainer.shield.end_stream(0)
                     break
             returns.append(total_return)
             costs.append(total_cost)
@@ -76,4 +89,5 @@ def evaluate(checkpoint, episodes: int, shield: bool = True, seed: int = 0) -> d
             "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
             "cost_mean": float(np.mean(costs)), "failure_rate": float(np.mean(failures)),
             "length_mean": float(np.mean(lengths)), "interventions": int(interventions),
-            "intervention_rate": interventions / max(steps, 1)}
+            "intervention_rate": interventions / max(steps, 1),
+            **({"plan_horizon": trainer.shield.config.plan_horizon, "plan_steps": int(plan_steps)} if planning else {})}
