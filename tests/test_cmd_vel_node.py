@@ -23,14 +23,6 @@ TELEOP = "/teleop/cmd_vel"  # the node's cmd_vel_in is remapped here; the peer p
 
 
 @pytest.fixture
-def ros_context():
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    yield context
-    rclpy.try_shutdown(context=context)
-
-
-@pytest.fixture
 def backward_buffer(tmp_path):
     """A saved buffer whose only recovery, at FEATURE, is backward (navigation action 2)."""
     shield = SafetyShield(2, DiscreteActions(5))

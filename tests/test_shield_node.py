@@ -19,14 +19,6 @@ from safeplan_shield.shield_node import ShieldNode  # noqa: E402
 from safeplan_shield.messages import StepRecord, intervention_record, step_batch_message  # noqa: E402
 
 
-@pytest.fixture
-def ros_context():
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    yield context
-    rclpy.try_shutdown(context=context)
-
-
 class Harness:
     """A peer node that plays sim and policy, plus an executor spinning both."""
 
