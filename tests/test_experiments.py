@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from safeplan_learner.cli import main as cli
 from safeplan_learner.experiments.command import run_experiment
 from safeplan_learner.experiments.grids import BUDGETS, RunSpec, distinct_runs, plan
-from safeplan_learner.experiments.report import pareto_front, relative_failures
+from safeplan_learner.experiments.report import pareto_front, plan_horizon_rows, relative_failures
 from safeplan_learner.experiments.runner import check_run, run_grid, run_one
 from safeplan_learner.training import train
 
@@ -37,16 +37,43 @@ def test_pareto_front_points_are_undominated_and_every_other_is_dominated(points
         assert (i not in front) == dominated
 
 
+def test_plan_horizon_rows_average_seeds_and_sum_plan_counts():
+    def result(seed, horizon, failures, ret, rows):
+        overrides = {} if horizon == 1 else {"shield.plan_horizon": horizon}
+        return {"spec": {"overrides": overrides}, "train": {"cumulative_failures": failures, "final_return": ret,
+                                                            "env_steps": 1000},
+                "eval": {"return_mean": ret + 1, "failure_rate": 0.1 * seed}, "rows": rows}
+    specs = [RunSpec("goal_nav", "ppo_buffer", s, 1000, 1, {} if h == 1 else {"shield.plan_horizon": h})
+             for h in (1, 3) for s in (0, 1)]
+    plan_row = {"interventions": "40", "plan_steps": "30", "plans_ended": "10", "plans_left_danger": "6"}
+    results = {specs[0].key: result(0, 1, 10, 2.0, [{"interventions": "20"}]),
+               specs[1].key: result(1, 1, 30, 4.0, [{"interventions": "30"}]),
+               specs[2].key: result(0, 3, 5, 3.0, [plan_row, plan_row]),
+               specs[3].key: result(1, 3, 7, 5.0, [{**plan_row, "plans_left_danger": "10"}])}
+    one, three, five, ten = plan_horizon_rows(results, specs, "goal_nav")
+    assert (one["horizon"], one["seeds"], one["failures"], one["final_return"]) == (1, 2, (20.0, 10.0), (3.0, 1.0))
+    assert (one["test_return"], one["intervention_rate"], one["plan_steps"]) == ((4.0, 1.0), 0.025, 0.0)
+    assert one["plans_left_danger"] != one["plans_left_danger"]  # nothing ended: nan, not 0
+    assert (three["failures"], three["intervention_rate"], three["plan_steps"]) == ((6.0, 1.0), 0.06, 45.0)
+    assert three["plans_left_danger"] == 22 / 30
+    assert (five["seeds"], ten["seeds"]) == (0, 0) and five["failures"][0] != five["failures"][0]
+
+
 def test_smoke_plan_shares_runs_between_tables():
     tables = plan("all", BUDGETS["smoke"])
-    assert {name: len(specs) for name, specs in tables.items()} == {"table1": 30, "table2": 15, "threshold": 12}
+    assert {name: len(specs) for name, specs in tables.items()} == {"table1": 30, "table2": 15, "plan_horizon": 12, "threshold": 12}
     runs = distinct_runs(tables)
-    assert len(runs) == 30 + 12 + 9  # Table II's N^(1/2) and the default threshold are Table I's PPO+Buffer
+    # Table II's N^(1/2), the plan-horizon ablation's H = 1 and the default threshold are Table I's PPO+Buffer
+    assert len(runs) == 30 + 12 + 9 + 9
+    horizons = sorted(s.overrides.get("shield.plan_horizon", 1) for s in tables["plan_horizon"])
+    assert horizons == [1] * 3 + [3] * 3 + [5] * 3 + [10] * 3
+    assert all(s.algo == "ppo_buffer" for s in tables["plan_horizon"])
+    assert any("plan_horizon=10" in s.key for s in runs)
     assert len({r.key for r in runs}) == len(runs)
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["experiment", "table9", "--out", "x"], "unknown table 'table9'; valid: table1, table2, threshold, all"),
+    (["experiment", "table9", "--out", "x"], "unknown table 'table9'; valid: table1, table2, plan_horizon, threshold, all"),
     (["experiment", "all", "--budget", "huge", "--out", "x"], "unknown budget 'huge'; valid: smoke, small, paper"),
     (["experiment", "all", "--backend", "slurm", "--out", "x"], "unknown backend 'slurm'; valid: local, ray"),
     (["evaluate", "--checkpoint", "nowhere.pt"], "no checkpoint file at nowhere.pt"),
@@ -115,14 +142,17 @@ def test_a_folder_of_another_budget_or_foreign_files_is_refused(tmp_path):
 
 def test_the_smoke_budget_builds_a_complete_report(tmp_path):
     summary = run_experiment("all", "smoke", tmp_path, workers=2, quiet=True)
-    assert (summary["ran"], summary["failed"], summary["missing"]) == (51, [], [])
+    assert (summary["ran"], summary["failed"], summary["missing"]) == (60, [], [])
     report = (tmp_path / "report.md").read_text()
-    for heading in ("Table I", "Figure 3", "Figure 4", "Table II", "threshold ablation"):
+    for heading in ("Table I", "Figure 3", "Figure 4", "Table II", "Plan-horizon ablation", "threshold ablation"):
         assert re.search(rf"^## .*{heading}", report, re.M | re.I), heading
-    assert report.count("How to read this:") == 5
+    assert report.count("How to read this:") == 6
+    assert report.index("## Table II") < report.index("## Plan-horizon") < report.index("## Danger-threshold")
+    assert [line.split("|")[2].strip() for line in report.splitlines()
+            if line.startswith("| Goal Navigation | ") and line.count("|") == 10] == ["1", "3", "5", "10"]
     assert "Budget **smoke**" in report and "2,000 env steps per training run" in report
     assert "(0.43)" in report and "(28.44)" in report  # the paper's PPO+Buffer numbers beside ours
-    for png in ("figure3_pareto.png", "figure4_learning_curves.png", "threshold_ablation.png"):
+    for png in ("figure3_pareto.png", "figure4_learning_curves.png", "plan_horizon_ablation.png", "threshold_ablation.png"):
         assert (tmp_path / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert f"]({png})" in report
     row = next(line for line in report.splitlines() if line.startswith("| Goal Navigation") and "±" in line)
@@ -140,7 +170,7 @@ def test_the_smoke_budget_builds_a_complete_report(tmp_path):
         else:
             assert line.count("|") == header, line
     # a second call reruns nothing and rebuilds the same report
-    assert run_experiment("all", "smoke", tmp_path, workers=2, quiet=True)["skipped"] == 51
+    assert run_experiment("all", "smoke", tmp_path, workers=2, quiet=True)["skipped"] == 60
     # more seeds reuse the finished ones; the report then averages over 4
     more = run_experiment("table2", "smoke", tmp_path, workers=2, quiet=True, seeds=4)
     assert (more["ran"], more["skipped"]) == (5, 15)

@@ -1,7 +1,8 @@
 """Which runs each experiment needs, per budget (no training here).
 
 A run is (task, algorithm, seed, steps, overrides); runs that several tables need (Table
-II's N^(1/2) and the threshold ablation's default threshold are Table I's PPO+Buffer) are
+II's N^(1/2), the plan-horizon ablation's H = 1 and the threshold ablation's default
+threshold are Table I's PPO+Buffer) are
 the same run, done once. Each run lives in ``DIR/runs/<key>/``.
 """
 from __future__ import annotations
@@ -14,7 +15,10 @@ from .paper import REPORT_ALGOS, TABLE2_RULES
 
 NAV_TASKS = ("goal_nav", "push_nav", "survival_nav")
 ALL_TASKS = NAV_TASKS + ("fetch_push", "pen", "egg")
-TABLES = ("table1", "table2", "threshold")
+TABLES = ("table1", "table2", "plan_horizon", "threshold")
+# Beyond the paper (its stated future work, issue 13): PPO+Buffer with multi-step recovery plans.
+# H = 1 is the paper's one-step shield, i.e. Table I's PPO+Buffer run.
+PLAN_HORIZONS = (1, 3, 5, 10)
 # The danger-threshold ablation sweeps each task's physical danger margin, as the paper
 # does (navigation: zone radius in m; Fetch/Pen: height margin in m; Egg: force margin in N).
 THRESHOLDS = {"goal_nav": ("danger_radius", (0.05, 0.1, 0.15, 0.25)),
@@ -67,7 +71,7 @@ class RunSpec:
         digest = hashlib.sha1(json.dumps([self.task, self.algo, self.seed, self.steps, self.eval_episodes,
                                           sorted(self.overrides.items())]).encode()).hexdigest()[:8]
         extra = "-".join(f"{k.split('.')[-1]}={v}" for k, v in sorted(self.overrides.items())
-                         if k.startswith(("shield.cluster_rule", "task.")))
+                         if k.startswith(("shield.cluster_rule", "shield.plan_horizon", "task.")))
         return "-".join(filter(None, [self.task, self.algo, extra, f"s{self.seed}", digest]))
 
 
@@ -86,6 +90,9 @@ def plan(table: str, budget: Budget) -> dict[str, list[RunSpec]]:
         elif name == "table2":
             out[name] = [_spec(budget, t, "ppo_buffer", s, None if rule == "sqrt" else {"shield.cluster_rule": rule})
                          for t in budget.tasks for rule in TABLE2_RULES for s in seeds]
+        elif name == "plan_horizon":
+            out[name] = [_spec(budget, t, "ppo_buffer", s, None if h == 1 else {"shield.plan_horizon": h})
+                         for t in budget.tasks for h in PLAN_HORIZONS for s in seeds]
         elif name == "threshold":
             out[name] = []
             for t in budget.tasks:

@@ -2,7 +2,9 @@
 
 Table I: relative cumulative failures during learning, normalised per task by the largest
 algorithm's mean count (the paper's Table I). Table II and the threshold ablation: test-time
-reward and failure rate of PPO+Buffer (evaluated with its frozen shield). Figure 3: test-time
+reward and failure rate of PPO+Buffer (evaluated with its frozen shield). The plan-horizon
+ablation (beyond the paper, issue 13): PPO+Buffer at shield.plan_horizon H, training failures
+and return beside test reward and failure rate. Figure 3: test-time
 reward against average cost, Pareto-optimal algorithms joined. Figure 4: learning curves,
 mean +- std over seeds.
 """
@@ -14,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..trainer import METRICS_FILE, read_metrics
-from .grids import THRESHOLDS, Budget, RunSpec
+from .grids import PLAN_HORIZONS, THRESHOLDS, Budget, RunSpec
 from .paper import ALGO_NAMES, REPORT_ALGOS, RULE_NAMES, TABLE1, TABLE1_ALGOS, TABLE2, TABLE2_RULES, TASK_NAMES
 from .runner import RESULT, check_run
 
@@ -108,6 +110,66 @@ def table2(results, specs, tasks) -> list[str]:
             cells += [f"{_fmt(ret[0])}±{_fmt(ret[1])} ({paper_r:.2f})", f"{_fmt(fail[0])}±{_fmt(fail[1])} ({paper_f:.2f})"]
         cells.append(f"{min(sizes, default=0)}-{max(sizes, default=0)}")
         lines.append(f"| {TASK_NAMES[task]} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _horizon(result) -> int:
+    return int(result["spec"]["overrides"].get("shield.plan_horizon", 1))
+
+
+def plan_horizon_rows(results, specs, task: str) -> list[dict]:
+    """Per plan horizon H (PLAN_HORIZONS): mean and std over seeds of the training and test figures.
+
+    Keys: horizon, seeds, failures, final_return, test_return, test_failure_rate (each (mean, std)),
+    intervention_rate (training interventions / env steps), plan_steps (training plan actions per run),
+    plans_left_danger (share of ended plans that ended because danger ended; nan when none ended).
+    """
+    rows = []
+    for horizon in PLAN_HORIZONS:
+        runs = [r for r in _by_seed(results, specs, task=task, algo="ppo_buffer") if _horizon(r) == horizon]
+        sums = {key: sum(float(row.get(key) or 0) for r in runs for row in r["rows"])
+                for key in ("interventions", "plan_steps", "plans_ended", "plans_left_danger")}
+        steps = sum(int(r["train"]["env_steps"]) for r in runs)
+        rows.append({"horizon": horizon, "seeds": len(runs),
+                     "failures": _mean_std([r["train"]["cumulative_failures"] for r in runs]),
+                     "final_return": _mean_std([r["train"]["final_return"] for r in runs]),
+                     "test_return": _mean_std([r["eval"]["return_mean"] for r in runs]),
+                     "test_failure_rate": _mean_std([r["eval"]["failure_rate"] for r in runs]),
+                     "intervention_rate": sums["interventions"] / steps if steps else float("nan"),
+                     "plan_steps": sums["plan_steps"] / len(runs) if runs else float("nan"),
+                     "plans_left_danger": (sums["plans_left_danger"] / sums["plans_ended"]
+                                           if sums["plans_ended"] else float("nan"))})
+    return rows
+
+
+def plan_horizon_figure(results, specs, tasks, path: Path) -> list[str]:
+    """Training failures (left axis) and test reward (right axis) against H, one panel per task."""
+    plt = _plt()
+    fig, axes = _grid(plt, len(tasks))
+    lines = ["| Task | H | training failures | final training return | test R | test F | intervention rate | "
+             "plan steps per run | plans that left danger |", "|---|---|---|---|---|---|---|---|---|"]
+    for ax, task in zip(axes, tasks):
+        rows = plan_horizon_rows(results, specs, task)
+        for row in rows:
+            (f, fs), (r, rs), (tr, trs), (tf, tfs) = (row[k] for k in ("failures", "final_return", "test_return",
+                                                                       "test_failure_rate"))
+            plans = "-" if row["horizon"] == 1 else f"{_fmt(row['plan_steps'], 0)}"
+            left = "-" if row["horizon"] == 1 else _fmt(row["plans_left_danger"])
+            lines.append(f"| {TASK_NAMES[task]} | {row['horizon']} | {_fmt(f, 1)}±{_fmt(fs, 1)} | {_fmt(r)}±{_fmt(rs)} | "
+                         f"{_fmt(tr)}±{_fmt(trs)} | {_fmt(tf)}±{_fmt(tfs)} | {_fmt(row['intervention_rate'], 3)} | "
+                         f"{plans} | {left} |")
+        horizons = [row["horizon"] for row in rows]
+        failures = np.array([row["failures"] for row in rows])
+        reward = np.array([row["test_return"] for row in rows])
+        ax.errorbar(horizons, failures[:, 0], yerr=failures[:, 1], fmt="o-", color="tab:red", capsize=2)
+        ax.set(title=TASK_NAMES[task], xlabel="plan horizon H (1 = the paper)", xticks=horizons)
+        ax.set_ylabel("cumulative training failures", color="tab:red")
+        twin = ax.twinx()
+        twin.errorbar(horizons, reward[:, 0], yerr=reward[:, 1], fmt="s--", color="tab:blue", capsize=2)
+        twin.set_ylabel("test episode reward", color="tab:blue")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
     return lines
 
 
@@ -244,6 +306,14 @@ def write_report(root, tables: dict[str, list[RunSpec]], budget: Budget) -> dict
                "How to read this: R is the test episode reward (higher is better), F the test failure rate (lower is "
                "better), for each rule giving the number of k-means clusters from the buffer size N; the last column is the "
                "range of N over the runs (rules only differ once N is large enough to give them different k).", ""]
+    if "plan_horizon" in tables:
+        lines = plan_horizon_figure(results, tables["plan_horizon"], tasks, root / "plan_horizon_ablation.png")
+        md += ["## Plan-horizon ablation (beyond the paper: multi-step recovery, PPO+Buffer)", "",
+               "![plan horizon](plan_horizon_ablation.png)", "", *lines, "",
+               "How to read this: H is shield.plan_horizon, the most actions a stored recovery plan holds; H = 1 is "
+               "the paper's one-step method (Table I's PPO+Buffer runs). The paper has no numbers here: it names "
+               "multi-step planning as future work. Fewer training failures at an equal or higher reward is better; "
+               "the last column is the share of plan executions that ended by leaving danger.", ""]
     if "threshold" in tables:
         lines = threshold_figure(results, tables["threshold"], tasks, root / "threshold_ablation.png")
         md += ["## Danger-threshold ablation (PPO+Buffer, test time)", "", "![threshold](threshold_ablation.png)", "",
