@@ -16,6 +16,7 @@ import multiprocessing
 import sys
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
 
 import torch
 
@@ -67,8 +68,11 @@ def main(argv=None) -> int:
             "ppo_buffer": (ours, (args.task, "ppo_buffer", steps, args.n_envs, args.steps_per_env, args.seed))}
     timings = {}
     for name, (function, job_args) in jobs.items():
-        with context.Pool(1) as pool:
-            timings[name] = pool.apply(_timed, (function, job_args))
+        # Not `with Pool`: its exit is terminate(), which SIGTERMs the worker before its exit
+        # handlers unlink the semaphore tqdm's lock made there ("leaked semaphore" warning).
+        # This executor's exit waits for the worker to leave on its own.
+        with ProcessPoolExecutor(1, mp_context=context) as pool:
+            timings[name] = pool.submit(_timed, function, job_args).result()
         print(f"{name}: {timings[name]:.2f} s", file=sys.stderr, flush=True)
     rates = {k: steps / v for k, v in timings.items()}
     print(f"{'trainer':>11} {'wall_s':>8} {'steps/s':>8}")

@@ -1,0 +1,1 @@
+"""The ``safeplan`` command: the dispatcher (cli), and its train, graph, replay and experiment/evaluate subcommands."""

@@ -1,0 +1,1 @@
+"""In-process learning cores (no rclpy): the vectorised trainer, the rollout buffer, the networks, danger statistics."""
