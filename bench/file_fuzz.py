@@ -6,7 +6,7 @@
 KINDS: ``truncate`` (cut at a random offset), ``flip1`` (one byte XORed with a random non-zero
 value at a random position), ``flip16`` (16 distinct random positions, each XORed). Readers:
 ``replay`` (safeplan_sim.replay.read_recording + validate: what ``safeplan replay`` and
-``--verify`` / ``--video`` read) and ``learner`` (safeplan_learner.rollouts.load_episode with the
+``--verify`` / ``--video`` read) and ``learner`` (safeplan_learner.recorded.episodes.load_episode with the
 task's sizes and action space: what learner_node trains on). Counts per (reader, kind):
 
 * ``sent``: corrupted files read;
@@ -90,7 +90,7 @@ def _same_rollout(a, b) -> bool:
 
 
 def _learner_outcome(original, path: Path, sizes) -> str:
-    from safeplan_learner.rollouts import load_episode
+    from safeplan_learner.recorded.episodes import load_episode
     try:
         episode = load_episode(path, *sizes)
     except Exception as error:  # noqa: BLE001 - classified
@@ -114,7 +114,7 @@ def fuzz_files(good, n: int, seed: int, folder, task: str = "goal_nav", kinds=KI
     ``folder`` and read each with every reader: {READER: {KIND: {"sent", "rejected", "identical",
     "partial", "applied"}}}. ``examples`` collects (reader, kind, description, outcome, message) of
     every ``applied`` outcome (for the report)."""
-    from safeplan_learner.rollouts import load_episode
+    from safeplan_learner.recorded.episodes import load_episode
     from safeplan_sim.replay import read_recording
     rng, folder = np.random.default_rng(seed), Path(folder)
     folder.mkdir(parents=True, exist_ok=True)

@@ -213,7 +213,7 @@ def fuzz_sim(tally, rng, n):
 def fuzz_policy(tally, rng, n):
     import rclpy
     from rclpy.parameter import Parameter
-    from safeplan_learner.policy_node import PolicyNode
+    from safeplan_learner.nodes.policy_node import PolicyNode
     context = rclpy.Context()
     rclpy.init(context=context)
     node = PolicyNode(context=context, parameter_overrides=[Parameter("task", value="goal_nav")])

@@ -30,11 +30,11 @@ from pathlib import Path
 import rclpy
 from safeplan_interfaces.msg import StepBatch
 
-from safeplan_learner.algorithms import resolve
-from safeplan_learner.graph import GraphRunner, plan_graph
-from safeplan_learner.learner import RolloutLearner
-from safeplan_learner.rollouts import finished_episode_files, load_episode
-from safeplan_learner.trainer import Trainer
+from safeplan_learner.algos.registry import resolve
+from safeplan_learner.commands.graph import GraphRunner, plan_graph
+from safeplan_learner.learning.trainer import Trainer
+from safeplan_learner.recorded.episodes import finished_episode_files, load_episode
+from safeplan_learner.recorded.rollout_learner import RolloutLearner
 from safeplan_shield.ros_env import keep_dds_local
 
 HERE = Path(__file__).resolve().parent

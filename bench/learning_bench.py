@@ -44,7 +44,7 @@ def resolve_label(label: str, overrides: dict) -> tuple[str, dict]:
 
 def run_one(job) -> str:
     task, label, seed, steps, out, overrides = job
-    from safeplan_learner.training import train
+    from safeplan_learner.commands.train import train
     folder = Path(out) / f"{task}-{label}-s{seed}"
     algo, overrides = resolve_label(label, overrides)
     overrides = {k: v for k, v in overrides.items() if not k.startswith("shield.") or "buffer" in algo}

@@ -21,8 +21,8 @@ import numpy as np
 
 
 def run(task: str, steps: int, seed: int, overrides: dict) -> dict:
-    from safeplan_learner.algorithms import resolve
-    from safeplan_learner.trainer import Trainer
+    from safeplan_learner.algos.registry import resolve
+    from safeplan_learner.learning.trainer import Trainer
     run_config = resolve("ppo_buffer", {"train.steps_per_epoch": 2000, **overrides})
     with tempfile.TemporaryDirectory() as out:
         trainer = Trainer(task, run_config, seed, out)

@@ -2,15 +2,15 @@ import json
 import subprocess
 import sys
 
-from safeplan_learner.cli import main
+from safeplan_learner.commands.cli import main
 from safeplan_shield.ros_env import keep_dds_local
 
 CORE_MODULES = ["safeplan_shield", "safeplan_shield.actions", "safeplan_shield.buffer", "safeplan_shield.clustering",
                 "safeplan_shield.shield", "safeplan_shield.persistence", "safeplan_shield.session",
                 "safeplan_shield.benchmark", "safeplan_shield.messages", "safeplan_shield.twist_filter",
                 "safeplan_sim", "safeplan_sim.mcap_io", "safeplan_sim.recorder", "safeplan_sim.replay", "safeplan_sim.lockstep",
-                "safeplan_sim.nav_tasks", "safeplan_sim.manipulation", "safeplan_learner", "safeplan_learner.trainer",
-                "safeplan_learner.training"]
+                "safeplan_sim.nav_tasks", "safeplan_sim.manipulation", "safeplan_learner", "safeplan_learner.learning.trainer",
+                "safeplan_learner.commands.train"]
 
 
 def test_core_modules_never_import_rclpy():

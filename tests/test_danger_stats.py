@@ -1,7 +1,7 @@
 """DangerStats against hand-counted sequences (one copy unless stated)."""
 import numpy as np
 
-from safeplan_learner.danger_stats import DangerStats
+from safeplan_learner.learning.danger_stats import DangerStats
 
 
 def run(stats, steps):

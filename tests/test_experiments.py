@@ -6,12 +6,12 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from safeplan_learner.cli import main as cli
-from safeplan_learner.experiments.command import run_experiment
+from safeplan_learner.commands.cli import main as cli
+from safeplan_learner.commands.experiment import run_experiment
+from safeplan_learner.commands.train import train
 from safeplan_learner.experiments.grids import BUDGETS, RunSpec, distinct_runs, plan
 from safeplan_learner.experiments.report import pareto_front, plan_horizon_rows, relative_failures
 from safeplan_learner.experiments.runner import check_run, run_grid, run_one
-from safeplan_learner.training import train
 
 
 def test_relative_failures_divide_by_the_largest_algorithm():

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from episode_helpers import record_episodes
-from safeplan_learner.algorithms import resolve
-from safeplan_learner.learner import RolloutLearner
-from safeplan_learner.replay_cli import main as replay
-from safeplan_learner.rollouts import finished_episode_files, load_episode
+from safeplan_learner.algos.registry import resolve
+from safeplan_learner.commands.replay import main as replay
+from safeplan_learner.recorded.episodes import finished_episode_files, load_episode
+from safeplan_learner.recorded.rollout_learner import RolloutLearner
 from safeplan_sim import mcap_io
 from safeplan_sim.mcap_io import ACTION, STEP, ActionData, EpisodeWriter, StepData
 from safeplan_sim.replay import read_recording, validate
@@ -142,7 +142,7 @@ def test_a_folder_of_good_and_bad_files_trains_on_exactly_the_good_ones_warning_
 def test_learner_node_polls_a_folder_with_corrupt_files_and_keeps_training(good, tmp_path):
     rclpy = pytest.importorskip("rclpy")
     from rclpy.parameter import Parameter
-    from safeplan_learner.learner_node import LearnerNode
+    from safeplan_learner.nodes.learner_node import LearnerNode
     folder = tmp_path / "episodes"
     folder.mkdir()
     rng = np.random.default_rng(9)

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from safeplan_learner.graph import plan_graph, run_graph
-from safeplan_learner.rollouts import load_episode
+from safeplan_learner.commands.graph import plan_graph, run_graph
+from safeplan_learner.recorded.episodes import load_episode
 from safeplan_shield import DiscreteActions
 from safeplan_shield.persistence import read_buffer_file
 from safeplan_sim.replay import read_recording, verify
@@ -63,7 +63,7 @@ def test_two_robots_feed_one_learner_and_share_recoveries(tmp_path):
 
 def test_ctrl_c_stops_every_node_and_finalises_files(tmp_path):
     out = tmp_path / "interrupted"
-    process = subprocess.Popen([sys.executable, "-m", "safeplan_learner.cli", "graph", "--steps", "1000000", "--out", str(out),
+    process = subprocess.Popen([sys.executable, "-m", "safeplan_learner.commands.cli", "graph", "--steps", "1000000", "--out", str(out),
                                 "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 120
@@ -103,7 +103,7 @@ def test_a_k4_episode_on_batched_messages_through_sim_policy_and_shield_nodes():
     from rclpy.parameter import Parameter
     from safeplan_interfaces.msg import ActionBatch, InterventionBatch, StepBatch
 
-    from safeplan_learner.policy_node import PolicyNode
+    from safeplan_learner.nodes.policy_node import PolicyNode
     from safeplan_shield.shield_node import ShieldNode
     from safeplan_sim.sim_node import SimNode
     context = rclpy.Context()

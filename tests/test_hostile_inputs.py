@@ -359,7 +359,7 @@ def test_sim_node_fuzz(ros_context):
 def test_policy_node_fuzz(ros_context):
     rng = np.random.default_rng(SEED)
     from safeplan_interfaces.msg import PolicyInfoBatch
-    from safeplan_learner.policy_node import PolicyNode
+    from safeplan_learner.nodes.policy_node import PolicyNode
     policy = PolicyNode(context=ros_context, parameter_overrides=params(task="goal_nav"))
     peer = Peer(ros_context, policy)
     try:
@@ -457,7 +457,7 @@ def test_a_k4_graph_survives_one_hostile_message_on_every_topic(ros_context):
     the physics."""
     from safeplan_interfaces.msg import InterventionBatch, PolicyInfoBatch, PolicyInfo, Intervention
     from geometry_msgs.msg import Twist
-    from safeplan_learner.policy_node import PolicyNode
+    from safeplan_learner.nodes.policy_node import PolicyNode
     from safeplan_shield.cmd_vel_node import CmdVelShieldNode
     from safeplan_shield.shield_node import ShieldNode
     from safeplan_sim.sim_node import SimNode

@@ -4,10 +4,10 @@ import pytest
 import torch
 
 from episode_helpers import record_episodes
-from safeplan_learner.algorithms import resolve
-from safeplan_learner.learner import RolloutLearner, take_epoch
-from safeplan_learner.policy_runner import PolicyRunner
-from safeplan_learner.rollouts import finished_episode_files, load_episode
+from safeplan_learner.algos.registry import resolve
+from safeplan_learner.recorded.episodes import finished_episode_files, load_episode
+from safeplan_learner.recorded.policy_runner import PolicyRunner
+from safeplan_learner.recorded.rollout_learner import RolloutLearner, take_epoch
 from safeplan_sim.mcap_io import STEP, EpisodeWriter, StepData, decode_step
 from safeplan_sim.replay import read_recording
 
@@ -103,7 +103,7 @@ def test_the_learner_runs_only_the_ppo_family():
 def test_learner_node_rejects_bad_parameters_and_keeps_the_old_value(tmp_path):
     rclpy = pytest.importorskip("rclpy")
     from rclpy.parameter import Parameter
-    from safeplan_learner.learner_node import LearnerNode
+    from safeplan_learner.nodes.learner_node import LearnerNode
     context = rclpy.Context()
     rclpy.init(context=context)
     try:

@@ -8,7 +8,7 @@ import torch
 from safeplan_learner.algos.cpo import cpo_step
 from safeplan_learner.algos.lagrange import Lagrange, LagrangeConfig
 from safeplan_learner.algos.ppo import ppo_clip_loss
-from safeplan_learner.buffers import RolloutBuffer, gae
+from safeplan_learner.learning.rollout_buffer import RolloutBuffer, gae
 
 
 def test_gae_matches_a_hand_computation_with_truncated_and_terminated_steps():
@@ -89,7 +89,7 @@ def test_cpo_recovers_when_the_constraint_cannot_be_met():
 def test_fast_sampling_log_probs_match_torch_distributions(space):
     import gymnasium as gym
 
-    from safeplan_learner.networks import ActorCritic
+    from safeplan_learner.learning.networks import ActorCritic
     action_space = gym.spaces.Discrete(5) if space == "discrete" else gym.spaces.Box(-1, 1, (3,))
     ac = ActorCritic(4, action_space)
     obs = np.random.default_rng(0).normal(size=(6, 4)).astype(np.float32)

@@ -118,7 +118,7 @@ def test_strip_timeline_marks_the_shielded_steps_and_the_cursor():
 
 
 def test_video_size_must_be_even_and_fit_the_offscreen_buffer(tmp_path, capsys):
-    from safeplan_learner.replay_cli import main as replay
+    from safeplan_learner.commands.replay import main as replay
     for size in ("97", "8", "960"):
         assert replay([str(tmp_path / "x.mcap"), "--video", str(tmp_path / "x.mp4"), "--video-size", size]) == 2
         assert "--video-size must be an even number of pixels from 16 to 480" in capsys.readouterr().err

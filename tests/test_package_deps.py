@@ -89,6 +89,6 @@ def test_the_scan_sees_imports_in_functions_and_submodules():
     shield = imported_modules("safeplan_shield")
     assert "sklearn.cluster" in shield and "threadpoolctl" in shield and "json" not in shield
     learner = imported_modules("safeplan_learner")
-    assert "torch.utils.tensorboard" in learner  # imported inside a function of training.py
+    assert "torch.utils.tensorboard" in learner  # imported inside a function of commands/train.py
     assert needed_keys("torch.utils.tensorboard") == {"python3-torch", "python3-tensorboard-pip"}
     assert "ray" not in learner and needed_keys("mcap_ros2._dynamic") == {"mcap-ros2-support"}

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from safeplan_learner.policy_runner import PolicyRunner
-from safeplan_learner.training import train
+from safeplan_learner.commands.train import train
+from safeplan_learner.recorded.policy_runner import PolicyRunner
 
 
 def test_runner_loads_a_trained_checkpoint_and_acts_like_it(tmp_path):
@@ -64,7 +64,7 @@ def test_the_policy_node_answers_a_step_batch_with_one_batch_of_each(monkeypatch
     rclpy = pytest.importorskip("rclpy")
     from rclpy.parameter import Parameter
 
-    from safeplan_learner.policy_node import PolicyNode
+    from safeplan_learner.nodes.policy_node import PolicyNode
     from safeplan_shield.messages import StepRecord, step_batch_message
     context = rclpy.Context()
     rclpy.init(context=context)
@@ -108,7 +108,7 @@ def test_sim_shield_and_policy_nodes_run_a_closed_loop(tmp_path):
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
 
-    from safeplan_learner.policy_node import PolicyNode
+    from safeplan_learner.nodes.policy_node import PolicyNode
     from safeplan_shield.shield_node import ShieldNode
     from safeplan_sim.sim_node import SimNode
     context = rclpy.Context()

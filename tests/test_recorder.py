@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from episode_helpers import record_episodes
-from safeplan_learner.rollouts import load_episode
+from safeplan_learner.recorded.episodes import load_episode
 from safeplan_shield.messages import ActionRecord
 from safeplan_sim.mcap_io import ActionData, InterventionData, StepData, read_episode
 from safeplan_sim.recorder import EpisodeRecorder

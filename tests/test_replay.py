@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from episode_helpers import record_episodes
-from safeplan_learner.replay_cli import main as replay
+from safeplan_learner.commands.replay import main as replay
 from safeplan_sim.mcap_io import ActionData, StepData, decode_action, decode_step, encode
 from safeplan_sim.replay import read_recording, validate, verify
 
@@ -87,7 +87,7 @@ def test_verify_command_reports_zero_divergence(tmp_path, capsys):
 def test_video_renders_the_episode_to_an_mp4(tmp_path):
     [path] = record_episodes(tmp_path, max_episode_steps=8)
     out = tmp_path / "episode.mp4"
-    result = subprocess.run([sys.executable, "-m", "safeplan_learner.cli", "replay", str(path), "--video", str(out)],
+    result = subprocess.run([sys.executable, "-m", "safeplan_learner.commands.cli", "replay", str(path), "--video", str(out)],
                             capture_output=True, text=True, env={**os.environ, "MUJOCO_GL": "egl"}, timeout=300)
     if "no OpenGL backend" in result.stderr:
         pytest.skip(result.stderr.strip())

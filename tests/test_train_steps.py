@@ -1,8 +1,8 @@
 """``safeplan train --steps N`` trains whole epochs, and says so when N is not a whole number of them."""
 import json
 
-from safeplan_learner.cli import main
-from safeplan_learner.training import plan_epochs, rounding_note
+from safeplan_learner.commands.cli import main
+from safeplan_learner.commands.train import plan_epochs, rounding_note
 
 TINY = ["--task", "survival_nav", "--algo", "ppo", "--quiet", "--set", "train.steps_per_epoch=100", "--set", "train.n_envs=1"]
 

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 import safeplan_sim
-from safeplan_learner.algorithms import ALGOS, resolve
-from safeplan_learner.cli import main as cli
-from safeplan_learner.trainer import METRICS, Trainer
-from safeplan_learner.training import train
+from safeplan_learner.algos.registry import ALGOS, resolve
+from safeplan_learner.commands.cli import main as cli
+from safeplan_learner.commands.train import train
+from safeplan_learner.learning.trainer import METRICS, Trainer
 
 SMALL = {"train.steps_per_epoch": 200, "train.n_envs": 2}
 
@@ -217,7 +217,7 @@ def test_learn_action_rejects_unknown_values():
 def test_algo_files_mirror_the_config_defaults(algo):
     from dataclasses import fields
 
-    from safeplan_learner.algorithms import TrainConfig
+    from safeplan_learner.algos.registry import TrainConfig
     run = resolve(algo)
     defaults = {f.name: f.default for f in fields(TrainConfig)}
     beyond_the_paper = {"ppo_buffer_plus": {"intervention_penalty": 0.1}}  # its YAML's deliberate changes

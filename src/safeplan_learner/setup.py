@@ -22,8 +22,8 @@ setup(
     description="Learners of safeplan (PPO, TRPO, Lagrangian, CPO, buffer variants) and the safeplan command.",
     license="Apache-2.0",
     entry_points={"console_scripts": [
-        "safeplan = safeplan_learner.cli:main",
-        "policy_node = safeplan_learner.policy_node:main",
-        "learner_node = safeplan_learner.learner_node:main",
+        "safeplan = safeplan_learner.commands.cli:main",
+        "policy_node = safeplan_learner.nodes.policy_node:main",
+        "learner_node = safeplan_learner.nodes.learner_node:main",
     ]},
 )

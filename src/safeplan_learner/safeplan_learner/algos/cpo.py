@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import torch
 
-from ..buffers import RolloutBatch
-from ..networks import ActorCritic
+from ..learning.rollout_buffer import RolloutBatch
+from ..learning.networks import ActorCritic
 from .ppo import fit_critics, normalise
 from .trust_region import (TrustRegionConfig, conjugate_gradient, fisher_vector_product, flat, line_search, make_optimizers,
                            mean_kl, surrogate)

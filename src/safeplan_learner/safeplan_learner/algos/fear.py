@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..networks import mlp
+from ..learning.networks import mlp
 
 
 @dataclass

@@ -5,8 +5,8 @@ from dataclasses import dataclass
 
 import torch
 
-from ..buffers import RolloutBatch
-from ..networks import ActorCritic
+from ..learning.rollout_buffer import RolloutBatch
+from ..learning.networks import ActorCritic
 
 
 @dataclass

@@ -12,9 +12,9 @@ import yaml
 
 from safeplan_shield import ShieldConfig
 
-from .algos import cpo, ppo, trpo
-from .algos.fear import FearConfig
-from .algos.lagrange import LagrangeConfig
+from . import cpo, ppo, trpo
+from .fear import FearConfig
+from .lagrange import LagrangeConfig
 
 
 LEARN_ACTIONS = ("executed", "proposed")
@@ -121,7 +121,7 @@ def _build(cls, values: dict, where: str):
 
 
 def algo_file(algo: str) -> Path | None:
-    for directory in (Path(__file__).resolve().parents[1] / "config" / "algos",):
+    for directory in (Path(__file__).resolve().parents[2] / "config" / "algos",):
         path = directory / f"{algo}.yaml"
         if path.is_file():
             return path

@@ -10,8 +10,8 @@ from dataclasses import dataclass
 import torch
 from torch.distributions import kl_divergence
 
-from ..buffers import RolloutBatch
-from ..networks import ActorCritic
+from ..learning.rollout_buffer import RolloutBatch
+from ..learning.networks import ActorCritic
 
 
 @dataclass

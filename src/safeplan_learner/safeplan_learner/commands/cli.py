@@ -3,7 +3,7 @@
     safeplan train --task goal_nav --algo ppo_buffer --steps N --seed S --out DIR [--resume] [--set algo.pi_lr=1e-3]
     safeplan graph --task goal_nav --algo ppo_buffer --steps N [--robots R] [--copies K] --out DIR
     safeplan replay FILE.mcap [--fast] [--verify] [--video out.mp4]
-    safeplan experiment {table1,table2,threshold,all} --budget {smoke,small,paper} --out DIR
+    safeplan experiment {table1,table2,plan_horizon,threshold,all} --budget {smoke,small,paper} --out DIR
     safeplan evaluate --checkpoint PATH --episodes M [--no-shield]
     safeplan bench-shield [benchmark options]
 """
@@ -24,7 +24,7 @@ COMMANDS = {"train": "train an algorithm on a task (in-process trainer)",
 
 
 def _train(argv) -> int:
-    from .algorithms import ALGOS
+    from ..algos.registry import ALGOS
     parser = argparse.ArgumentParser(prog="safeplan train", description=COMMANDS["train"])
     parser.add_argument("--task", default="goal_nav", help="goal_nav, push_nav, survival_nav, fetch_push, pen, egg")
     parser.add_argument("--algo", default="ppo_buffer", help=", ".join(ALGOS))
@@ -44,7 +44,7 @@ def _train(argv) -> int:
             return 2
         overrides[key] = yaml.safe_load(value)
     out = args.out or f"runs/{args.task}-{args.algo}-s{args.seed}"
-    from .training import train
+    from .train import train
     try:
         summary = train(args.task, args.algo, args.steps, args.seed, out, args.resume, overrides, args.quiet)
     except ValueError as error:
@@ -59,7 +59,7 @@ def _train(argv) -> int:
 
 
 def _graph(argv) -> int:
-    from .learner import GRAPH_ALGOS
+    from ..recorded.rollout_learner import GRAPH_ALGOS
     parser = argparse.ArgumentParser(prog="safeplan graph", description=COMMANDS["graph"])
     parser.add_argument("--task", default="goal_nav", help="goal_nav, push_nav, survival_nav, fetch_push, pen, egg")
     parser.add_argument("--algo", default="ppo_buffer", help=", ".join(GRAPH_ALGOS))
@@ -109,13 +109,13 @@ def main(argv=None) -> int:
     if command == "graph":
         return _graph(rest)
     if command == "replay":
-        from .replay_cli import main as replay_main
+        from .replay import main as replay_main
         return replay_main(rest)
     if command == "experiment":
-        from .experiments.command import experiment_main
+        from .experiment import experiment_main
         return experiment_main(rest)
     if command == "evaluate":
-        from .experiments.command import evaluate_main
+        from .experiment import evaluate_main
         return evaluate_main(rest)
     from safeplan_shield.benchmark import main as bench_main
     return bench_main(rest, prog="safeplan bench-shield", default_sizes=(1000, 10000))

@@ -1,6 +1,6 @@
 """``safeplan experiment`` and ``safeplan evaluate`` (argument handling; the work is in the sibling modules).
 
-    safeplan experiment {table1,table2,threshold,all} --budget {smoke,small,paper} --out DIR [--seeds N]
+    safeplan experiment {table1,table2,plan_horizon,threshold,all} --budget {smoke,small,paper} --out DIR [--seeds N]
                         [--backend local|ray] [--address ADDR] [--workers W]
     safeplan evaluate --checkpoint PATH --episodes M [--no-shield] [--seed S]
 """
@@ -12,8 +12,8 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from .grids import BUDGETS, TABLES, distinct_runs, plan
-from .runner import BACKENDS, run_grid
+from ..experiments.grids import BUDGETS, TABLES, distinct_runs, plan
+from ..experiments.runner import BACKENDS, run_grid
 
 STATE = "experiment.json"  # the budget and the tables this DIR holds
 
@@ -59,7 +59,7 @@ def run_experiment(table: str, budget_name: str, out, backend: str = "local", ad
     state_path.write_text(json.dumps({"budget": budget_name, "tables": tables, "seeds": budget.seeds}))
     requested = plan(table, budget)
     counts = run_grid(distinct_runs(requested), root, workers, backend, address, quiet)
-    from .report import write_report
+    from ..experiments.report import write_report
     report = write_report(root, {t: specs for t, specs in plan("all", budget).items() if t in tables}, budget)
     return {**counts, "report": str(root / "report.md"), "missing": report["problems"]}
 
@@ -103,7 +103,7 @@ def evaluate_main(argv) -> int:
     if not Path(args.checkpoint).is_file():
         print(f"safeplan evaluate: no checkpoint file at {args.checkpoint}", file=sys.stderr)
         return 2
-    from .evaluate import evaluate
+    from ..experiments.evaluate import evaluate
     try:
         result = evaluate(args.checkpoint, args.episodes, shield=not args.no_shield, seed=args.seed)
     except ValueError as error:

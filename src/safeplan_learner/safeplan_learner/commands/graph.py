@@ -23,8 +23,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .learner import GRAPH_ALGOS
-from .algorithms import ALGOS
+from ..recorded.rollout_learner import GRAPH_ALGOS
+from ..algos.registry import ALGOS
 
 FLEET_TOPIC = "/fleet/recoveries"
 ANNOUNCE_TOPIC = "/checkpoint_announce"

@@ -7,8 +7,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from .algorithms import resolve
-from .trainer import CHECKPOINT, METRICS, METRICS_FILE, Trainer, read_metrics, write_metrics
+from ..algos.registry import resolve
+from ..learning.trainer import CHECKPOINT, METRICS, METRICS_FILE, Trainer, read_metrics, write_metrics
 
 
 def train(task: str, algo: str, steps: int, seed: int, out, resume: bool = False, overrides: dict | None = None,

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..algorithms import resolve
-from ..trainer import Trainer
+from ..algos.registry import resolve
+from ..learning.trainer import Trainer
 
 EVAL_SEED_BASE = 1_000_000
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..trainer import METRICS_FILE, read_metrics
+from ..learning.trainer import METRICS_FILE, read_metrics
 from .grids import PLAN_HORIZONS, THRESHOLDS, Budget, RunSpec
 from .paper import ALGO_NAMES, REPORT_ALGOS, RULE_NAMES, TABLE1, TABLE1_ALGOS, TABLE2, TABLE2_RULES, TASK_NAMES
 from .runner import RESULT, check_run

@@ -27,7 +27,7 @@ BACKENDS = ("local", "ray")
 
 def check_run(folder: Path) -> tuple[str, str | None]:
     """('done' | 'resume' | 'new' | 'corrupt', reason) for one run folder."""
-    from ..trainer import CHECKPOINT, METRICS_FILE, read_metrics  # here: torch only loads in workers
+    from ..learning.trainer import CHECKPOINT, METRICS_FILE, read_metrics  # here: torch only loads in workers
     result, metrics = folder / RESULT, folder / METRICS_FILE
     if result.exists():
         try:
@@ -54,8 +54,8 @@ def run_one(spec: RunSpec, folder: str) -> dict:
     """Train (resuming when a checkpoint exists), evaluate, write result.json; returns it."""
     import torch
     torch.set_num_threads(1)
-    from ..trainer import CHECKPOINT
-    from ..training import train
+    from ..learning.trainer import CHECKPOINT
+    from ..commands.train import train
     from .evaluate import evaluate
     folder = Path(folder)
     state, _ = check_run(folder)

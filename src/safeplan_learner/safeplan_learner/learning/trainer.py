@@ -37,10 +37,10 @@ import torch
 import safeplan_sim
 from safeplan_shield import DiscreteActions, GridActions, Reason, SafetyShield
 
-from .algorithms import ALGOS, BACKBONES, RunConfig
-from .algos.fear import IntrinsicFearAgent
-from .algos.lagrange import Lagrange
-from .buffers import RolloutBuffer
+from ..algos.registry import ALGOS, BACKBONES, RunConfig
+from ..algos.fear import IntrinsicFearAgent
+from ..algos.lagrange import Lagrange
+from .rollout_buffer import RolloutBuffer
 from .danger_stats import DangerStats
 from .networks import ActorCritic
 

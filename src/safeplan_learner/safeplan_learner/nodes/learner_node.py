@@ -26,11 +26,11 @@ from std_msgs.msg import String
 from safeplan_shield.node_main import run_node
 from safeplan_shield.node_util import declare
 
-from .algorithms import TrainConfig, resolve
-from .learner import GRAPH_ALGOS, RolloutLearner, take_epoch
+from ..algos.registry import TrainConfig, resolve
+from ..recorded.rollout_learner import GRAPH_ALGOS, RolloutLearner, take_epoch
 from .policy_node import ANNOUNCE_QOS
-from .rollouts import finished_episode_files
-from .trainer import METRICS, METRICS_FILE, write_metrics
+from ..recorded.episodes import finished_episode_files
+from ..learning.trainer import METRICS, METRICS_FILE, write_metrics
 
 LEARNER_METRICS = METRICS + ["off_policy_steps", "default_actions", "update_s"]
 

@@ -29,7 +29,7 @@ from safeplan_shield.step_order import ORDER_CAUSES, StepOrder
 from safeplan_shield.messages import (QUEUE_DEPTH, ActionRecord, PolicyInfoRecord, action_batch_message,
                                       policy_info_batch_message, step_batch_records)
 
-from .policy_runner import PolicyRunner
+from ..recorded.policy_runner import PolicyRunner
 
 # The learner's announce QoS: reliable, transient local, depth 1 (a late joiner gets the latest).
 ANNOUNCE_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)

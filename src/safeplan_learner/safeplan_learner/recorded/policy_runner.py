@@ -15,7 +15,7 @@ import torch
 
 import safeplan_sim
 
-from .networks import ActorCritic
+from ..learning.networks import ActorCritic
 
 
 class NumpyActorCritic:

@@ -2,7 +2,7 @@
 
 The learner node's whole behaviour. An epoch is a set of finished episodes (MCAP files)
 with at least ``steps_per_epoch`` steps in all. The update is the in-process trainer's
-(trainer.update_backbone): log-probs and values of the executed actions are evaluated
+(learning.trainer.update_backbone): log-probs and values of the executed actions are evaluated
 under the learner's current weights, which are the weights the policy node acted with
 whenever an episode's policy version equals the learner's epoch (``off_policy_steps``
 counts the steps where it did not: episodes that ran on while the learner updated).
@@ -21,12 +21,12 @@ import torch
 import safeplan_sim
 from safeplan_sim.lockstep import safe_default_action
 
-from .algorithms import ALGOS, RunConfig
-from .algos.lagrange import Lagrange
-from .buffers import RolloutBuffer
-from .networks import ActorCritic
-from .rollouts import EpisodeRollout, load_episodes
-from .trainer import BACKBONES, CHECKPOINT, update_backbone
+from ..algos.registry import ALGOS, RunConfig
+from ..algos.lagrange import Lagrange
+from ..learning.rollout_buffer import RolloutBuffer
+from ..learning.networks import ActorCritic
+from .episodes import EpisodeRollout, load_episodes
+from ..learning.trainer import BACKBONES, CHECKPOINT, update_backbone
 
 GRAPH_ALGOS = ("ppo", "ppo_lag", "ppo_buffer", "ppo_lag_buffer")
 
