@@ -19,7 +19,6 @@ import mujoco
 import numpy as np
 
 import safeplan_sim
-from safeplan_sim.navigation import ACTIONS
 
 
 def frame_skip_of(env) -> int:
@@ -45,9 +44,9 @@ def measure(name: str, steps: int, seed: int) -> dict:
     skip = frame_skip_of(env)
     env.reset(seed=seed)
     model, data = env.model, env.data
-    # Raw physics under the same commands: navigation actions map to fixed ctrl rows;
+    # Raw physics under the same commands: navigation actions map to (vx, vy, yaw rate) ctrl rows;
     # manipulation keeps the ctrl its reset left (its action mapping runs in Python).
-    ctrls = [ACTIONS[a] for a in actions] if hasattr(env.action_space, "n") else [data.ctrl.copy()] * steps
+    ctrls = [env.velocity_command(a) for a in actions] if hasattr(env.action_space, "n") else [data.ctrl.copy()] * steps
     start = time.perf_counter()
     for ctrl in ctrls:
         data.ctrl[:] = ctrl

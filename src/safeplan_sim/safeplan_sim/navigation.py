@@ -27,19 +27,32 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import NamedTuple
 
 import gymnasium as gym
 import mujoco
 import numpy as np
 
 from .rendering import make_renderer, render_rgb
-from .safety import bearing_features, lidar_from_local, map_cell_centres, to_agent_frame, trap_cost, trap_map_from_local
+from .safety import (bearing_features, heading_factors, lidar_from_local, map_cell_centres, rotate_to_frame, trap_cost,
+                     trap_map_from_local)
 
 ASSET = Path(__file__).with_name("assets") / "point_arena.xml"
 ACTIONS = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])  # (drive, turn) in command units
 ACTION_NAMES = ("stop", "forward", "backward", "turn_left", "turn_right")
 ROBOT_RADIUS = 0.1  # the robot sphere's radius (point_arena.xml)
 ARENA_HALF_SIZE = 2.0  # inner faces of the walls
+
+
+class NavObservation(NamedTuple):
+    """observe_batch's result for K copies (K = 1 in observe)."""
+
+    obs: np.ndarray  # (K, obs_dim)
+    cost: np.ndarray  # (K,)
+    failure: np.ndarray  # (K,) bool: cost >= 1
+    feature: np.ndarray  # (K, feature_size)
+    min_trap_distance: np.ndarray  # (K,)
+    hazard_gap: np.ndarray  # (K,)
 
 
 @dataclass
@@ -154,16 +167,22 @@ class NavigationTask(gym.Env):
         return obs, info
 
     def step(self, action):
-        index = self._check_action(action)
-        self.do_simulation(self.velocity_command(index))
-        self._steps += 1
-        self.move_traps()
-        reward_parts = self.reward_parts()
+        reward_parts = self.advance(action)
         obs, info = self.observe()
         info.update(reward_parts)
         terminated = info["failure"]
         truncated = self._steps >= self.config.max_episode_steps and not terminated
         return obs, sum(reward_parts.values()), terminated, truncated, info
+
+    def advance(self, action) -> dict:
+        """step() without the observation: check the action, run the physics, move the traps
+        and return the reward parts (their sum is the reward). vector.VectorTask calls this
+        per copy and then observes all copies at once with observe_batch."""
+        index = self._check_action(action)
+        self.do_simulation(self.velocity_command(index))
+        self._steps += 1
+        self.move_traps()
+        return self.reward_parts()
 
     def velocity_command(self, index: int) -> np.ndarray:
         """(3,) world-frame (vx, vy, yaw rate) of discrete action ``index`` at the current heading."""
@@ -271,30 +290,63 @@ class NavigationTask(gym.Env):
         return centres, radii, float(self.config.danger_radius)
 
     # -- observation and safety ---------------------------------------------------------------
+    def observation_inputs(self) -> tuple[np.ndarray, np.ndarray, tuple]:
+        """This copy's part of observe_batch: (points (P, 2), radii (n_hazards,), layout).
+
+        points are the world positions of the lidar objects (``lidar_objects`` order), then
+        the hazards, then the bearing targets; layout = (objects per lidar kind, n_hazards,
+        n_bearing_targets) says where each part lies.
+        """
+        objects = self.lidar_objects()
+        hazards_xy, radii = self.hazards()
+        targets = self.bearing_targets() if self.n_bearings else np.zeros((0, 2))
+        layout = (tuple(len(o) for o in objects), len(hazards_xy), len(targets))
+        return np.concatenate([*objects, hazards_xy, targets]), np.asarray(radii, dtype=np.float64), layout
+
     def observe(self):
         """(obs, info) of the current state without stepping (info: cost, failure, feature, ...)."""
+        points, radii, layout = self.observation_inputs()
+        out = self.observe_batch(self.data.qpos[None, 0:3], self.data.qvel[None, 0:3], points[None], radii[None], layout)
+        cost = float(out.cost[0])
+        info = {"cost": cost, "cost_traps": cost, "failure": cost >= 1.0, "feature": out.feature[0],
+                "min_trap_distance": float(out.min_trap_distance[0]), "hazard_gap": float(out.hazard_gap[0])}
+        return out.obs[0], info
+
+    def observe_batch(self, qpos: np.ndarray, qvel: np.ndarray, points: np.ndarray, radii: np.ndarray,
+                      layout: tuple) -> NavObservation:
+        """Observation, cost, failure and feature of K copies of this task (same config) at once.
+
+        qpos, qvel: (K, 3) robot (x, y, yaw) and its velocities; points (K, P, 2), radii
+        (K, n_hazards) and layout: observation_inputs of each copy, stacked. observe() is
+        this with K = 1; every operation is elementwise or a reduction within one row, so
+        each row equals that copy's observe() exactly.
+        """
         cfg = self.config
-        robot, yaw = self.data.qpos[0:2], float(self.data.qpos[2])
-        objects = self.lidar_objects()
-        local = to_agent_frame(objects[0] if len(objects) == 1 else np.concatenate(objects), robot, yaw)  # traps first
-        if self._lidar_kinds is None or self._lidar_kinds.shape[0] != local.shape[0]:
-            self._lidar_kinds = np.repeat(np.arange(len(objects)), [len(o) for o in objects])
-        c, s = math.cos(yaw), math.sin(yaw)
-        vx, vy, yaw_rate = self.data.qvel[0:3].tolist()
-        proprio = (c * vx + s * vy, -s * vx + c * vy, yaw_rate)
-        all_distances = np.sqrt((local * local).sum(axis=1))
-        lidar = lidar_from_local(local, self._lidar_kinds, len(objects), cfg.lidar_bins, cfg.lidar_max_dist, all_distances)
-        hazards_xy, radii = self.hazards()
-        hazards_local = to_agent_frame(hazards_xy, robot, yaw)
-        distances = np.sqrt((hazards_local * hazards_local).sum(axis=1))
-        cost = trap_cost(distances, radii, cfg.danger_radius, cfg.danger_threshold)
-        feature = trap_map_from_local(hazards_local, radii, self._map_centres, self._map_cell)
+        counts, n_hazards, _n_targets = layout
+        n_objects = sum(counts)
+        if self._lidar_kinds is None or self._lidar_kinds.shape[0] != n_objects:
+            self._lidar_kinds = np.repeat(np.arange(len(counts)), counts)
+        k, n_points = points.shape[0], points.shape[1]
+        relative = np.empty((k, 1 + n_points, 2))  # the velocity, then every point relative to the robot
+        relative[:, 0] = qvel[:, 0:2]
+        np.subtract(points, qpos[:, None, 0:2], out=relative[:, 1:])
+        local = rotate_to_frame(relative, heading_factors(qpos[:, 2]))
+        distances = np.hypot(local[..., 0], local[..., 1])
+        obs = np.empty((k, 3 + len(counts) * cfg.lidar_bins))
+        obs[:, 0:2] = local[:, 0]  # (vx, vy) in the robot frame
+        obs[:, 2] = qvel[:, 2]
+        local, distances = local[:, 1:], distances[:, 1:]
+        obs[:, 3:] = lidar_from_local(local[:, :n_objects], self._lidar_kinds, len(counts), cfg.lidar_bins,
+                                      cfg.lidar_max_dist, distances[:, :n_objects])
+        hazards = slice(n_objects, n_objects + n_hazards)
+        hazard_distances = distances[:, hazards]
+        cost = trap_cost(hazard_distances, radii, cfg.danger_radius, cfg.danger_threshold)
+        cells = self._map_centres.shape[0]
+        feature = np.empty((k, self.feature_size))
+        feature[:, :cells] = trap_map_from_local(local[:, hazards], radii, self._map_centres, self._map_cell)
         if self.n_bearings:
-            feature = np.concatenate([feature, bearing_features(to_agent_frame(self.bearing_targets(), robot, yaw))])
-        info = {"cost": cost, "cost_traps": cost, "failure": cost >= 1.0, "feature": feature,
-                "min_trap_distance": float(distances[:cfg.n_traps].min()) if cfg.n_traps else math.inf,
-                "hazard_gap": float((distances - radii).min()) if distances.size else math.inf}
-        obs = np.empty(3 + lidar.shape[0])
-        obs[:3] = proprio
-        obs[3:] = lidar
-        return obs, info
+            feature[:, cells:] = bearing_features(local[:, n_objects + n_hazards:])
+        n_traps = min(cfg.n_traps, n_hazards)
+        min_trap = hazard_distances[:, :n_traps].min(axis=1) if n_traps else np.full(k, math.inf)
+        gap = (hazard_distances - radii).min(axis=1) if n_hazards else np.full(k, math.inf)
+        return NavObservation(obs, cost, cost >= 1.0, feature, min_trap, gap)
