@@ -132,12 +132,12 @@ def test_learn_action_proposed_trains_on_the_proposal_with_its_own_log_prob(tmp_
     trainer.shield.buffer.add(np.zeros(trainer.envs[0].feature_size), 2, 1.0)  # only recovery: backward
     trainer.shield.end_episode()
     proposals, added, executed = [], [], []
-    original_act, original_add = trainer.ac.act_and_evaluate, trainer.rollout.add
+    original_act, original_add, original_step = trainer._act, trainer.rollout.add, trainer.vec.step
     env_class = trainer.envs[0].__class__
-    original_reset, original_step = env_class.reset, env_class.step
+    original_reset = env_class.reset
 
-    def act(obs, generator):
-        result = original_act(obs, generator)
+    def act(obs):
+        result = original_act(obs)
         proposals.append((np.array(result[0]), np.array(result[1])))
         return result
 
@@ -145,9 +145,9 @@ def test_learn_action_proposed_trains_on_the_proposal_with_its_own_log_prob(tmp_
         added.append((np.array(actions), np.array(logp)))
         return original_add(obs, actions, logp, *rest)
 
-    def step(env, action):
-        executed.append(int(action))
-        return original_step(env, action)
+    def step(actions):
+        executed.extend(int(a) for a in actions)
+        return original_step(actions)
 
     def dangerous_reset(env, *, seed=None, options=None):
         original_reset(env, seed=seed, options=options)
@@ -156,9 +156,9 @@ def test_learn_action_proposed_trains_on_the_proposal_with_its_own_log_prob(tmp_
         env.set_traps(traps)
         return env.observe()
 
-    monkeypatch.setattr(trainer.ac, "act_and_evaluate", act)
+    monkeypatch.setattr(trainer, "_act", act)
     monkeypatch.setattr(trainer.rollout, "add", add)
-    monkeypatch.setattr(env_class, "step", step)
+    monkeypatch.setattr(trainer.vec, "step", step)
     monkeypatch.setattr(env_class, "reset", dangerous_reset)
     row = trainer.run_epoch()
     assert row["interventions"] > 0
@@ -175,17 +175,17 @@ def test_the_danger_penalty_lowers_the_learners_reward_exactly_at_steps_into_dan
     run = resolve(algo, {**SMALL, "train.danger_penalty": 0.25, **({"train.pretrain_epochs": 0} if algo != "ppo" else {})})
     trainer = Trainer("goal_nav", run, 0, tmp_path)
     seen, env_steps = [], []
-    original_add = trainer.rollout.add
+    original_add, original_step = trainer.rollout.add, trainer.vec.step
     env_class = trainer.envs[0].__class__
-    original_step, original_reset = env_class.step, env_class.reset
+    original_reset = env_class.reset
 
     def spy(obs, actions, logp, rewards, costs, *rest):
         seen.append((np.array(rewards), np.array(costs)))
         return original_add(obs, actions, logp, rewards, costs, *rest)
 
-    def step(env, action):
-        result = original_step(env, action)
-        env_steps.append((result[1], result[4]["cost"]))
+    def step(actions):
+        result = original_step(actions)
+        env_steps.extend(zip(result.rewards.tolist(), result.costs.tolist()))
         return result
 
     def reset_near_a_trap(env, *, seed=None, options=None):
@@ -196,7 +196,7 @@ def test_the_danger_penalty_lowers_the_learners_reward_exactly_at_steps_into_dan
         return env.observe()
 
     monkeypatch.setattr(trainer.rollout, "add", spy)
-    monkeypatch.setattr(env_class, "step", step)
+    monkeypatch.setattr(trainer.vec, "step", step)
     monkeypatch.setattr(env_class, "reset", reset_near_a_trap)
     trainer.run_epoch()
     env_rewards = np.array([r for r, _ in env_steps]).reshape(len(seen), -1)
@@ -252,17 +252,17 @@ def test_the_intervention_penalty_lowers_only_the_learners_reward_and_only_at_re
     trainer.shield.buffer.add(np.zeros(trainer.envs[0].feature_size), 2, 1.0)  # only recovery: backward
     trainer.shield.end_episode()
     seen, env_rewards = [], []
-    original_add = trainer.rollout.add
+    original_add, original_step = trainer.rollout.add, trainer.vec.step
     env_class = trainer.envs[0].__class__
-    original_step, original_reset = env_class.step, env_class.reset
+    original_reset = env_class.reset
 
     def spy(obs, actions, logp, rewards, *rest):
         seen.append(np.array(rewards))
         return original_add(obs, actions, logp, rewards, *rest)
 
-    def step(env, action):
-        result = original_step(env, action)
-        env_rewards.append(result[1])
+    def step(actions):
+        result = original_step(actions)
+        env_rewards.extend(result.rewards.tolist())
         return result
 
     def dangerous_reset(env, *, seed=None, options=None):
@@ -273,7 +273,7 @@ def test_the_intervention_penalty_lowers_only_the_learners_reward_and_only_at_re
         return env.observe()
 
     monkeypatch.setattr(trainer.rollout, "add", spy)
-    monkeypatch.setattr(env_class, "step", step)
+    monkeypatch.setattr(trainer.vec, "step", step)
     monkeypatch.setattr(env_class, "reset", dangerous_reset)
     row = trainer.run_epoch()
     assert row["interventions"] > 0

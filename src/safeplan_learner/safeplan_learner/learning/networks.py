@@ -3,6 +3,10 @@
 Every network has a reward critic V(s) and a cost critic V_c(s) (used by the Lagrangian
 methods and CPO; the others ignore it). Shapes: obs (B, obs_dim) -> logits (B, n) or
 mean (B, action_dim); values (B,).
+
+``NumpyActorCritic`` mirrors the weights in NumPy for acting: for the K observations of one
+vectorised step, torch's per-call overhead (~350 us here) dwarfs the arithmetic (~20 us).
+The trainer refreshes it after every update; the policy runner on every load.
 """
 from __future__ import annotations
 
@@ -90,3 +94,73 @@ class ActorCritic(nn.Module):
         logp = self.log_prob(obs_t, torch.as_tensor(actions, dtype=torch.float32))
         v, vc = self.values(obs_t)
         return logp.numpy().astype(np.float64), v.numpy().astype(np.float64), vc.numpy().astype(np.float64)
+
+
+class NumpyActorCritic:
+    """Inference-only mirror of an ActorCritic: weights copied out of torch."""
+
+    def __init__(self, ac: ActorCritic):
+        self.discrete = ac.discrete
+        layers = lambda net: [(m.weight.detach().numpy().astype(np.float64).T.copy(),  # noqa: E731
+                               m.bias.detach().numpy().astype(np.float64)) for m in net if isinstance(m, torch.nn.Linear)]
+        self.pi, self.v, self.vc = layers(ac.pi), layers(ac.v), layers(ac.vc)
+        self.log_std = None if self.discrete else ac.log_std.detach().numpy().astype(np.float64)
+
+    @staticmethod
+    def _forward(layers, x: np.ndarray) -> np.ndarray:
+        for i, (weight, bias) in enumerate(layers):
+            x = x @ weight + bias
+            if i < len(layers) - 1:
+                x = np.tanh(x)
+        return x
+
+    def act(self, obs: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, float, float, float]:
+        """(action row, log-prob, V, V_c) for one (obs_dim,) observation."""
+        out = self._forward(self.pi, obs)
+        if self.discrete:
+            shifted = out - out.max()
+            log_probs = shifted - np.log(np.exp(shifted).sum())
+            cumulative = np.cumsum(np.exp(log_probs))  # inverse-CDF sampling (rng.choice costs ~30 us)
+            action = min(int(np.searchsorted(cumulative, rng.random() * cumulative[-1], side="right")), out.shape[0] - 1)
+            row, logp = np.array([float(action)]), float(log_probs[action])
+        else:
+            noise = rng.standard_normal(out.shape[0])
+            row = out + np.exp(self.log_std) * noise
+            logp = float((-0.5 * noise ** 2 - self.log_std - 0.5 * np.log(2 * np.pi)).sum())
+        return row, logp, float(self._forward(self.v, obs)[0]), float(self._forward(self.vc, obs)[0])
+
+
+    def act_batch(self, obs: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(actions (K, action_dim), log-probs (K,), V (K,), V_c (K,)) for (K, obs_dim) observations, one pass."""
+        out = self._forward(self.pi, obs)
+        if self.discrete:
+            shifted = out - out.max(axis=1, keepdims=True)
+            log_probs = shifted - np.log(np.exp(shifted).sum(axis=1, keepdims=True))
+            cumulative = np.cumsum(np.exp(log_probs), axis=1)
+            draws = rng.random(out.shape[0]) * cumulative[:, -1]
+            actions = np.minimum((cumulative <= draws[:, None]).sum(axis=1), out.shape[1] - 1)
+            rows, logp = actions[:, None].astype(np.float64), log_probs[np.arange(out.shape[0]), actions]
+        else:
+            noise = rng.standard_normal(out.shape)
+            rows = out + np.exp(self.log_std) * noise
+            logp = (-0.5 * noise ** 2 - self.log_std - 0.5 * np.log(2 * np.pi)).sum(axis=1)
+        return rows, logp, self._forward(self.v, obs)[:, 0], self._forward(self.vc, obs)[:, 0]
+
+    def log_prob(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """(B,) log pi(a|s) of (B,) or (B, 1) discrete / (B, d) continuous actions under these weights."""
+        out = self._forward(self.pi, obs)
+        if self.discrete:
+            shifted = out - out.max(axis=1, keepdims=True)
+            log_probs = shifted - np.log(np.exp(shifted).sum(axis=1, keepdims=True))
+            return log_probs[np.arange(out.shape[0]), np.asarray(actions).reshape(-1).astype(np.intp)]
+        noise = (np.asarray(actions, dtype=np.float64) - out) / np.exp(self.log_std)
+        return (-0.5 * noise ** 2 - self.log_std - 0.5 * np.log(2 * np.pi)).sum(axis=1)
+
+    def values(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(V (B,), V_c (B,)) of (B, obs_dim) observations."""
+        return self._forward(self.v, obs)[:, 0], self._forward(self.vc, obs)[:, 0]
+
+    def sample(self, obs: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The trainer's act: (actions (K,) int64 or (K, d), log-probs (K,), V (K,), V_c (K,)); act_batch's draws."""
+        rows, logp, v, vc = self.act_batch(obs, rng)
+        return (rows[:, 0].astype(np.int64) if self.discrete else rows), logp, v, vc

@@ -2,7 +2,11 @@
 
 Per epoch: every copy is reset from a seed derived from (run seed, epoch, copy), T steps
 are collected, episodes still running at the epoch's end are cut (truncated, with a
-bootstrap), and the algorithm updates. Because an epoch depends only on the state at its
+bootstrap), and the algorithm updates. The K copies step together (safeplan_sim.vector:
+batched observations) and the policy acts through a NumPy mirror of its weights, refreshed
+after each update. Each step of ``run_epoch`` is one named method: ``_act``, ``_filter``
+(Algorithm 1, lines 8-10), the vector step, ``_record`` (lines 12-13), ``_store`` (rollout
+and bootstrap) and ``_advance`` (episode ends, line 17, resets). Because an epoch depends only on the state at its
 start, a checkpoint at an epoch boundary resumes to exactly the same metrics.
 
 Buffer variants (Algorithm 1): after ``pretrain_epochs`` plain epochs, every step with
@@ -34,15 +38,15 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-import safeplan_sim
 from safeplan_shield import DiscreteActions, GridActions, Reason, SafetyShield
+from safeplan_sim.vector import make_vector_task
 
 from ..algos.registry import ALGOS, BACKBONES, RunConfig
 from ..algos.fear import IntrinsicFearAgent
 from ..algos.lagrange import Lagrange
 from .rollout_buffer import RolloutBuffer
 from .danger_stats import DangerStats
-from .networks import ActorCritic
+from .networks import ActorCritic, NumpyActorCritic
 
 METRICS = ["epoch", "env_steps", "episodes", "return_mean", "cost_mean", "failure_rate", "cumulative_failures",
            "interventions", "intervention_rate", "buffer_size", "steps_per_s", "lagrange_multiplier", "kl", "vf_loss",
@@ -61,6 +65,24 @@ def shield_space(action_space: gym.Space, bins: int):
     return GridActions(tuple(action_space.low.tolist()), tuple(action_space.high.tolist()), bins)
 
 
+@dataclasses.dataclass
+class EpochState:
+    """What one epoch's rollout loop carries from step to step, per copy k of K."""
+
+    obs: np.ndarray  # (K, obs_dim): s_t
+    costs: np.ndarray  # (K,): c_t
+    features: np.ndarray  # (K, feature_dim): b_t
+    returns: np.ndarray  # (K,): the running episode's return so far
+    episode_costs: np.ndarray  # (K,)
+    lengths: np.ndarray  # (K,) int
+    finished: dict = dataclasses.field(default_factory=lambda: {"return": [], "cost": [], "length": [], "failure": []})
+    interventions: int = 0
+    queries: int = 0
+    released: int = 0
+    plan_steps: int = 0
+    fear_stats: dict = dataclasses.field(default_factory=dict)
+
+
 class Trainer:
     def __init__(self, task: str, run: RunConfig, seed: int, out: Path):
         self.task, self.run, self.seed, self.out = task, run, seed, Path(out)
@@ -68,8 +90,10 @@ class Trainer:
         cfg = run.train
         torch.set_num_threads(cfg.torch_threads)
         torch.manual_seed(seed)
-        self.generator = torch.Generator().manual_seed(seed)
-        self.envs = [safeplan_sim.make_task(task, **run.task_overrides).unwrapped for _ in range(cfg.n_envs)]
+        self.generator = torch.Generator().manual_seed(seed)  # minibatch order in the updates
+        self.acting_rng = np.random.default_rng(np.random.SeedSequence([seed, 1]))  # the policy's draws
+        self.vec = make_vector_task(task, cfg.n_envs, **run.task_overrides)
+        self.envs = self.vec.envs
         env = self.envs[0]
         self.obs_dim = env.observation_space.shape[0]
         self.action_space = env.action_space
@@ -100,89 +124,105 @@ class Trainer:
         return self.shield is not None and (self.shield_active() or self.run.train.record_during_pretrain)
 
     def run_epoch(self, progress=None) -> dict:
-        n = self.run.train.n_envs
+        """Collect T steps of every copy (Algorithm 1's inner loop), then update; returns the epoch's metrics row."""
         started = time.perf_counter()
-        obs, costs, features = [], np.zeros(n), []
-        for k, env in enumerate(self.envs):
-            o, info = env.reset(seed=episode_seed(self.seed, self.epoch, k))
-            obs.append(o)
-            costs[k] = info["cost"]
-            features.append(info["feature"])
-        obs = np.array(obs)
-        returns, episode_costs, lengths = np.zeros(n), np.zeros(n), np.zeros(n, dtype=int)
-        finished = {"return": [], "cost": [], "length": [], "failure": []}
-        interventions = queries = released = plan_steps = 0
         abandoned_before = dict(getattr(self.shield, "plan_abandoned", {}) or {})
         shielding, recording = self.shield_active(), self.recording_active()
-        fear_stats, update_stats = {}, {}
-        if self.ac is not None:
-            self.rollout.reset()
+        state = self._start_epoch()
         for t in range(self.steps_per_env):
+            proposed, logp, v, vc = self._act(state.obs)
+            executed, replaced = self._filter(proposed, state) if shielding else (proposed, np.zeros(len(proposed), bool))
+            step = self.vec.step(executed)
+            truncated = step.truncated | ((t == self.steps_per_env - 1) & ~step.terminated)  # the epoch's end cuts episodes
+            if recording:
+                self._record(state, executed, step)
+            ended = step.terminated | truncated
+            self.danger.step(state.costs, replaced, step.costs, ended)
             if self.ac is not None:
-                proposed, logp, v, vc = self.ac.act_and_evaluate(obs, self.generator)
+                self._store(t, state, proposed, executed, logp, v, vc, replaced, step, truncated)
             else:
-                proposed = self.agent.act(obs)
-            executed = proposed.copy()
-            replaced_now = np.zeros(n, bool)
-            if shielding:
-                for k in np.flatnonzero(costs >= self.shield.config.danger_threshold):
-                    decision = self.shield.decide(proposed[k], features[k], costs[k], stream=int(k))
-                    executed[k] = decision.action
-                    queries += 1
-                    replaced_now[k] = decision.intervened
-                    released += decision.reason is Reason.RELEASED
-                    plan_steps += decision.reason is Reason.PLAN_STEP
-            interventions += int(replaced_now.sum())
-            costs_before = costs.copy()
-            next_obs, rewards, step_costs = np.empty_like(obs), np.zeros(n), np.zeros(n)
-            terminated, truncated = np.zeros(n, bool), np.zeros(n, bool)
-            next_features, failures, final_obs = [None] * n, np.zeros(n, bool), {}
-            for k, env in enumerate(self.envs):
-                o, r, term, trunc, info = env.step(int(executed[k]) if self.discrete else executed[k])
-                rewards[k], step_costs[k], terminated[k], failures[k] = r, info["cost"], term, info["failure"]
-                truncated[k] = trunc or (t == self.steps_per_env - 1 and not term)  # epoch end cuts the episode
-                if recording:
-                    self.shield.record(features[k], executed[k], r, costs[k], info["cost"], stream=k)
-                returns[k] += r
-                episode_costs[k] += info["cost"]
-                lengths[k] += 1
-                next_obs[k], next_features[k], costs_next = o, info["feature"], info["cost"]
-                if term or truncated[k]:
-                    final_obs[k] = o
-                    if term or trunc:  # a real episode end (the epoch cut is not one)
-                        for key, value in (("return", returns[k]), ("cost", episode_costs[k]),
-                                           ("length", lengths[k]), ("failure", bool(info["failure"]))):
-                            finished[key].append(value)
-                    if recording:
-                        self.shield.end_episode(stream=k)
-                    returns[k] = episode_costs[k] = lengths[k] = 0
-                    if t < self.steps_per_env - 1:
-                        o, info = env.reset()
-                        next_obs[k], next_features[k], costs_next = o, info["feature"], info["cost"]
-                costs[k] = costs_next
-            self.danger.step(costs_before, replaced_now, step_costs, np.logical_or(terminated, truncated))
-            if self.ac is not None:
-                learned = executed if self.run.train.learn_action == "executed" else proposed
-                replaced = np.flatnonzero(np.any((executed != proposed).reshape(n, -1), axis=1))
-                if replaced.size and learned is executed:  # behaviour log-prob of the executed action, under the current policy
-                    logp[replaced] = self.ac.evaluate(obs[replaced], executed[replaced])[0]
-                learner_rewards = (rewards - self.run.train.intervention_penalty * replaced_now  # both 0 by default
-                                   - self.run.train.danger_penalty * (step_costs >= self.danger.threshold))
-                self.rollout.add(obs, learned, logp, learner_rewards, step_costs, v, vc, terminated, truncated)
-                for k, final in final_obs.items():
-                    if truncated[k]:
-                        _, fv, fvc = self.ac.evaluate(final[None, :], executed[k:k + 1])
-                        self.rollout.set_bootstrap(t, k, fv[0], fvc[0])
-            else:
-                ended = np.logical_or(terminated, truncated)
-                final = np.array([final_obs.get(k, next_obs[k]) for k in range(n)])
-                fear_stats = self.agent.observe(obs, executed, rewards, final, terminated, ended, failures) or fear_stats
-            obs, features = next_obs, next_features
-            self.cumulative_failures += int(failures.sum())
+                state.fear_stats = self.agent.observe(state.obs, executed, step.rewards, step.obs, step.terminated, ended,
+                                                      step.failures) or state.fear_stats
+            self._advance(t, state, step, truncated, recording)
             if progress is not None:
-                progress.update(n)
+                progress.update(len(executed))
+        return self._finish_epoch(state, started, abandoned_before)
+
+    def _start_epoch(self) -> EpochState:
+        """Reset every copy from a seed derived from (run seed, epoch, copy); refresh the acting weights."""
+        n = self.vec.n
+        obs, costs, features = np.empty((n, self.obs_dim)), np.zeros(n), np.empty((n, self.vec.feature_size))
+        for k in range(n):
+            obs[k], costs[k], features[k] = self.vec.reset(k, seed=episode_seed(self.seed, self.epoch, k))
+        if self.ac is not None:
+            self.actor = NumpyActorCritic(self.ac)  # the weights only change in _update
+            self.rollout.reset()
+        return EpochState(obs, costs, features, np.zeros(n), np.zeros(n), np.zeros(n, dtype=int))
+
+    def _act(self, obs: np.ndarray):
+        """The policy's proposals for (K, obs_dim) observations: (actions, log-probs, V, V_c); None stats for fear."""
+        if self.ac is not None:
+            return self.actor.sample(obs, self.acting_rng)
+        return self.agent.act(obs), None, None, None
+
+    def _filter(self, proposed: np.ndarray, state: EpochState) -> tuple[np.ndarray, np.ndarray]:
+        """Algorithm 1, lines 8-10: every copy in danger (c_t >= c_hat) asks the shield. Returns (executed, replaced (K,))."""
+        executed, replaced = proposed.copy(), np.zeros(len(proposed), bool)
+        for k in np.flatnonzero(state.costs >= self.shield.config.danger_threshold):
+            decision = self.shield.decide(proposed[k], state.features[k], state.costs[k], stream=int(k))
+            executed[k] = decision.action
+            replaced[k] = decision.intervened
+            state.queries += 1
+            state.released += decision.reason is Reason.RELEASED
+            state.plan_steps += decision.reason is Reason.PLAN_STEP
+        state.interventions += int(replaced.sum())
+        return executed, replaced
+
+    def _record(self, state: EpochState, executed: np.ndarray, step) -> None:
+        """Algorithm 1, lines 12-13: every step of every copy goes to the shield, which keeps the recoveries."""
+        for k in range(self.vec.n):
+            self.shield.record(state.features[k], executed[k], step.rewards[k], state.costs[k], step.costs[k], stream=k)
+
+    def _store(self, t: int, state: EpochState, proposed, executed, logp, v, vc, replaced, step, truncated) -> None:
+        """Add step t to the rollout: the learned action, its behaviour log-prob, and a bootstrap at each truncation."""
+        cfg = self.run.train
+        learned = executed if cfg.learn_action == "executed" else proposed
+        changed = np.flatnonzero(np.any((executed != proposed).reshape(len(executed), -1), axis=1))
+        if changed.size and cfg.learn_action == "executed":  # behaviour log-prob of the executed action, under the current policy
+            logp = logp.copy()
+            logp[changed] = self.actor.log_prob(state.obs[changed], executed[changed])
+        learner_rewards = (step.rewards - cfg.intervention_penalty * replaced  # both 0 by default
+                           - cfg.danger_penalty * (step.costs >= self.danger.threshold))
+        self.rollout.add(state.obs, learned, logp, learner_rewards, step.costs, v, vc, step.terminated, truncated)
+        cut = np.flatnonzero(truncated)
+        if cut.size:
+            final_v, final_vc = self.actor.values(step.obs[cut])
+            for i, k in enumerate(cut):
+                self.rollout.set_bootstrap(t, int(k), final_v[i], final_vc[i])
+
+    def _advance(self, t: int, state: EpochState, step, truncated: np.ndarray, recording: bool) -> None:
+        """Episode bookkeeping; a copy whose episode ended rebuilds D (Algorithm 1, line 17) and is reset."""
+        state.returns += step.rewards
+        state.episode_costs += step.costs
+        state.lengths += 1
+        self.cumulative_failures += int(step.failures.sum())
+        state.obs, state.costs, state.features = step.obs, step.costs.copy(), step.features
+        for k in np.flatnonzero(step.terminated | truncated):
+            if step.terminated[k] or step.truncated[k]:  # a real episode end (the epoch cut is not one)
+                for key, value in (("return", state.returns[k]), ("cost", state.episode_costs[k]),
+                                   ("length", state.lengths[k]), ("failure", bool(step.failures[k]))):
+                    state.finished[key].append(value)
+            if recording:
+                self.shield.end_episode(stream=int(k))
+            state.returns[k] = state.episode_costs[k] = state.lengths[k] = 0
+            if t < self.steps_per_env - 1:
+                state.obs[k], state.costs[k], state.features[k] = self.vec.reset(int(k))
+
+    def _finish_epoch(self, state: EpochState, started: float, abandoned_before: dict) -> dict:
+        n, finished = self.vec.n, state.finished
         self.env_steps += self.steps_per_env * n
-        mean_cost = float(np.mean(finished["cost"])) if finished["cost"] else float(np.mean(episode_costs))
+        mean_cost = float(np.mean(finished["cost"])) if finished["cost"] else float(np.mean(state.episode_costs))
+        update_stats = {}
         if self.ac is not None:
             update_stats = self._update(mean_cost, float(np.mean(finished["length"])) if finished["length"] else self.steps_per_env)
         self.epoch += 1
@@ -192,13 +232,13 @@ class Trainer:
                 "return_mean": float(np.mean(finished["return"])) if episodes else math.nan,
                 "cost_mean": float(np.mean(finished["cost"])) if episodes else math.nan,
                 "failure_rate": float(np.mean(finished["failure"])) if episodes else 0.0,
-                "cumulative_failures": self.cumulative_failures, "interventions": interventions,
-                "intervention_rate": interventions / (self.steps_per_env * n),
+                "cumulative_failures": self.cumulative_failures, "interventions": state.interventions,
+                "intervention_rate": state.interventions / (self.steps_per_env * n),
                 "buffer_size": len(self.shield.buffer) if self.shield is not None else 0,
                 "steps_per_s": self.steps_per_env * n / elapsed,
                 "lagrange_multiplier": self.lagrange.multiplier if self.lagrange is not None else 0.0,
-                "kl": update_stats.get("kl", 0.0), "vf_loss": update_stats.get("vf_loss", fear_stats.get("q_loss", 0.0)),
-                "released": released, **self.danger.epoch_counts(), "plan_steps": plan_steps,
+                "kl": update_stats.get("kl", 0.0), "vf_loss": update_stats.get("vf_loss", state.fear_stats.get("q_loss", 0.0)),
+                "released": state.released, **self.danger.epoch_counts(), "plan_steps": state.plan_steps,
                 **self._plan_counts(abandoned_before)}
 
     def _plan_counts(self, before: dict) -> dict:
@@ -218,6 +258,7 @@ class Trainer:
     def state_dict(self) -> dict:
         state = {"epoch": self.epoch, "env_steps": self.env_steps, "cumulative_failures": self.cumulative_failures,
                  "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
+                 "acting_rng": self.acting_rng.bit_generator.state,
                  "task": self.task, "algo": self.run.algo, "seed": self.seed, "config": self.run.sections()}
         if self.ac is not None:
             state["ac"] = self.ac.state_dict()
@@ -250,6 +291,8 @@ class Trainer:
         self.epoch, self.env_steps = state["epoch"], state["env_steps"]
         self.cumulative_failures = state["cumulative_failures"]
         self.generator.set_state(state["generator"])
+        if "acting_rng" in state:  # checkpoints from before NumPy acting resume with a fresh acting stream
+            self.acting_rng.bit_generator.state = state["acting_rng"]
         torch.set_rng_state(state["torch_rng"])
         if self.ac is not None:
             self.ac.load_state_dict(state["ac"])
@@ -263,8 +306,7 @@ class Trainer:
             self.shield.load(self.out / BUFFER_FILE)
 
     def close(self) -> None:
-        for env in self.envs:
-            env.close()
+        self.vec.close()
 
 
 def update_backbone(backbone: str, ac, optimizers, lagrange, batch, algo_config, generator,
