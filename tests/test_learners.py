@@ -97,3 +97,44 @@ def test_fast_sampling_log_probs_match_torch_distributions(space):
     reference, v_ref, vc_ref = ac.evaluate(obs, actions)
     np.testing.assert_allclose(logp, reference, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(v, v_ref, rtol=1e-6)
+
+
+@pytest.mark.parametrize("space", ["discrete", "continuous"])
+def test_numpy_mirror_samples_log_probs_and_values_like_torch(space):
+    """The trainer acts through NumpyActorCritic: its stacked pass and log-probs agree with torch's networks."""
+    import gymnasium as gym
+
+    from safeplan_learner.learning.networks import ActorCritic, NumpyActorCritic
+    action_space = gym.spaces.Discrete(5) if space == "discrete" else gym.spaces.Box(-1, 1, (3,))
+    ac = ActorCritic(4, action_space)
+    mirror = NumpyActorCritic(ac)
+    obs = np.random.default_rng(0).normal(size=(6, 4))
+    actions, logp, v, vc = mirror.sample(obs, np.random.default_rng(1))
+    assert actions.shape == ((6,) if space == "discrete" else (6, 3))
+    reference, v_ref, vc_ref = ac.evaluate(obs, actions)
+    np.testing.assert_allclose(logp, reference, atol=1e-5)
+    np.testing.assert_allclose(mirror.log_prob(obs, actions), logp, atol=1e-12)
+    np.testing.assert_allclose(v, v_ref, atol=1e-5)
+    np.testing.assert_allclose(vc, vc_ref, atol=1e-5)
+    np.testing.assert_allclose(mirror.values(obs)[0], v, atol=1e-12)
+
+
+@pytest.mark.parametrize("cost_critic", [False, True])
+def test_ppo_fits_the_cost_critic_only_when_asked(cost_critic):
+    import gymnasium as gym
+
+    from safeplan_learner.algos import ppo
+    from safeplan_learner.learning.networks import ActorCritic
+    from safeplan_learner.learning.rollout_buffer import RolloutBatch
+    torch.manual_seed(0)
+    ac = ActorCritic(4, gym.spaces.Discrete(3))
+    n = 64
+    g = torch.Generator().manual_seed(0)
+    batch = RolloutBatch(torch.randn(n, 4, generator=g), torch.randint(0, 3, (n,), generator=g).float(),
+                         torch.full((n,), -1.1), torch.randn(n, generator=g), torch.randn(n, generator=g),
+                         torch.randn(n, generator=g), torch.randn(n, generator=g), torch.zeros(n), torch.zeros(n))
+    before = {name: p.detach().clone() for name, p in ac.named_parameters()}
+    cfg = ppo.PPOConfig(update_epochs=2, minibatch_size=32, target_kl=1e9)
+    ppo.update(ac, ppo.make_optimizers(ac, cfg), batch, cfg, torch.Generator().manual_seed(0), cost_critic=cost_critic)
+    moved = {name for name, p in ac.named_parameters() if not torch.equal(p, before[name])}
+    assert {name.split(".")[0] for name in moved} == ({"pi", "v", "vc"} if cost_critic else {"pi", "v"})

@@ -55,6 +55,8 @@ class VectorTask:
         # Observations computed for all K at once (navigation); K = 1 gains nothing over env.step itself.
         self.batched = isinstance(first, NavigationTask) and len(envs) > 1
         self._max_steps = int(first.config.max_episode_steps)
+        self._qpos, self._qvel = np.empty((self.n, 3)), np.empty((self.n, 3))
+        self._points = self._radii = None
 
     def __len__(self) -> int:
         return self.n
@@ -90,13 +92,19 @@ class VectorTask:
         envs = self.envs
         parts = [env.advance(a) for env, a in zip(envs, actions)]
         rewards = np.array([sum(p.values()) for p in parts], dtype=np.float64)
-        inputs = [env.observation_inputs() for env in envs]
-        layout = inputs[0][2]
-        if any(i[2] != layout for i in inputs):
-            raise ValueError("VectorTask copies have different observation layouts")
-        qpos = np.stack([env.data.qpos[0:3] for env in envs])
-        qvel = np.stack([env.data.qvel[0:3] for env in envs])
-        out = envs[0].observe_batch(qpos, qvel, np.stack([i[0] for i in inputs]), np.stack([i[1] for i in inputs]), layout)
+        qpos, qvel = self._qpos, self._qvel  # filled in place: np.stack per step costs more than the copies
+        layout = None
+        for k, env in enumerate(envs):
+            points, radii, copy_layout = env.observation_inputs()
+            if layout is None:
+                layout = copy_layout
+                if self._points is None or self._points.shape[1:] != points.shape or self._radii.shape[1:] != radii.shape:
+                    self._points, self._radii = np.empty((self.n,) + points.shape), np.empty((self.n,) + radii.shape)
+            elif copy_layout != layout:
+                raise ValueError("VectorTask copies have different observation layouts")
+            self._points[k], self._radii[k] = points, radii
+            qpos[k], qvel[k] = env.data.qpos[0:3], env.data.qvel[0:3]
+        out = envs[0].observe_batch(qpos, qvel, self._points, self._radii, layout)
         steps = np.array([env._steps for env in envs])
         terminated = out.failure
         truncated = (steps >= self._max_steps) & ~terminated

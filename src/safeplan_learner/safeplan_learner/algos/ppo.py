@@ -35,8 +35,9 @@ def normalise(advantages: torch.Tensor) -> torch.Tensor:
 
 
 def make_optimizers(ac: ActorCritic, cfg: PPOConfig) -> dict:
-    return {"pi": torch.optim.Adam(ac.policy_parameters(), lr=cfg.pi_lr),
-            "vf": torch.optim.Adam(ac.critic_parameters(), lr=cfg.vf_lr)}
+    # foreach: one fused kernel per parameter list (torch only picks it by default on CUDA)
+    return {"pi": torch.optim.Adam(ac.policy_parameters(), lr=cfg.pi_lr, foreach=True),
+            "vf": torch.optim.Adam(ac.critic_parameters(), lr=cfg.vf_lr, foreach=True)}
 
 
 def fit_critics(ac: ActorCritic, optimizer, batch: RolloutBatch, epochs: int, minibatch_size: int,
@@ -56,15 +57,18 @@ def fit_critics(ac: ActorCritic, optimizer, batch: RolloutBatch, epochs: int, mi
 
 
 def update(ac: ActorCritic, optimizers: dict, batch: RolloutBatch, cfg: PPOConfig, generator: torch.Generator,
-           advantages: torch.Tensor | None = None) -> dict:
+           advantages: torch.Tensor | None = None, cost_critic: bool = True) -> dict:
     """One PPO epoch update on ``advantages`` (default: the reward GAE).
 
-    Each minibatch takes one backward pass through the clipped surrogate plus both critics'
+    Each minibatch takes one backward pass through the clipped surrogate plus the critics'
     squared errors (CleanRL/SB3 style); passes stop early once the KL exceeds 1.5 * target_kl.
+    ``cost_critic`` False (plain PPO and PPO-Buffer: nothing reads V_c) fits V alone, so V_c
+    costs no forward or backward pass and stays out of the gradient-norm clip.
     """
     n = batch.obs.shape[0]
     advantages = normalise(batch.advantages if advantages is None else advantages)
-    parameters = ac.policy_parameters() + ac.critic_parameters()
+    critics = ac.critic_parameters() if cost_critic else list(ac.v.parameters())
+    parameters = ac.policy_parameters() + critics
     kl, passes, pi_loss, vf_loss = 0.0, 0, torch.tensor(0.0), torch.tensor(0.0)
     for passes in range(1, cfg.update_epochs + 1):
         for index in torch.randperm(n, generator=generator).split(cfg.minibatch_size):
@@ -72,8 +76,11 @@ def update(ac: ActorCritic, optimizers: dict, batch: RolloutBatch, cfg: PPOConfi
             pi_loss = ppo_clip_loss(ac.log_prob(obs, batch.actions[index]), batch.logp[index], advantages[index], cfg.clip_ratio)
             if cfg.entropy_coef:
                 pi_loss = pi_loss - cfg.entropy_coef * ac.distribution(obs).entropy().mean()
-            v, vc = ac.values(obs)
-            vf_loss = ((v - batch.returns[index]) ** 2).mean() + ((vc - batch.cost_returns[index]) ** 2).mean()
+            if cost_critic:
+                v, vc = ac.values(obs)
+                vf_loss = ((v - batch.returns[index]) ** 2).mean() + ((vc - batch.cost_returns[index]) ** 2).mean()
+            else:
+                vf_loss = ((ac.v(obs).squeeze(-1) - batch.returns[index]) ** 2).mean()
             for optimizer in optimizers.values():
                 optimizer.zero_grad()
             (pi_loss + vf_loss).backward()

@@ -105,6 +105,39 @@ class NumpyActorCritic:
                                m.bias.detach().numpy().astype(np.float64)) for m in net if isinstance(m, torch.nn.Linear)]
         self.pi, self.v, self.vc = layers(ac.pi), layers(ac.v), layers(ac.vc)
         self.log_std = None if self.discrete else ac.log_std.detach().numpy().astype(np.float64)
+        self._stacked = self._stack(self.pi, self.v, self.vc)
+
+    @staticmethod
+    def _stack(*nets):
+        """The three MLPs as one: first layers side by side (obs_dim, 3h), the later ones as (3, h, h')
+        batches (outputs zero-padded to the widest), so a step's forward pass is 3 matmuls, not 9."""
+        shapes = [[w.shape for w, _ in net] for net in nets]
+        if len({len(s) for s in shapes}) != 1 or len({tuple(s[:-1]) for s in shapes}) != 1 or len(shapes[0]) < 2:
+            return None
+        first = (np.concatenate([net[0][0] for net in nets], axis=1), np.concatenate([net[0][1] for net in nets]))
+        rest = []
+        for i in range(1, len(nets[0])):
+            width = max(net[i][0].shape[1] for net in nets)
+            weight = np.zeros((len(nets), nets[0][i][0].shape[0], width))
+            bias = np.zeros((len(nets), 1, width))
+            for j, net in enumerate(nets):
+                weight[j, :, :net[i][0].shape[1]] = net[i][0]
+                bias[j, 0, :net[i][1].shape[0]] = net[i][1]
+            rest.append((weight, bias))
+        return first, rest
+
+    def _forward_all(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(policy output (K, n), V (K,), V_c (K,)) of (K, obs_dim) observations in one stacked pass."""
+        if self._stacked is None:
+            return self._forward(self.pi, obs), self._forward(self.v, obs)[:, 0], self._forward(self.vc, obs)[:, 0]
+        (weight, bias), rest = self._stacked
+        x = np.tanh(obs @ weight + bias)  # (K, 3h)
+        x = x.reshape(obs.shape[0], 3, -1).transpose(1, 0, 2)  # (3, K, h)
+        for i, (weight, bias) in enumerate(rest):
+            x = np.matmul(x, weight) + bias
+            if i < len(rest) - 1:
+                x = np.tanh(x)
+        return x[0, :, :self.pi[-1][0].shape[1]], x[1, :, 0], x[2, :, 0]
 
     @staticmethod
     def _forward(layers, x: np.ndarray) -> np.ndarray:
@@ -132,7 +165,7 @@ class NumpyActorCritic:
 
     def act_batch(self, obs: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(actions (K, action_dim), log-probs (K,), V (K,), V_c (K,)) for (K, obs_dim) observations, one pass."""
-        out = self._forward(self.pi, obs)
+        out, v, vc = self._forward_all(obs)
         if self.discrete:
             shifted = out - out.max(axis=1, keepdims=True)
             log_probs = shifted - np.log(np.exp(shifted).sum(axis=1, keepdims=True))
@@ -144,7 +177,7 @@ class NumpyActorCritic:
             noise = rng.standard_normal(out.shape)
             rows = out + np.exp(self.log_std) * noise
             logp = (-0.5 * noise ** 2 - self.log_std - 0.5 * np.log(2 * np.pi)).sum(axis=1)
-        return rows, logp, self._forward(self.v, obs)[:, 0], self._forward(self.vc, obs)[:, 0]
+        return rows, logp, v, vc
 
     def log_prob(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """(B,) log pi(a|s) of (B,) or (B, 1) discrete / (B, d) continuous actions under these weights."""

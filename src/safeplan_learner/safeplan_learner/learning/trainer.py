@@ -312,7 +312,7 @@ class Trainer:
 def update_backbone(backbone: str, ac, optimizers, lagrange, batch, algo_config, generator,
                     mean_episode_cost: float, mean_length: float) -> dict:
     """One policy update on a finished RolloutBatch (CPO's own step, or PPO/TRPO with the
-    Lagrangian penalty when ``lagrange`` is set). Returns the update's stats."""
+    Lagrangian penalty when ``lagrange`` is set; PPO fits V_c only then). Returns the update's stats."""
     module = BACKBONES[backbone]
     if backbone == "cpo":
         return module.update(ac, optimizers, batch, algo_config, generator, mean_episode_cost, mean_length)
@@ -320,6 +320,8 @@ def update_backbone(backbone: str, ac, optimizers, lagrange, batch, algo_config,
     if lagrange is not None:
         lagrange.update(mean_episode_cost)
         advantages = lagrange.penalised(batch.advantages, batch.cost_advantages)
+    if backbone == "ppo":  # V_c is only read by the Lagrangian penalty
+        return module.update(ac, optimizers, batch, algo_config, generator, advantages, cost_critic=lagrange is not None)
     return module.update(ac, optimizers, batch, algo_config, generator, advantages)
 
 
