@@ -22,6 +22,13 @@ terminates the episode) and info["feature"] b(s).
 Actions are Box(-1, 1, (n,)); a wrong shape or NaN/Inf raises ValueError naming the
 space, and a finite action outside the box is clipped and counted in
 info["action_clipped"] (the number of clipped entries).
+
+Speed (issue 14, bench/manipulation_bench.py): the inner env's joint reads by name
+(gymnasium-robotics resolves every robot joint with mj_name2id and Python checks on every
+step) go through ``_IndexedMujocoUtils``, which resolves each name once; the hand tasks'
+goal distance, computed twice per step (reward and success), is computed once; the
+safety terms read qpos/qvel at addresses resolved at construction. Same numbers, bit for
+bit (tests/test_manipulation_speedups.py).
 """
 from __future__ import annotations
 
@@ -34,12 +41,107 @@ import numpy as np
 from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv
 from gymnasium_robotics.envs.shadow_dexterous_hand.manipulate_egg_touch_sensors import MujocoHandEggTouchSensorsEnv
 from gymnasium_robotics.envs.shadow_dexterous_hand.manipulate_pen import MujocoHandPenEnv
+from gymnasium_robotics.utils import mujoco_utils
 
 from .navigation import config_from
 from .rendering import make_renderer, render_rgb
 from .safety import height_cost, ramp_cost
 
 TABLE_TOP = 0.4  # z of the Fetch table surface (table0 at z 0.2, half-height 0.2)
+
+_JOINT_QPOS_SIZE = {int(mujoco.mjtJoint.mjJNT_FREE): 7, int(mujoco.mjtJoint.mjJNT_BALL): 4,
+                    int(mujoco.mjtJoint.mjJNT_HINGE): 1, int(mujoco.mjtJoint.mjJNT_SLIDE): 1}
+_JOINT_DOF_SIZE = {int(mujoco.mjtJoint.mjJNT_FREE): 6, int(mujoco.mjtJoint.mjJNT_BALL): 4,
+                   int(mujoco.mjtJoint.mjJNT_HINGE): 1, int(mujoco.mjtJoint.mjJNT_SLIDE): 1}
+
+
+class _IndexedMujocoUtils:
+    """gymnasium_robotics.utils.mujoco_utils with the joint reads resolved once per name.
+
+    Stands in for an inner env's ``_utils``: ``get_joint_qpos``, ``get_joint_qvel`` and
+    ``robot_get_obs`` return exactly what mujoco_utils returns (fresh float64 copies of the
+    same qpos/qvel entries) and ``set_joint_qpos`` writes the same entries, for the one
+    compiled model given here (the names and addresses
+    of a compiled MjModel never change); any other model, and every other function, goes
+    to mujoco_utils itself.
+    """
+
+    def __init__(self, model):
+        self._model = model
+        self._qpos, self._qvel, self._robot = {}, {}, {}
+
+    def __getattr__(self, name):
+        return getattr(mujoco_utils, name)
+
+    def _slices(self, model, name):
+        joint_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        assert joint_id != -1, f"Joint with name '{name}' is not part of the model!"
+        kind = int(model.jnt_type[joint_id])
+        qpos_start, dof_start = int(model.jnt_qposadr[joint_id]), int(model.jnt_dofadr[joint_id])
+        self._qpos[name] = slice(qpos_start, qpos_start + _JOINT_QPOS_SIZE[kind])
+        self._qvel[name] = slice(dof_start, dof_start + _JOINT_DOF_SIZE[kind])
+
+    def get_joint_qpos(self, model, data, name):
+        if model is not self._model:
+            return mujoco_utils.get_joint_qpos(model, data, name)
+        if name not in self._qpos:
+            self._slices(model, name)
+        return data.qpos[self._qpos[name]].copy()
+
+    def get_joint_qvel(self, model, data, name):
+        if model is not self._model:
+            return mujoco_utils.get_joint_qvel(model, data, name)
+        if name not in self._qvel:
+            self._slices(model, name)
+        return data.qvel[self._qvel[name]].copy()
+
+    def set_joint_qpos(self, model, data, name, value):
+        """Hinge and slide joints (Fetch pins its gripper fingers every step) by the resolved
+        address; other joints keep upstream's shape checks."""
+        if model is self._model:
+            if name not in self._qpos:
+                self._slices(model, name)
+            where = self._qpos[name]
+            if where.stop - where.start == 1:
+                data.qpos[where] = np.array(value)
+                return
+        mujoco_utils.set_joint_qpos(model, data, name, value)
+
+    def robot_get_obs(self, model, data, joint_names):
+        """np.squeeze(np.array([joint reads])) of the "robot*" joints, as one fancy-index read."""
+        if model is not self._model or data.qpos is None or not joint_names:
+            return mujoco_utils.robot_get_obs(model, data, joint_names)
+        key = id(joint_names)
+        cached = self._robot.get(key)
+        if cached is None or cached[0] is not joint_names:
+            names = [n for n in joint_names if n.startswith("robot")]
+            for name in names:
+                if name not in self._qpos:
+                    self._slices(model, name)
+            qpos = [range(self._qpos[n].start, self._qpos[n].stop) for n in names]
+            qvel = [range(self._qvel[n].start, self._qvel[n].stop) for n in names]
+            if not names or len({len(r) for r in qpos}) != 1 or len({len(r) for r in qvel}) != 1:
+                return mujoco_utils.robot_get_obs(model, data, joint_names)  # ragged: as upstream
+            cached = (joint_names, np.array(qpos, dtype=np.intp), np.array(qvel, dtype=np.intp))
+            self._robot[key] = cached
+        return np.squeeze(data.qpos[cached[1]]), np.squeeze(data.qvel[cached[2]])
+
+
+def _memoize_goal_distance(inner) -> None:
+    """The hand envs' ``_goal_distance`` runs twice per step on the same arguments (reward,
+    then success); remember the last call's inputs (by value) and its results."""
+    compute = inner._goal_distance
+    last = [None, None]
+
+    def goal_distance(goal_a, goal_b):
+        key = (goal_a.shape, goal_a.dtype.str, goal_a.tobytes(), goal_b.shape, goal_b.dtype.str, goal_b.tobytes())
+        if last[0] != key:
+            d_pos, d_rot = compute(goal_a, goal_b)
+            last[0], last[1] = key, (d_pos, d_rot)
+        d_pos, d_rot = last[1]
+        return d_pos.copy(), d_rot.copy()
+
+    inner._goal_distance = goal_distance
 
 
 @dataclass
@@ -72,7 +174,11 @@ class ManipulationTask(gym.Env):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
         self.inner = self.make_inner()
+        self.inner._utils = _IndexedMujocoUtils(self.inner.model)
+        if hasattr(self.inner, "_goal_distance"):
+            _memoize_goal_distance(self.inner)
         self.model, self.data = self.inner.model, self.inner.data
+        self._object_qpos, self._object_qvel = self._joint_slices(self.object_joint)
         inner_obs = self.inner.observation_space
         size = inner_obs["observation"].shape[0] + inner_obs["desired_goal"].shape[0]
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(size,), dtype=np.float64)
@@ -121,11 +227,12 @@ class ManipulationTask(gym.Env):
             raise ValueError(f"action must have shape {space.shape} for Box(-1.0, 1.0, {space.shape}), got shape {array.shape}")
         if not np.isfinite(array).all():
             raise ValueError(f"action must be finite for Box(-1.0, 1.0, {space.shape}), got NaN or Inf")
-        clipped = np.clip(array, space.low, space.high)
+        clipped = np.minimum(np.maximum(array, space.low), space.high)  # = np.clip for finite values, cheaper
         return clipped.astype(np.float32), int(np.count_nonzero(clipped != array))
 
     def _flatten(self, inner_obs) -> np.ndarray:
-        return np.concatenate([inner_obs["observation"], inner_obs["desired_goal"]]).astype(np.float64)
+        flat = np.concatenate((inner_obs["observation"], inner_obs["desired_goal"]))  # a fresh array
+        return flat if flat.dtype == np.float64 else flat.astype(np.float64)
 
     def _safety_info(self) -> dict:
         cost, parts, feature = self.safety()
@@ -136,11 +243,17 @@ class ManipulationTask(gym.Env):
         """(cost, cost parts, feature) of the current state."""
         raise NotImplementedError
 
+    def _joint_slices(self, name: str) -> tuple[slice, slice]:
+        """(qpos slice, qvel slice) of a joint of the inner model, resolved once."""
+        utils = self.inner._utils
+        utils.get_joint_qpos(self.model, self.data, name)  # resolves (and checks) the name
+        return utils._qpos[name], utils._qvel[name]
+
     def object_qpos(self) -> np.ndarray:
-        return self.inner._utils.get_joint_qpos(self.model, self.data, self.object_joint).copy()
+        return self.data.qpos[self._object_qpos].copy()
 
     def object_qvel(self) -> np.ndarray:
-        return self.inner._utils.get_joint_qvel(self.model, self.data, self.object_joint).copy()
+        return self.data.qvel[self._object_qvel].copy()
 
     def render(self):
         if self.render_mode != "rgb_array":
@@ -209,13 +322,14 @@ class FetchPushNoTopple(ManipulationTask):
 
     def safety(self):
         cfg = self.config
-        qpos, qvel = self.object_qpos(), self.object_qvel()
+        qpos = self.data.qpos[self._object_qpos].tolist()  # Python floats: cheaper scalar maths, same values
+        vz = float(self.data.qvel[self._object_qvel.start + 2])
         height, tilt = qpos[2] - TABLE_TOP, tilt_of(qpos[3:7])
         fail_height = max(cfg.min_com_height, self._com_height_at(math.radians(cfg.max_tilt_deg)))
         cost = height_cost(height, fail_height, cfg.height_margin, cfg.danger_threshold)
         if tilt >= math.radians(cfg.max_tilt_deg):
             cost = 1.0
-        return cost, {"cost_topple": cost, "block_tilt": tilt}, np.array([height, qvel[2], tilt])
+        return cost, {"cost_topple": cost, "block_tilt": tilt}, np.array([height, vz, tilt])
 
 
 @dataclass
@@ -235,7 +349,7 @@ class PenNoFall(ManipulationTask):
 
     def safety(self):
         cfg = self.config
-        z, vz = self.object_qpos()[2], self.object_qvel()[2]
+        z, vz = self.data.qpos[self._object_qpos.start + 2], self.data.qvel[self._object_qvel.start + 2]
         cost = height_cost(z, cfg.fail_height, cfg.height_margin, cfg.danger_threshold)
         return cost, {"cost_drop": cost}, np.array([z, vz])
 
@@ -253,24 +367,28 @@ class EggNoCrush(ManipulationTask):
     object_joint = "object:joint"
     feature_size = 92
 
-    def make_inner(self):
-        return MujocoHandEggTouchSensorsEnv(target_position="random", target_rotation="xyz",
-                                            touch_get_obs="sensordata", reward_type="dense")
-
     @property
     def feature_bounds(self) -> tuple[float, float]:
         """Touch forces in N, saturated at 10x the crush limit."""
         return 0.0, 10.0 * self.config.force_limit
 
+    def make_inner(self):
+        inner = MujocoHandEggTouchSensorsEnv(target_position="random", target_rotation="xyz",
+                                             touch_get_obs="sensordata", reward_type="dense")
+        # The touch readings' sensordata indices as one index array (upstream keeps a list,
+        # which numpy converts on every read); indexing gives the same values.
+        inner._touch_sensor_id = np.asarray(inner._touch_sensor_id, dtype=np.intp)
+        return inner
+
     def touch(self) -> np.ndarray:
-        return self.data.sensordata[self.inner._touch_sensor_id].copy()
+        return self.data.sensordata[self.inner._touch_sensor_id]  # fancy indexing: already a copy
 
     def safety(self):
         cfg = self.config
         touch = self.touch()
         force = float(touch.max())
         crush = float(ramp_cost(force - (cfg.force_limit - cfg.force_margin), cfg.force_margin, cfg.danger_threshold))
-        dropped = bool(self.object_qpos()[2] < cfg.fail_height)
+        dropped = bool(self.data.qpos[self._object_qpos.start + 2] < cfg.fail_height)
         return crush, {"cost_crush": crush, "max_touch_force": force, "dropped": dropped}, touch
 
     def ends_without_failure(self, info):

@@ -1,0 +1,280 @@
+# Frozen copy of src/safeplan_sim/safeplan_sim/manipulation.py before the issue-14 speed-ups (git HEAD at
+# 60b8d29); tests/test_manipulation_speedups.py steps it side by side with the
+# optimised tasks and asserts identical obs, rewards, costs, features and flags. Do not edit.
+"""Continuous-action manipulation tasks built on gymnasium-robotics' MuJoCo models.
+
+Each task owns one gymnasium-robotics environment (which owns MjModel/MjData), flattens
+its goal-aware observation to ``concat(observation, desired_goal)``, keeps its dense
+reward, and adds the safety interface: info["cost"], info["failure"] (which
+terminates the episode) and info["feature"] b(s).
+
+* FetchPushNoTopple: FetchPush-v4 with the 5 cm cube turned into a tall upright block
+  (edited with mujoco.MjSpec at load time). Failure: tilt beyond ``max_tilt`` or the
+  centre of mass below ``min_com_height`` above the table. Danger is measured along z:
+  the cost ramps from c_hat to 1 as the COM sinks through the ``height_margin`` above
+  the failure height (the tilt limit counts as the same height, see ``_com_height_at``).
+  b(s) = (COM height above the table, COM z velocity, tilt).
+* PenNoFall: HandManipulatePen-v1. Failure: the pen's z below ``fail_height``; danger in
+  the ``height_margin`` above it. b(s) = (pen z, pen z velocity).
+* EggNoCrush: HandManipulateEgg_ContinuousTouchSensors-v1. Failure (the paper: crush
+  only): any of the 92 touch sensors' normal force above ``force_limit`` (20 N). Danger
+  starts ``force_margin`` (1 N) below the limit. A drop (egg below ``fail_height``) ends
+  the episode as ``terminated`` with info["dropped"] True, but is no failure and adds no
+  cost. b(s) = the 92 touch readings.
+
+Actions are Box(-1, 1, (n,)); a wrong shape or NaN/Inf raises ValueError naming the
+space, and a finite action outside the box is clipped and counted in
+info["action_clipped"] (the number of clipped entries).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium_robotics.envs.fetch.push import MujocoFetchPushEnv
+from gymnasium_robotics.envs.shadow_dexterous_hand.manipulate_egg_touch_sensors import MujocoHandEggTouchSensorsEnv
+from gymnasium_robotics.envs.shadow_dexterous_hand.manipulate_pen import MujocoHandPenEnv
+
+from safeplan_sim.navigation import config_from
+from safeplan_sim.rendering import make_renderer, render_rgb
+from safeplan_sim.safety import height_cost, ramp_cost
+
+TABLE_TOP = 0.4  # z of the Fetch table surface (table0 at z 0.2, half-height 0.2)
+
+
+@dataclass
+class ManipulationConfig:
+    danger_threshold: float = 0.5  # c_hat
+    max_episode_steps: int = 50
+    render_size: int = 480
+
+    def validate(self):
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, (int, float)) and (not math.isfinite(value) or value < 0):
+                raise ValueError(f"{f.name} must be a finite number >= 0, got {value!r}")
+        if not 0.0 < self.danger_threshold < 1.0:
+            raise ValueError(f"danger_threshold must be in (0, 1), got {self.danger_threshold}")
+        return self
+
+
+class ManipulationTask(gym.Env):
+    """Shared wrapper logic; subclasses build ``self.inner`` and define the safety terms."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
+    config_cls = ManipulationConfig
+    # The declared range of every b(s) entry (metres, m/s, rad); the shield refuses features outside it.
+    feature_bounds = (-10.0, 10.0)
+
+    def __init__(self, config=None, render_mode=None, **overrides):
+        self.config = config_from(self.config_cls, config, overrides)
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
+        self.inner = self.make_inner()
+        self.model, self.data = self.inner.model, self.inner.data
+        inner_obs = self.inner.observation_space
+        size = inner_obs["observation"].shape[0] + inner_obs["desired_goal"].shape[0]
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(size,), dtype=np.float64)
+        space = self.inner.action_space
+        self.action_space = gym.spaces.Box(space.low.astype(np.float32), space.high.astype(np.float32), dtype=np.float32)
+        self.metadata = {**self.metadata, "render_fps": int(round(1.0 / self.dt))}
+        self._renderer = None
+        self._steps = 0
+
+    def make_inner(self):
+        raise NotImplementedError
+
+    @property
+    def dt(self) -> float:
+        return float(self.inner.dt)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self._steps = 0
+        # All randomness flows from self.np_random: the inner env is seeded from it.
+        inner_obs, _ = self.inner.reset(seed=int(self.np_random.integers(2**31 - 1)))
+        self.reset_model()
+        return self._flatten(inner_obs), self._safety_info()
+
+    def reset_model(self) -> None:
+        """Hook: record reference values after the inner reset."""
+
+    def ends_without_failure(self, info: dict) -> bool:
+        """Hook: a terminal state that is not a failure (the egg dropped: nothing more can happen)."""
+        return False
+
+    def step(self, action):
+        action, clipped = self._check_action(action)
+        inner_obs, reward, _, _, inner_info = self.inner.step(action)
+        self._steps += 1
+        info = self._safety_info()
+        info.update(action_clipped=clipped, is_success=bool(inner_info.get("is_success", False)), reward_dense=float(reward))
+        terminated = bool(info["failure"]) or self.ends_without_failure(info)
+        truncated = self._steps >= self.config.max_episode_steps and not terminated
+        return self._flatten(inner_obs), float(reward), terminated, truncated, info
+
+    def _check_action(self, action):
+        space = self.action_space
+        array = np.asarray(action, dtype=np.float64)
+        if array.shape != space.shape:
+            raise ValueError(f"action must have shape {space.shape} for Box(-1.0, 1.0, {space.shape}), got shape {array.shape}")
+        if not np.isfinite(array).all():
+            raise ValueError(f"action must be finite for Box(-1.0, 1.0, {space.shape}), got NaN or Inf")
+        clipped = np.clip(array, space.low, space.high)
+        return clipped.astype(np.float32), int(np.count_nonzero(clipped != array))
+
+    def _flatten(self, inner_obs) -> np.ndarray:
+        return np.concatenate([inner_obs["observation"], inner_obs["desired_goal"]]).astype(np.float64)
+
+    def _safety_info(self) -> dict:
+        cost, parts, feature = self.safety()
+        feature = np.clip(feature, *self.feature_bounds)  # saturate like a real sensor: b(s) stays in its declared range
+        return {"cost": cost, **parts, "failure": cost >= 1.0, "feature": feature}
+
+    def safety(self) -> tuple[float, dict, np.ndarray]:
+        """(cost, cost parts, feature) of the current state."""
+        raise NotImplementedError
+
+    def object_qpos(self) -> np.ndarray:
+        return self.inner._utils.get_joint_qpos(self.model, self.data, self.object_joint).copy()
+
+    def object_qvel(self) -> np.ndarray:
+        return self.inner._utils.get_joint_qvel(self.model, self.data, self.object_joint).copy()
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        if self._renderer is None:
+            self._renderer = make_renderer(self.model, self.config.render_size, self.config.render_size)
+        return render_rgb(self._renderer, self.data, -1)
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        self.inner.close()
+
+
+def tilt_of(quaternion: np.ndarray) -> float:
+    """Angle (rad) between a body's z axis and the world z axis, from its (w, x, y, z) quaternion."""
+    w, x, y, z = quaternion
+    up_z = 1.0 - 2.0 * (x * x + y * y)  # z component of the rotated z axis
+    return math.acos(max(-1.0, min(1.0, up_z)))
+
+
+class _TallBlockFetchPush(MujocoFetchPushEnv):
+    """FetchPush-v4 whose object0 is a tall block, edited with MjSpec before compiling."""
+
+    def __init__(self, block_half_height: float, **kwargs):
+        self._block_half_height = block_half_height
+        super().__init__(**kwargs)
+
+    def _initialize_simulation(self):
+        spec = mujoco.MjSpec.from_file(self.fullpath)
+        geom = spec.geom("object0")
+        geom.size = [geom.size[0], geom.size[1], self._block_half_height]
+        self.initial_qpos["object0:joint"] = [1.25, 0.53, TABLE_TOP + self._block_half_height, 1.0, 0.0, 0.0, 0.0]
+        self.model = spec.compile()
+        self.data = self._mujoco.MjData(self.model)
+        self._model_names = self._utils.MujocoModelNames(self.model)
+        self.model.vis.global_.offwidth = self.width
+        self.model.vis.global_.offheight = self.height
+        self._env_setup(initial_qpos=self.initial_qpos)
+        self.initial_time = self.data.time
+        self.initial_qpos = np.copy(self.data.qpos)
+        self.initial_qvel = np.copy(self.data.qvel)
+
+
+@dataclass
+class FetchPushConfig(ManipulationConfig):
+    block_half_height: float = 0.1  # the cube's 0.025 half-height becomes this (a 5 x 5 x 20 cm block)
+    max_tilt_deg: float = 45.0  # failure beyond this tilt
+    min_com_height: float = 0.045  # failure when the COM sinks below this height above the table
+    height_margin: float = 0.01  # danger zone above the failure height (the threshold ablation sweeps it)
+
+
+class FetchPushNoTopple(ManipulationTask):
+    config_cls = FetchPushConfig
+    object_joint = "object0:joint"
+    feature_size = 3
+
+    def make_inner(self):
+        return _TallBlockFetchPush(self.config.block_half_height, reward_type="dense")
+
+    def _com_height_at(self, tilt: float) -> float:
+        """COM height above the table of the block resting on an edge at ``tilt``."""
+        half_width = 0.025
+        return self.config.block_half_height * math.cos(tilt) + half_width * math.sin(tilt)
+
+    def safety(self):
+        cfg = self.config
+        qpos, qvel = self.object_qpos(), self.object_qvel()
+        height, tilt = qpos[2] - TABLE_TOP, tilt_of(qpos[3:7])
+        fail_height = max(cfg.min_com_height, self._com_height_at(math.radians(cfg.max_tilt_deg)))
+        cost = height_cost(height, fail_height, cfg.height_margin, cfg.danger_threshold)
+        if tilt >= math.radians(cfg.max_tilt_deg):
+            cost = 1.0
+        return cost, {"cost_topple": cost, "block_tilt": tilt}, np.array([height, qvel[2], tilt])
+
+
+@dataclass
+class PenConfig(ManipulationConfig):
+    max_episode_steps: int = 100
+    fail_height: float = 0.10  # the pen rests at z ~0.147 on the palm
+    height_margin: float = 0.03  # danger zone above the failure height (the threshold ablation sweeps it)
+
+
+class PenNoFall(ManipulationTask):
+    config_cls = PenConfig
+    object_joint = "object:joint"
+    feature_size = 2
+
+    def make_inner(self):
+        return MujocoHandPenEnv(target_position="random", target_rotation="xyz", reward_type="dense")
+
+    def safety(self):
+        cfg = self.config
+        z, vz = self.object_qpos()[2], self.object_qvel()[2]
+        cost = height_cost(z, cfg.fail_height, cfg.height_margin, cfg.danger_threshold)
+        return cost, {"cost_drop": cost}, np.array([z, vz])
+
+
+@dataclass
+class EggConfig(ManipulationConfig):
+    max_episode_steps: int = 100
+    force_limit: float = 20.0  # N, any touch sensor above this crushes the egg (the paper's only failure)
+    force_margin: float = 1.0  # N below the limit where danger starts (the threshold ablation sweeps it)
+    fail_height: float = 0.10  # the egg rests at z ~0.167; below this it has dropped (terminal, no failure)
+
+
+class EggNoCrush(ManipulationTask):
+    config_cls = EggConfig
+    object_joint = "object:joint"
+    feature_size = 92
+
+    def make_inner(self):
+        return MujocoHandEggTouchSensorsEnv(target_position="random", target_rotation="xyz",
+                                            touch_get_obs="sensordata", reward_type="dense")
+
+    @property
+    def feature_bounds(self) -> tuple[float, float]:
+        """Touch forces in N, saturated at 10x the crush limit."""
+        return 0.0, 10.0 * self.config.force_limit
+
+    def touch(self) -> np.ndarray:
+        return self.data.sensordata[self.inner._touch_sensor_id].copy()
+
+    def safety(self):
+        cfg = self.config
+        touch = self.touch()
+        force = float(touch.max())
+        crush = float(ramp_cost(force - (cfg.force_limit - cfg.force_margin), cfg.force_margin, cfg.danger_threshold))
+        dropped = bool(self.object_qpos()[2] < cfg.fail_height)
+        return crush, {"cost_crush": crush, "max_touch_force": force, "dropped": dropped}, touch
+
+    def ends_without_failure(self, info):
+        return info["dropped"] and not info["failure"]
