@@ -11,12 +11,17 @@ For each N stored tuples, feature dim d and cluster rule:
      / the inertia of a from-scratch sklearn ``KMeans(k, n_init=10)`` fit (k-means++, best
      of 10 seeds, same ``--max-iter``) on the same N rows; ``stale_pct`` = % of rows whose
      label is not their nearest centre among the centres in use; both null for brute force.
+     At N = 1e6 that reference costs too much: ``--reference-n-init 1`` and
+     ``--reference-max-iter M`` make it one seeding and at most M Lloyd iterations (the
+     JSON row records both as ``reference``).
 Features are a 64-component Gaussian mixture (or the first N rows of ``--features FILE``,
 an .npz with a ``features`` array, e.g. a saved shield buffer), actions Discrete(8),
 rewards N(0, 1).
 
 Usage: python bench/shield_bench.py [--sizes 1000 10000 100000] [--dims 16 64] [--rules ...]
-(also ``safeplan bench-shield``, with a small default grid).
+(also ``safeplan bench-shield``, with a small default grid). The issue 14 row at 1e6:
+python bench/shield_bench.py --sizes 1000000 --dims 64 --rules sqrt --max-iter 20 \
+    --reference-n-init 1 --reference-max-iter 20
 Prints a table, then one JSON line {"rows": [...]} as the last line.
 """
 from __future__ import annotations
@@ -44,7 +49,8 @@ def synthetic_tuples(n: int, dim: int, rng: np.random.Generator):
 
 def run_case(n: int, dim: int, rule: str, episodes: int, queries: int, reference: bool, seed: int,
              max_iter: int = ShieldConfig.max_iter, refit_rows: int = ShieldConfig.refit_rows,
-             real_features: np.ndarray | None = None) -> dict:
+             real_features: np.ndarray | None = None, reference_n_init: int = 10,
+             reference_max_iter: int | None = None) -> dict:
     rng = np.random.default_rng(seed)
     features, actions, rewards = synthetic_tuples(n, dim, rng)
     if real_features is not None:
@@ -73,7 +79,7 @@ def run_case(n: int, dim: int, rule: str, episodes: int, queries: int, reference
         start = time.perf_counter_ns()
         shield.decide(int(query_actions[i]), query_features[i], 0.9)
         latencies[i] = (time.perf_counter_ns() - start) / 1e3
-    inertia_ratio = stale_pct = None
+    inertia_ratio = stale_pct = reference_spec = None
     if CLUSTER_RULES[rule] is not None:
         clusters = shield._clusters
         nearest = nearest_centers(features, clusters.cluster_centers_, clusters._sq_norms)
@@ -81,13 +87,17 @@ def run_case(n: int, dim: int, rule: str, episodes: int, queries: int, reference
     if reference and CLUSTER_RULES[rule] is not None:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
-            scratch = KMeans(n_clusters_for(n, rule), n_init=10, max_iter=max_iter, random_state=seed).fit(features)
+            reference_iter = max_iter if reference_max_iter is None else reference_max_iter
+            scratch = KMeans(n_clusters_for(n, rule), n_init=reference_n_init, max_iter=reference_iter,
+                             random_state=seed).fit(features)
         inertia_ratio = round(shield._clusters.inertia(features) / scratch.inertia_, 4)
+        reference_spec = {"n_init": reference_n_init, "max_iter": reference_iter, "n_iter": int(scratch.n_iter_)}
     return {"n": n, "dim": dim, "rule": rule, "clusters": shield.n_clusters,
             "query_p50_us": round(float(np.percentile(latencies, 50)), 1),
             "query_p99_us": round(float(np.percentile(latencies, 99)), 1),
             "rebuild_ms": round(float(np.median(rebuild_ms)), 2), "rebuild_max_ms": round(max(rebuild_ms), 2),
-            "initial_fit_ms": round(initial_fit_ms, 1), "inertia_ratio": inertia_ratio, "stale_pct": stale_pct, "peak_mb": round(peak_mb, 1)}
+            "initial_fit_ms": round(initial_fit_ms, 1), "inertia_ratio": inertia_ratio, "stale_pct": stale_pct, "peak_mb": round(peak_mb, 1),
+            "reference": reference_spec}
 
 
 def main(argv=None, prog=None, default_sizes=(1000, 10000, 100000)) -> int:
@@ -98,6 +108,10 @@ def main(argv=None, prog=None, default_sizes=(1000, 10000, 100000)) -> int:
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--queries", type=int, default=3000)
     parser.add_argument("--no-reference", action="store_true", help="skip the from-scratch KMeans(n_init=10) fit")
+    parser.add_argument("--reference-n-init", type=int, default=10,
+                        help="seedings of the from-scratch reference KMeans (1 at N = 1e6, where 10 costs too much)")
+    parser.add_argument("--reference-max-iter", type=int, default=None,
+                        help="Lloyd iterations of the reference fit (default: --max-iter)")
     parser.add_argument("--features", help=".npz with a (rows, d) 'features' array to cluster instead of the mixture "
                                            "(--dims is then ignored; sizes above rows are skipped)")
     parser.add_argument("--seed", type=int, default=0)
@@ -120,7 +134,7 @@ def main(argv=None, prog=None, default_sizes=(1000, 10000, 100000)) -> int:
     for i, (n, dim, rule) in enumerate(cases, 1):
         print(f"[{i}/{len(cases)}] n={n} dim={dim} rule={rule} ...", file=sys.stderr, flush=True)
         row = run_case(n, dim, rule, args.episodes, args.queries, not args.no_reference, args.seed, args.max_iter,
-                       args.refit_rows, real)
+                       args.refit_rows, real, args.reference_n_init, args.reference_max_iter)
         rows.append(row)
         ratio = "-" if row["inertia_ratio"] is None else f"{row['inertia_ratio']:.4f}"
         stale = "-" if row["stale_pct"] is None else f"{row['stale_pct']:.2f}"

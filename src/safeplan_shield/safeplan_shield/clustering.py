@@ -60,18 +60,22 @@ def n_clusters_for(n_tuples: int, rule: str) -> int:
 def nearest_centers(X: np.ndarray, centers: np.ndarray, center_sq_norms: np.ndarray, with_distances: bool = False):
     """(M, d) rows -> (M,) index of the nearest of the (k, d) centres, computed in chunks.
 
+    Distances are ||c||^2 - 2 x.c in float32 (float32 rows and centres); the -2 is folded
+    into the centres before the product, which scales every partial sum by a power of two
+    and so gives the same bits as scaling the product, one pass over the block fewer.
     ``with_distances``: also return the (M,) float32 squared distances to those centres.
     """
     labels = np.empty(X.shape[0], dtype=np.int64)
-    nearest = np.empty(X.shape[0], dtype=np.float32)
+    nearest = np.empty(X.shape[0], dtype=np.float32) if with_distances else None
+    scaled = (centers * np.asarray(-2.0, dtype=centers.dtype)).T
     for start in range(0, X.shape[0], _ASSIGN_CHUNK_ROWS):
         block = X[start:start + _ASSIGN_CHUNK_ROWS]
-        distances = block @ centers.T
-        distances *= -2.0
+        distances = block @ scaled
         distances += center_sq_norms
-        labels[start:start + block.shape[0]] = chosen = distances.argmin(axis=1)
+        chosen = labels[start:start + block.shape[0]]
+        np.argmin(distances, axis=1, out=chosen)
         if with_distances:
-            nearest[start:start + block.shape[0]] = np.take_along_axis(distances, chosen[:, None], 1)[:, 0]
+            nearest[start:start + block.shape[0]] = distances[np.arange(block.shape[0]), chosen]
     if not with_distances:
         return labels
     return labels, np.maximum(nearest + np.einsum("ij,ij->i", X, X), 0.0)
@@ -140,22 +144,47 @@ class ClusterIndex(NamedTuple):
     best: np.ndarray  # (k,) int64
 
 
+def _cluster_key_order(labels: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``order = np.lexsort((keys, labels))`` (indices by label, then key, then index) and ``keys[order]``.
+
+    When label, key and index fit in 64 bits together (small action keys, as Discrete
+    actions have), they are packed into one uint64 per row and sorted as plain integers,
+    which costs a fraction of lexsort's two stable sorts and of a random gather of the
+    keys; otherwise lexsort.
+    """
+    n = labels.shape[0]
+    index_bits = max(int(n - 1).bit_length(), 1)
+    label_bits = max(int(labels.max()).bit_length(), 1) if n else 1
+    small_keys = n and keys.dtype.kind in "ui" and keys.min() >= 0
+    key_bits = max(int(keys.max()).bit_length(), 1) if small_keys else 65
+    if n == 0 or labels.min() < 0 or index_bits + label_bits + key_bits > 64:
+        order = np.lexsort((keys, labels))
+        return order, keys[order]
+    packed = labels.astype(np.uint64) << np.uint64(index_bits + key_bits)
+    packed |= keys.astype(np.uint64) << np.uint64(index_bits)
+    packed |= np.arange(n, dtype=np.uint64)
+    packed.sort()
+    sorted_keys = ((packed >> np.uint64(index_bits)) & np.uint64((1 << key_bits) - 1)).astype(keys.dtype, copy=False)
+    packed &= np.uint64((1 << index_bits) - 1)
+    return packed.view(np.int64), sorted_keys
+
+
 def build_cluster_index(labels: np.ndarray, n_clusters: int, keys: np.ndarray, rewards: np.ndarray) -> ClusterIndex:
     """Group tuples by cluster (labels (N,), keys (N,), rewards (N,)) for O(log N) queries."""
-    order = np.lexsort((keys, labels))
+    order, sorted_keys = _cluster_key_order(labels, keys)
     counts = np.bincount(labels, minlength=n_clusters)
     offsets = np.zeros(n_clusters + 1, dtype=np.int64)
     np.cumsum(counts, out=offsets[1:])
     best = np.full(n_clusters, -1, dtype=np.int64)
     nonempty = np.flatnonzero(counts)
     if nonempty.size:
-        starts = offsets[nonempty]
-        member_rewards = rewards[order]
-        max_reward = np.maximum.reduceat(member_rewards, starts)
-        is_max = member_rewards == np.repeat(max_reward, counts[nonempty])
-        candidates = np.where(is_max, order, np.iinfo(np.int64).max)
-        best[nonempty] = np.minimum.reduceat(candidates, starts)
-    return ClusterIndex(order, offsets, keys[order], best)
+        cluster_max = np.full(n_clusters, np.nan)
+        cluster_max[nonempty] = np.maximum.reduceat(rewards[order], offsets[nonempty])
+        ties = np.flatnonzero(rewards == cluster_max[labels])  # ascending: the lowest index per cluster wins
+        lowest = np.full(n_clusters, np.iinfo(np.int64).max, dtype=np.int64)
+        np.minimum.at(lowest, labels[ties], ties)
+        best[nonempty] = lowest[nonempty]
+    return ClusterIndex(order, offsets, sorted_keys, best)
 
 
 class RecoveryClusters:
@@ -295,9 +324,10 @@ class RecoveryClusters:
         self._set_centers(self._means(self.cluster_centers_, self._sums, self._counts))
         # E-step for the new tuples and a round-robin sweep of older ones (all of them while few).
         rows = np.concatenate([self._sweep_rows(n_old), np.arange(n_old, n_tuples)])
-        fresh, sq_distances = nearest_centers(X[rows], self.cluster_centers_, self._sq_norms, with_distances=True)
+        pool = X[rows]
+        fresh, sq_distances = nearest_centers(pool, self.cluster_centers_, self._sq_norms, with_distances=True)
         if n_clusters > self.n_clusters_:  # the rule asks for more: draw them among these rows, k-means++ style
-            fresh = self._add_centers(X[rows], fresh, sq_distances, n_clusters)
+            fresh = self._add_centers(pool, fresh, sq_distances, n_clusters)
         labels = np.concatenate([self.labels_, np.full(n_tuples - n_old, -1, dtype=np.int64)])
         changed = fresh != labels[rows]
         moved, before, after = rows[changed], labels[rows[changed]], fresh[changed]
