@@ -59,6 +59,23 @@ def test_plan_horizon_rows_average_seeds_and_sum_plan_counts():
     assert (five["seeds"], ten["seeds"]) == (0, 0) and five["failures"][0] != five["failures"][0]
 
 
+def test_the_laptop_budget_covers_every_task_and_algorithm_with_per_task_steps():
+    from safeplan_learner.experiments.grids import ALL_TASKS
+    from safeplan_learner.experiments.paper import REPORT_ALGOS
+    budget = BUDGETS["laptop"]
+    tables = plan("all", budget)
+    runs = distinct_runs(tables)
+    assert len(runs) == 6 * 60  # per task: 30 Table I + 12 Table II + 9 plan horizons + 9 thresholds
+    assert {(r.task, r.algo) for r in tables["table1"]} == {(t, a) for t in ALL_TASKS for a in REPORT_ALGOS}
+    assert {r.task: r.steps for r in runs} == {"goal_nav": 60_000, "push_nav": 60_000, "survival_nav": 60_000,
+                                                "fetch_push": 24_000, "pen": 24_000, "egg": 24_000}
+    assert {r.task: r.overrides["train.steps_per_epoch"] for r in runs}["pen"] == 2000
+    assert budget.steps_text() == ("60,000 env steps per training run (4 envs, 4000 steps per epoch) for goal_nav, "
+                                   "push_nav, survival_nav; 24,000 env steps per training run (4 envs, 2000 steps per "
+                                   "epoch) for fetch_push, pen, egg")
+    assert BUDGETS["small"].steps_text() == "60,000 env steps per training run (4 envs, 4000 steps per epoch)"
+
+
 def test_smoke_plan_shares_runs_between_tables():
     tables = plan("all", BUDGETS["smoke"])
     assert {name: len(specs) for name, specs in tables.items()} == {"table1": 30, "table2": 15, "plan_horizon": 12, "threshold": 12}
@@ -74,7 +91,7 @@ def test_smoke_plan_shares_runs_between_tables():
 
 @pytest.mark.parametrize("argv, message", [
     (["experiment", "table9", "--out", "x"], "unknown table 'table9'; valid: table1, table2, plan_horizon, threshold, all"),
-    (["experiment", "all", "--budget", "huge", "--out", "x"], "unknown budget 'huge'; valid: smoke, small, paper"),
+    (["experiment", "all", "--budget", "huge", "--out", "x"], "unknown budget 'huge'; valid: smoke, small, laptop, paper"),
     (["experiment", "all", "--backend", "slurm", "--out", "x"], "unknown backend 'slurm'; valid: local, ray"),
     (["evaluate", "--checkpoint", "nowhere.pt"], "no checkpoint file at nowhere.pt"),
 ])

@@ -39,9 +39,23 @@ class Budget:
     seeds: int
     eval_episodes: int
     estimate: str  # what it costs on the 2-core reference machine
+    task_steps: dict = field(default_factory=dict)  # {task: (steps, steps_per_epoch)} where a task differs
 
-    def train_overrides(self) -> dict:
-        return {"train.steps_per_epoch": self.steps_per_epoch, "train.n_envs": self.n_envs}
+    def steps_for(self, task: str) -> int:
+        return self.task_steps.get(task, (self.steps, self.steps_per_epoch))[0]
+
+    def train_overrides(self, task: str | None = None) -> dict:
+        per_epoch = self.task_steps.get(task, (self.steps, self.steps_per_epoch))[1]
+        return {"train.steps_per_epoch": per_epoch, "train.n_envs": self.n_envs}
+
+    def steps_text(self) -> str:
+        """'60,000 env steps per training run (4 envs, 4000 steps per epoch)', per task group when they differ."""
+        groups = {}
+        for task in self.tasks:
+            groups.setdefault((self.steps_for(task), self.train_overrides(task)["train.steps_per_epoch"]), []).append(task)
+        parts = [f"{steps:,} env steps per training run ({self.n_envs} envs, {per_epoch} steps per epoch)"
+                 + (f" for {', '.join(tasks)}" if len(groups) > 1 else "") for (steps, per_epoch), tasks in groups.items()]
+        return "; ".join(parts)
 
 
 BUDGETS = {
@@ -50,6 +64,12 @@ BUDGETS = {
     "small": Budget("small", NAV_TASKS, 60_000, 4000, 4, 3, 10,
                     "32 minutes measured on 2 cores for `all`, up to about 2 hours on a slow day "
                     "(153 distinct runs; see docs/benchmarks.md)"),
+    # All six tasks, every algorithm and table, 3 seeds, in about 3 hours on 2 cores (issue 14).
+    # Steps per task: the smallest at which the learning curves separate (docs/benchmarks.md).
+    "laptop": Budget("laptop", ALL_TASKS, 60_000, 4000, 4, 3, 10,
+                     "about 3 hours on 2 cores for `all` (360 distinct runs; estimated from measured per-task "
+                     "speeds, see docs/benchmarks.md)",
+                     task_steps={"fetch_push": (24_000, 2000), "pen": (24_000, 2000), "egg": (24_000, 2000)}),
     "paper": Budget("paper", ALL_TASKS, 1_000_000, 4000, 4, 3, 100,
                     "about 4 days on 2 cores for `all` (16 distinct runs per task and seed, 1e6 steps each; "
                     "navigation ~1,200 steps/s, manipulation ~300; use --backend ray on a cluster)"),
@@ -76,7 +96,8 @@ class RunSpec:
 
 
 def _spec(budget: Budget, task: str, algo: str, seed: int, extra: dict | None = None) -> RunSpec:
-    return RunSpec(task, algo, seed, budget.steps, budget.eval_episodes, {**budget.train_overrides(), **(extra or {})})
+    return RunSpec(task, algo, seed, budget.steps_for(task), budget.eval_episodes,
+                   {**budget.train_overrides(task), **(extra or {})})
 
 
 def plan(table: str, budget: Budget) -> dict[str, list[RunSpec]]:

@@ -279,8 +279,7 @@ def write_report(root, tables: dict[str, list[RunSpec]], budget: Budget) -> dict
     tasks = list(budget.tasks)
     md = ["# safeplan experiments: the paper's tables and figures, rerun",
           "",
-          f"Budget **{budget.name}**: tasks {', '.join(tasks)}; {budget.steps:,} env steps per training run "
-          f"({budget.n_envs} envs, {budget.steps_per_epoch} steps per epoch); {budget.seeds} seeds; "
+          f"Budget **{budget.name}**: tasks {', '.join(tasks)}; {budget.steps_text()}; {budget.seeds} seeds; "
           f"{budget.eval_episodes} test episodes per trained policy; cost: {budget.estimate}. "
           f"The paper trains for far longer (see its Section V), so compare trends, not digits.",
           "",
