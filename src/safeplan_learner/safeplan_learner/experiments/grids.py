@@ -62,8 +62,8 @@ BUDGETS = {
     "smoke": Budget("smoke", ("goal_nav",), 2000, 1000, 2, 3, 2,
                     "about 40 seconds on 2 cores (checks the pipeline; the numbers mean nothing)"),
     "small": Budget("small", NAV_TASKS, 60_000, 4000, 4, 3, 10,
-                    "32 minutes measured on 2 cores for `all`, up to about 2 hours on a slow day "
-                    "(153 distinct runs; see docs/benchmarks.md)"),
+                    "about 40 minutes on 2 cores for `all` (180 distinct runs; 153 of them took 32 minutes, "
+                    "measured before the plan-horizon table and the issue-14 speed-ups; see docs/benchmarks.md)"),
     # All six tasks, every algorithm and table, 3 seeds, in about 3 hours on 2 cores (issue 14).
     # Steps per task: the smallest at which the learning curves separate (docs/benchmarks.md).
     "laptop": Budget("laptop", ALL_TASKS, 60_000, 4000, 4, 3, 10,
@@ -71,8 +71,9 @@ BUDGETS = {
                      "speeds, see docs/benchmarks.md)",
                      task_steps={"fetch_push": (24_000, 2000), "pen": (24_000, 2000), "egg": (24_000, 2000)}),
     "paper": Budget("paper", ALL_TASKS, 1_000_000, 4000, 4, 3, 100,
-                    "about 4 days on 2 cores for `all` (16 distinct runs per task and seed, 1e6 steps each; "
-                    "navigation ~1,200 steps/s, manipulation ~300; use --backend ray on a cluster)"),
+                    "about 3.5 days on 2 cores for `all` (360 distinct runs of 1e6 steps; estimated from the "
+                    "laptop budget's per-task speeds, navigation ~1,400 and manipulation ~400 steps/s per run; "
+                    "about 3 hours on 64 cores with --backend ray)"),
 }
 
 
