@@ -153,7 +153,7 @@ def plan_horizon_figure(results, specs, tasks, path: Path) -> list[str]:
         for row in rows:
             (f, fs), (r, rs), (tr, trs), (tf, tfs) = (row[k] for k in ("failures", "final_return", "test_return",
                                                                        "test_failure_rate"))
-            plans = "-" if row["horizon"] == 1 else f"{_fmt(row['plan_steps'], 0)}"
+            plans = "-" if row["horizon"] == 1 else _fmt(row["plan_steps"], 0)
             left = "-" if row["horizon"] == 1 else _fmt(row["plans_left_danger"])
             lines.append(f"| {TASK_NAMES[task]} | {row['horizon']} | {_fmt(f, 1)}±{_fmt(fs, 1)} | {_fmt(r)}±{_fmt(rs)} | "
                          f"{_fmt(tr)}±{_fmt(trs)} | {_fmt(tf)}±{_fmt(tfs)} | {_fmt(row['intervention_rate'], 3)} | "

@@ -77,7 +77,6 @@ class EpochState:
     lengths: np.ndarray  # (K,) int
     finished: dict = dataclasses.field(default_factory=lambda: {"return": [], "cost": [], "length": [], "failure": []})
     interventions: int = 0
-    queries: int = 0
     released: int = 0
     plan_steps: int = 0
     fear_stats: dict = dataclasses.field(default_factory=dict)
@@ -172,7 +171,6 @@ class Trainer:
             decision = self.shield.decide(proposed[k], state.features[k], state.costs[k], stream=int(k))
             executed[k] = decision.action
             replaced[k] = decision.intervened
-            state.queries += 1
             state.released += decision.reason is Reason.RELEASED
             state.plan_steps += decision.reason is Reason.PLAN_STEP
         state.interventions += int(replaced.sum())
