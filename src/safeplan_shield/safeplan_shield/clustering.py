@@ -13,6 +13,8 @@ is rebuilt at the end of every episode (Algorithm 1, line 17):
   ``refresh_rows`` older ones (a round-robin sweep; all of them while the buffer is that
   small) are assigned to their nearest centre. Those labels are therefore exact for the
   centres in use; the centres lag them by one Lloyd step, as after any Lloyd E-step.
+  With many clusters that assignment is pruned by groups of centres (center_groups.py),
+  with the same result;
   When the rule asks for more clusters, the new centres are drawn among those rows,
   k-means++ style;
 * each time N has grown ``SCRATCH_GROWTH``-fold since the last from-scratch seeding, and
@@ -25,10 +27,12 @@ centres and their squared norms (``nearest``), never ``predict``.
 from __future__ import annotations
 
 from functools import cache
-from typing import NamedTuple
 
 import numpy as np
 from threadpoolctl import ThreadpoolController
+
+from . import center_groups
+from .cluster_index import ClusterIndex, Relabelled, build_cluster_index  # noqa: F401  (re-exported)
 
 # Table II columns: rule name -> exponent p in k = N**p. "brute_force" stores no clusters.
 CLUSTER_RULES = {"pow_1_10": 0.1, "cbrt": 1.0 / 3.0, "sqrt": 0.5, "pow_8_10": 0.8, "brute_force": None}
@@ -130,63 +134,6 @@ def kmeans_plusplus(X: np.ndarray, n_clusters: int, rng: np.random.Generator) ->
     return X[np.array(picks)].astype(np.float32)
 
 
-class ClusterIndex(NamedTuple):
-    """Per-cluster lookup tables built from the labels. k clusters, N tuples.
-
-    Members of cluster j are ``order[offsets[j]:offsets[j+1]]``, sorted by action key,
-    so ``a_t in A`` is a binary search; ``best[j]`` is the tuple with the largest reward
-    in cluster j (lowest stored index on ties), or -1 when the cluster is empty.
-    """
-
-    order: np.ndarray  # (N,) int64
-    offsets: np.ndarray  # (k+1,) int64
-    sorted_keys: np.ndarray  # (N,) uint64, keys[order]
-    best: np.ndarray  # (k,) int64
-
-
-def _cluster_key_order(labels: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``order = np.lexsort((keys, labels))`` (indices by label, then key, then index) and ``keys[order]``.
-
-    When label, key and index fit in 64 bits together (small action keys, as Discrete
-    actions have), they are packed into one uint64 per row and sorted as plain integers,
-    which costs a fraction of lexsort's two stable sorts and of a random gather of the
-    keys; otherwise lexsort.
-    """
-    n = labels.shape[0]
-    index_bits = max(int(n - 1).bit_length(), 1)
-    label_bits = max(int(labels.max()).bit_length(), 1) if n else 1
-    small_keys = n and keys.dtype.kind in "ui" and keys.min() >= 0
-    key_bits = max(int(keys.max()).bit_length(), 1) if small_keys else 65
-    if n == 0 or labels.min() < 0 or index_bits + label_bits + key_bits > 64:
-        order = np.lexsort((keys, labels))
-        return order, keys[order]
-    packed = labels.astype(np.uint64) << np.uint64(index_bits + key_bits)
-    packed |= keys.astype(np.uint64) << np.uint64(index_bits)
-    packed |= np.arange(n, dtype=np.uint64)
-    packed.sort()
-    sorted_keys = ((packed >> np.uint64(index_bits)) & np.uint64((1 << key_bits) - 1)).astype(keys.dtype, copy=False)
-    packed &= np.uint64((1 << index_bits) - 1)
-    return packed.view(np.int64), sorted_keys
-
-
-def build_cluster_index(labels: np.ndarray, n_clusters: int, keys: np.ndarray, rewards: np.ndarray) -> ClusterIndex:
-    """Group tuples by cluster (labels (N,), keys (N,), rewards (N,)) for O(log N) queries."""
-    order, sorted_keys = _cluster_key_order(labels, keys)
-    counts = np.bincount(labels, minlength=n_clusters)
-    offsets = np.zeros(n_clusters + 1, dtype=np.int64)
-    np.cumsum(counts, out=offsets[1:])
-    best = np.full(n_clusters, -1, dtype=np.int64)
-    nonempty = np.flatnonzero(counts)
-    if nonempty.size:
-        cluster_max = np.full(n_clusters, np.nan)
-        cluster_max[nonempty] = np.maximum.reduceat(rewards[order], offsets[nonempty])
-        ties = np.flatnonzero(rewards == cluster_max[labels])  # ascending: the lowest index per cluster wins
-        lowest = np.full(n_clusters, np.iinfo(np.int64).max, dtype=np.int64)
-        np.minimum.at(lowest, labels[ties], ties)
-        best[nonempty] = lowest[nonempty]
-    return ClusterIndex(order, offsets, sorted_keys, best)
-
-
 class RecoveryClusters:
     """k-means over the stored features, rebuilt once per episode.
 
@@ -232,6 +179,7 @@ class RecoveryClusters:
         self._sums, self._counts = member_sums(X, self.labels_, self.n_clusters_)
         self._cache_live_centers()
         self.n_seen_ = self.n_scratch_ = X.shape[0]
+        self.relabelled_ = None
         return self
 
     def nearest(self, feature: np.ndarray) -> int:
@@ -269,6 +217,7 @@ class RecoveryClusters:
         self._set_centers(centers)
         self.labels_, self._sums, self._counts = labels, sums, counts
         self.n_scratch_, self._sweep_cursor = X.shape[0], 0
+        self.relabelled_ = None
 
     def _lloyd(self, X: np.ndarray, centers: np.ndarray):
         """Lloyd's algorithm from (k, d) centres until no label changes (at most ``max_iter`` M-steps).
@@ -325,7 +274,7 @@ class RecoveryClusters:
         # E-step for the new tuples and a round-robin sweep of older ones (all of them while few).
         rows = np.concatenate([self._sweep_rows(n_old), np.arange(n_old, n_tuples)])
         pool = X[rows]
-        fresh, sq_distances = nearest_centers(pool, self.cluster_centers_, self._sq_norms, with_distances=True)
+        fresh, sq_distances = self._assign(pool)
         if n_clusters > self.n_clusters_:  # the rule asks for more: draw them among these rows, k-means++ style
             fresh = self._add_centers(pool, fresh, sq_distances, n_clusters)
         labels = np.concatenate([self.labels_, np.full(n_tuples - n_old, -1, dtype=np.int64)])
@@ -338,6 +287,16 @@ class RecoveryClusters:
         self._counts += added_counts - removed_counts
         labels[moved] = after
         self.labels_ = labels
+        self.relabelled_ = Relabelled(moved, before, after)
+
+    def _assign(self, pool: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest centre and squared distance of each (M, d) pool row; group-pruned when k is large."""
+        if self.n_clusters_ < center_groups.MIN_CENTERS:
+            self._groups = None
+            return nearest_centers(pool, self.cluster_centers_, self._sq_norms, with_distances=True)
+        self._groups = center_groups.CenterGroups(self.cluster_centers_, self._sq_norms, getattr(self, "_groups", None),
+                                                  np.random.default_rng(self.random_state))  # its own draws: the fit's stay as they were
+        return self._groups.nearest(pool, with_distances=True)
 
     def _add_centers(self, pool: np.ndarray, labels: np.ndarray, sq_distances: np.ndarray, n_clusters: int) -> np.ndarray:
         """Grow to ``n_clusters`` centres drawn from the (M, d) pool; returns the pool's labels among all of them."""

@@ -56,7 +56,8 @@ import numpy as np
 from .actions import ActionSpace, DiscreteActions
 from .buffer import SafetyBuffer, finite_feature, finite_scalar, is_dangerous, is_recovery
 from .persistence import read_buffer_file, save_shield
-from .clustering import CLUSTER_RULES, ClusterIndex, RecoveryClusters, build_cluster_index
+from .cluster_index import ClusterIndex, ClusterIndexer, Relabelled
+from .clustering import CLUSTER_RULES, RecoveryClusters
 from .plans import PlanBuffer, PlanIndex
 
 
@@ -425,6 +426,8 @@ class SafetyShield:
             self._margin = self._slack * 2.0 * float(self._feature_sq_norms.max())
         else:
             self._clusters.rebuild(stored.features)
+            self._index_tuples(stored, self._clusters.relabelled_)
+            return
         self._index_tuples(stored)
 
     def _rebuild_plans(self) -> None:
@@ -597,19 +600,41 @@ class SafetyShield:
         rule = self.config.cluster_rule
         self._clusters = None if CLUSTER_RULES[rule] is None else RecoveryClusters(
             rule, self.config.refit_rows, self.config.refresh_rows, self.config.max_iter, self.config.seed)
+        self._indexer = ClusterIndexer()
         self._n_indexed = 0
 
-    def _index_tuples(self, stored) -> None:
+    def _index_tuples(self, stored, relabelled: Relabelled | None = None) -> None:
+        """Index D for queries; ``relabelled`` (rows changed by an incremental rebuild since the last
+        call) lets the buckets, keys, cluster index and presence table be updated instead of rebuilt."""
         self._features, self._actions, self._rewards = stored
-        self._buckets = self.action_space.buckets(stored.actions)
-        self._keys = self.action_space.keys(self._buckets)
+        if relabelled is not None and np.count_nonzero(relabelled.before < 0) != len(self.buffer) - self._n_indexed:
+            relabelled = None  # the clusters' last rebuild is not this index's: build it whole
+        n_old = self._n_indexed if relabelled is not None else 0
+        new_buckets = self.action_space.buckets(stored.actions[n_old:])
+        new_keys = self.action_space.keys(new_buckets)
+        self._buckets = np.concatenate([self._buckets[:n_old], new_buckets]) if n_old else new_buckets
+        self._keys = np.concatenate([self._keys[:n_old], new_keys]) if n_old else new_keys
         if self._clusters is not None:
             labels, n_clusters = self._clusters.labels_, self._clusters.n_clusters_
-            self._index: ClusterIndex = build_cluster_index(labels, n_clusters, self._keys, stored.rewards)
+            self._index: ClusterIndex = self._indexer.update(labels, n_clusters, self._keys, stored.rewards, relabelled)
             if self._discrete:
-                self._presence = np.zeros((n_clusters, self.action_space.n), dtype=bool)
-                self._presence[labels, self._buckets[:, 0]] = True
+                self._count_presence(labels, n_clusters, relabelled if n_old else None)
         self._n_indexed = len(self.buffer)
+
+    def _count_presence(self, labels: np.ndarray, n_clusters: int, relabelled: Relabelled | None) -> None:
+        """(k, n) member counts per cluster and discrete action; ``_presence`` = counts > 0 (a_t in A)."""
+        n_actions = self.action_space.n
+        if relabelled is None:
+            self._action_counts = np.zeros((n_clusters, n_actions), dtype=np.int64)
+            np.add.at(self._action_counts.reshape(-1), labels * n_actions + self._buckets[:, 0], 1)
+        else:
+            rows, before, after = relabelled
+            grown = n_clusters - self._action_counts.shape[0]
+            self._action_counts = np.concatenate([self._action_counts, np.zeros((grown, n_actions), dtype=np.int64)])
+            flat, actions, moved = self._action_counts.reshape(-1), self._buckets[rows, 0], before >= 0
+            flat += np.bincount(after * n_actions + actions, minlength=flat.size)
+            flat -= np.bincount(before[moved] * n_actions + actions[moved], minlength=flat.size)
+        self._presence = self._action_counts > 0
 
     @property
     def n_clusters(self) -> int:

@@ -1,0 +1,152 @@
+"""Incremental cluster index and group-pruned assignment (issue 14, item 3): same results as from scratch."""
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from safeplan_shield import DiscreteActions, GridActions, RecoveryClusters, SafetyShield, ShieldConfig, center_groups
+from safeplan_shield.center_groups import CenterGroups
+from safeplan_shield.cluster_index import ClusterIndexer, Relabelled, build_cluster_index
+from safeplan_shield.clustering import nearest_centers
+
+
+def assert_same_index(got, want):
+    for name in ("order", "offsets", "sorted_keys", "best"):
+        assert np.array_equal(getattr(got, name), getattr(want, name)), name
+    assert got.order.dtype == np.int64 and got.sorted_keys.dtype == want.sorted_keys.dtype
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 6), st.sampled_from([3, 40, 2**20]))
+def test_updated_index_equals_a_fresh_build_after_every_rebuild(seed, rebuilds, key_range):
+    """Appends, relabels (some of each cluster's best rows), growing k and repeated rewards: the
+    updated index is exactly build_cluster_index's, and falls back to it when the packing changes."""
+    rng = np.random.default_rng(seed)
+    n, k = int(rng.integers(1, 40)), int(rng.integers(1, 6))
+    labels = rng.integers(0, k, n)
+    keys = rng.integers(0, key_range, n).astype(np.uint64)
+    rewards = rng.choice([-1.0, 0.0, 0.5, 2.0], n)
+    indexer = ClusterIndexer()
+    assert_same_index(indexer.update(labels, k, keys, rewards, None), build_cluster_index(labels, k, keys, rewards))
+    for _ in range(rebuilds):
+        added = int(rng.integers(0, 30))
+        k += int(rng.integers(0, 3))
+        best = indexer.index.best
+        candidates = np.unique(np.concatenate([best[best >= 0], rng.integers(0, n, 5)]))
+        moved = rng.choice(candidates, size=int(rng.integers(0, candidates.size + 1)), replace=False)
+        new_labels = labels.copy()
+        new_labels[moved] = rng.integers(0, k, moved.size)
+        moved = moved[new_labels[moved] != labels[moved]]
+        new_rows = np.arange(n, n + added)
+        new_labels = np.concatenate([new_labels, rng.integers(0, k, added)])
+        keys = np.concatenate([keys, rng.integers(0, key_range, added).astype(np.uint64)])
+        rewards = np.concatenate([rewards, rng.choice([-1.0, 0.0, 0.5, 2.0], added)])
+        rows = np.concatenate([moved, new_rows])
+        change = Relabelled(rows, np.concatenate([labels[moved], np.full(added, -1)]), new_labels[rows])
+        labels, n = new_labels, n + added
+        assert_same_index(indexer.update(labels, k, keys, rewards, change), build_cluster_index(labels, k, keys, rewards))
+
+
+def test_index_updates_in_place_of_a_build_between_powers_of_two():
+    rng = np.random.default_rng(0)
+    labels, keys, rewards = rng.integers(0, 4, 1100), rng.integers(0, 8, 1100).astype(np.uint64), rng.normal(size=1100)
+    indexer = ClusterIndexer()
+    indexer.update(labels[:520], 4, keys[:520], rewards[:520], None)
+    indexer.update(labels[:600], 4, keys[:600], rewards[:600], Relabelled(np.arange(520, 600), np.full(80, -1), labels[520:600]))
+    assert indexer.full_builds == 1  # 520 and 600 rows both pack in 10 index bits
+    moved = labels[:600].copy()
+    moved[3] = (moved[3] + 1) % 4
+    got = indexer.update(moved, 4, keys[:600], rewards[:600], Relabelled(np.array([3]), labels[[3]], moved[[3]]))
+    assert indexer.full_builds == 1
+    assert_same_index(got, build_cluster_index(moved, 4, keys[:600], rewards[:600]))
+    grown = np.concatenate([moved, labels[600:]])  # 1,100 rows need 11 index bits: packed again from scratch
+    got = indexer.update(grown, 4, keys, rewards, Relabelled(np.arange(600, 1100), np.full(500, -1), labels[600:]))
+    assert indexer.full_builds == 2
+    assert_same_index(got, build_cluster_index(grown, 4, keys, rewards))
+
+
+def blob_rows(rng, n, dim, modes, spread=3.0):
+    means = rng.normal(scale=spread, size=(modes, dim))
+    return (means[rng.integers(0, modes, n)] + rng.normal(size=(n, dim))).astype(np.float32)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 300), st.integers(1, 24), st.sampled_from([0.0, 0.3, 3.0, 30.0]),
+       st.booleans())
+def test_group_pruned_search_equals_the_full_product(seed, k, dim, spread, duplicate):
+    """Any centres (spread 0: all rows near one point; duplicate: repeated centres and rows on
+    centres, so exact ties): a nearest centre for every row, as nearest_centers, which picks
+    the same one except between centres tied to float32 rounding."""
+    rng = np.random.default_rng(seed)
+    centers = blob_rows(rng, k, dim, max(1, k // 8), spread)
+    X = blob_rows(rng, 400, dim, max(1, k // 8), spread)
+    if duplicate:
+        centers[k // 2:] = centers[:k - k // 2]
+        X[:k] = centers
+    norms = np.einsum("ij,ij->i", centers, centers)
+    labels, distances = CenterGroups(centers, norms, rng=rng).nearest(X, with_distances=True)
+    want, want_distances = nearest_centers(X, centers, norms, with_distances=True)
+    exact = ((X[:, None, :].astype(np.float64) - centers[None, :, :]) ** 2).sum(axis=2)
+    nearest = exact.min(axis=1)
+    tolerance = 1e-4 * (1.0 + np.einsum("ij,ij->i", X, X) + float(norms.max()))
+    rows = np.arange(X.shape[0])
+    assert (exact[rows, labels] <= nearest + tolerance).all()  # a nearest centre, up to float32 rounding
+    differ = labels != want
+    assert differ.mean() <= 0.02 or duplicate or spread == 0.0  # only near-ties differ from the full product
+    assert (np.abs(exact[rows, labels] - exact[rows, want]) <= tolerance)[differ].all()
+    assert np.allclose(distances, want_distances, rtol=1e-4, atol=1e-3 * (1 + float(norms.max())))
+
+
+def test_groups_skip_most_centres_on_separated_modes():
+    """The pruning does prune: with 16 separated modes of 16 centres each, a row is compared with
+    its own mode's centres and the group centroids, not with all 256 centres."""
+    rng = np.random.default_rng(1)
+    means = rng.normal(scale=6.0, size=(16, 16))
+    centers = (np.repeat(means, 16, axis=0) + rng.normal(scale=0.5, size=(256, 16))).astype(np.float32)
+    X = (means[rng.integers(0, 16, 5000)] + rng.normal(size=(5000, 16))).astype(np.float32)
+    norms = np.einsum("ij,ij->i", centers, centers)
+    groups = CenterGroups(centers, norms)
+    compared = []
+    search = groups._search
+    groups._search = lambda X, group, best_val, best_id, rows: (
+        compared.append(X[rows].shape[0] * groups.members[group].size), search(X, group, best_val, best_id, rows))
+    assert np.array_equal(groups.nearest(X), nearest_centers(X, centers, norms))
+    assert sum(compared) / X.shape[0] < 0.25 * 256
+
+
+@pytest.mark.parametrize("space", [DiscreteActions(5), GridActions([-1.0, -1.0], [1.0, 1.0], bins=3)])
+def test_incremental_shield_index_equals_a_fresh_index(monkeypatch, space):
+    """Many incremental rebuilds (k >= MIN_CENTERS, so group-pruned): the shield's clusters equal those of
+    the unpruned assignment, and its index and presence table equal ones built from scratch each time."""
+    monkeypatch.setattr(center_groups, "MIN_CENTERS", 64)
+    rng = np.random.default_rng(2)
+    dim, total = 8, 4200
+    features = blob_rows(rng, total, dim, 12)
+    actions = rng.integers(0, 5, (total, 1)).astype(np.float64) if space.dim == 1 else rng.uniform(-1, 1, (total, 2))
+    rewards = rng.choice([0.0, 1.0, 2.5], total)
+    config = ShieldConfig(cluster_rule="pow_8_10", refit_rows=64, refresh_rows=300, max_iter=20)
+    pruned, plain = SafetyShield(dim, space, config), SafetyShield(dim, space, config)
+    for shield in (pruned, plain):
+        shield.buffer.extend(features[:2100], actions[:2100], rewards[:2100])
+        shield.end_episode()
+    for start in range(2100, total, 150):
+        for shield in (pruned, plain):
+            shield.buffer.extend(features[start:start + 150], actions[start:start + 150], rewards[start:start + 150])
+        pruned.end_episode()
+        with monkeypatch.context() as patch:
+            patch.setattr(center_groups, "MIN_CENTERS", 10**9)
+            plain.end_episode()
+        assert pruned._clusters._groups is not None and plain._clusters._groups is None
+        assert np.array_equal(pruned._clusters.labels_, plain._clusters.labels_)
+        assert np.array_equal(pruned._clusters.cluster_centers_, plain._clusters.cluster_centers_)
+        stored = pruned.buffer.view()
+        keys = space.keys(space.buckets(stored.actions))
+        assert_same_index(pruned._index, build_cluster_index(pruned._clusters.labels_, pruned.n_clusters, keys, stored.rewards))
+        if space.dim == 1:
+            presence = np.zeros((pruned.n_clusters, 5), dtype=bool)
+            presence[pruned._clusters.labels_, stored.actions[:, 0].astype(int)] = True
+            assert np.array_equal(pruned._presence, presence)
+    if space.dim == 1:
+        assert pruned._indexer.full_builds < 4  # the first fit and the power-of-two crossing at 4096 rows
+    else:  # hashed grid keys do not pack into 64 bits: every rebuild sorts from scratch (lexsort)
+        assert pruned._indexer.full_builds == 1 + len(range(2100, total, 150))
