@@ -150,3 +150,26 @@ def test_incremental_shield_index_equals_a_fresh_index(monkeypatch, space):
         assert pruned._indexer.full_builds < 4  # the first fit and the power-of-two crossing at 4096 rows
     else:  # hashed grid keys do not pack into 64 bits: every rebuild sorts from scratch (lexsort)
         assert pruned._indexer.full_builds == 1 + len(range(2100, total, 150))
+
+
+def test_two_threads_give_the_one_thread_result(monkeypatch):
+    rng = np.random.default_rng(3)
+    centers = blob_rows(rng, 300, 12, 20)
+    X = blob_rows(rng, 3001, 12, 20)
+    groups = CenterGroups(centers, np.einsum("ij,ij->i", centers, centers))
+    monkeypatch.setattr(center_groups, "PARALLEL_MIN_ROWS", 100)
+    labels, distances = center_groups.nearest_in_parallel(groups, X)
+    want_labels, want_distances = groups.nearest(X, with_distances=True)
+    assert np.array_equal(labels, want_labels)  # BLAS blocks the halves differently: distances agree to rounding
+    assert np.allclose(distances, want_distances, rtol=1e-5)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(1, 50), st.integers(0, 60), st.integers(0, 49), st.integers(0, 20))
+def test_pool_rows_copied_as_slices_equal_fancy_indexing(n_old, sweep, cursor, new):
+    """The sweep (wrapping around the old rows) then the new rows, as _incremental builds them."""
+    from safeplan_shield.clustering import _rows_of
+    X = np.arange((n_old + new) * 2, dtype=np.float32).reshape(-1, 2)
+    count = min(sweep, n_old)
+    rows = np.concatenate([(cursor + np.arange(count)) % n_old, np.arange(n_old, n_old + new)]).astype(np.int64)
+    assert np.array_equal(_rows_of(X, rows), X[rows])

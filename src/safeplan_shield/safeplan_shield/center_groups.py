@@ -18,14 +18,19 @@ Lloyd steps over the centres each time the centres move.
 """
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+from functools import cache
+
 import numpy as np
 
 from . import clustering  # kmeans_plusplus, at call time (clustering imports this module)
 
 MIN_CENTERS = 256  # below this, the full (rows, k) product is as cheap as the bookkeeping
+PARALLEL_MIN_ROWS = 8192  # each of two threads gets at least this many rows, or one thread does all
 CENTERS_PER_GROUP = 16  # Yinyang k-means uses k/10 groups; fewer, larger groups make fewer, larger products
 _GROUP_LLOYD_STEPS = 10  # from a fresh k-means++ seeding of the groups
-_WARM_LLOYD_STEPS = 2  # from the previous grouping (the centres moved a little)
+_WARM_LLOYD_STEPS = 1  # from the previous grouping (the centres moved a little)
 
 
 def _sq_norms(rows: np.ndarray) -> np.ndarray:
@@ -54,13 +59,14 @@ class CenterGroups:
         group_of = self._nearest(points, centroids)
         self.centers, self.center_sq_norms = centers, center_sq_norms
         self.centroids = centroids.astype(np.float32)
-        self.centroid_sq_norms = _sq_norms(self.centroids).astype(np.float64)
+        self._scaled_centroids = self.centroids * np.float32(-2.0)
+        self._centroid_sq_norms32 = _sq_norms(self.centroids)
         # Exact radii in float64 about the float32 centroids the search uses.
         spread = points - self.centroids.astype(np.float64)[group_of]
         radius = np.zeros(n_groups)
         np.maximum.at(radius, group_of, np.sqrt(_sq_norms(spread)))
         self.radius = radius
-        self._radius32 = (radius * (1.0 + 1e-6)).astype(np.float32)
+        self._radius32 = (radius * (1.0 + 1e-5)).astype(np.float32)
         order = np.argsort(group_of, kind="stable")  # ascending centre ids within each group
         bounds = np.searchsorted(group_of[order], np.arange(n_groups + 1))
         self.members = [order[bounds[m]:bounds[m + 1]] for m in range(n_groups)]
@@ -94,34 +100,58 @@ class CenterGroups:
         """(M, d) float32 rows -> (M,) int64 nearest-centre ids, as ``nearest_centers`` (and squared distances)."""
         m = X.shape[0]
         row_sq = _sq_norms(X)
-        to_group = X @ (self.centroids * np.float32(-2.0)).T
-        to_group += self.centroid_sq_norms.astype(np.float32)
+        to_group = X @ self._scaled_centroids.T  # (M, G) squared distances to the group centroids
+        to_group += self._centroid_sq_norms32
         to_group += row_sq[:, None]
         first = to_group.argmin(axis=1)
         by_group = np.argsort(first, kind="stable")
-        X_sorted = X[by_group]  # rows of one nearest group are contiguous: no gather per group
         bounds = np.searchsorted(first[by_group], np.arange(len(self.members) + 1))
-        best_val = np.full(m, np.inf, dtype=np.float32)
-        best_id = np.full(m, np.iinfo(np.int64).max, dtype=np.int64)
-        for group in np.flatnonzero(np.diff(bounds)):
-            self._search(X_sorted, group, best_val, best_id, slice(bounds[group], bounds[group + 1]))
+        X_sorted = X[by_group]  # rows of one nearest group are contiguous: no gather per group
+        sorted_val, sorted_id = np.empty(m, dtype=np.float32), np.empty(m, dtype=np.int64)
+        for group in np.flatnonzero(np.diff(bounds)):  # each row's own group first: nothing to compare with yet
+            ids, block = self.members[group], slice(bounds[group], bounds[group + 1])
+            values = X_sorted[block] @ self._scaled[group]
+            values += self.center_sq_norms[ids]
+            pick = values.argmin(axis=1)
+            sorted_val[block], sorted_id[block] = values[np.arange(pick.size), pick], ids[pick]
+        best_val, best_id = np.empty_like(sorted_val), np.empty_like(sorted_id)
+        best_val[by_group], best_id[by_group] = sorted_val, sorted_id
         # Group m may hold a nearer centre unless ||x - g_m|| - r_m > (nearest so far), i.e. unless
-        # ||x - g_m||^2 > (nearest + r_m)^2; both sides widened by the float32 rounding bound.
-        sorted_sq = row_sq[by_group]
-        slack_sq = self._rounding(sorted_sq.astype(np.float64)).astype(np.float32)
-        reach = np.sqrt(np.maximum(best_val + sorted_sq, 0.0) + slack_sq) + np.sqrt(slack_sq)
-        reach = reach[:, None] + self._radius32
+        # ||x - g_m||^2 > (nearest + r_m)^2. Each side is widened by the float32 rounding bound
+        # (an extra sqrt(slack) on the distance covers the slack on ||x - g_m||^2) and by 1e-5
+        # relative for this float32 arithmetic's own rounding.
+        slack = np.sqrt(self._rounding(row_sq.astype(np.float64))).astype(np.float32)
+        reach = np.sqrt(np.maximum(best_val + row_sq, 0.0) + slack * slack) + slack
+        reach *= np.float32(1.0 + 1e-5)
+        reach += slack
+        reach = np.add.outer(reach, self._radius32)
         reach *= reach
-        reach += slack_sq[:, None]
-        reach *= np.float32(1.0 + 1e-5)  # covers this float32 arithmetic's own rounding
-        open_groups = (to_group[by_group] <= reach).T
-        open_groups[first[by_group], np.arange(m)] = False  # searched already
+        open_groups = to_group <= reach
+        open_groups[np.arange(m), first] = False  # searched already
+        open_groups = np.ascontiguousarray(open_groups.T)  # (G, M): each group's rows in one run
         for group in np.flatnonzero(open_groups.any(axis=1)):
-            self._search(X_sorted, group, best_val, best_id, np.flatnonzero(open_groups[group]))
-        labels = np.empty(m, dtype=np.int64)
-        labels[by_group] = best_id
+            self._search(X, group, best_val, best_id, np.flatnonzero(open_groups[group]))
         if not with_distances:
-            return labels
-        distances = np.empty(m, dtype=np.float32)
-        distances[by_group] = np.maximum(best_val + row_sq[by_group], 0.0)
-        return labels, distances
+            return best_id
+        return best_id, np.maximum(best_val + row_sq, 0.0)
+
+
+@cache
+def _pool() -> ThreadPoolExecutor | None:
+    """Two threads when this process may use two cores: BLAS and numpy's loops release the GIL."""
+    return ThreadPoolExecutor(2, thread_name_prefix="safeplan-assign") if len(os.sched_getaffinity(0)) > 1 else None
+
+
+def nearest_in_parallel(groups: CenterGroups, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``groups.nearest(X, with_distances=True)``, the two halves of X on two threads when X is large.
+
+    Rows are independent, so the result is the one-thread result up to BLAS's blocking of the
+    products (the last bit of a distance, hence the float32-tie caveat of the module docstring).
+    """
+    pool = _pool() if X.shape[0] >= 2 * PARALLEL_MIN_ROWS else None
+    if pool is None:
+        return groups.nearest(X, with_distances=True)
+    half = X.shape[0] // 2
+    first, second = pool.submit(groups.nearest, X[:half], True), pool.submit(groups.nearest, X[half:], True)
+    (labels_a, distances_a), (labels_b, distances_b) = first.result(), second.result()
+    return np.concatenate([labels_a, labels_b]), np.concatenate([distances_a, distances_b])

@@ -14,18 +14,52 @@ from typing import NamedTuple
 import numpy as np
 
 
-class ClusterIndex(NamedTuple):
+class ClusterIndex:
     """Per-cluster lookup tables built from the labels. k clusters, N tuples.
 
     Members of cluster j are ``order[offsets[j]:offsets[j+1]]``, sorted by action key,
     so ``a_t in A`` is a binary search; ``best[j]`` is the tuple with the largest reward
     in cluster j (lowest stored index on ties), or -1 when the cluster is empty.
+    ``order`` and ``sorted_keys`` of a packed index are unpacked on first use: discrete
+    shields answer from ``best`` and a presence table and never need them.
     """
 
-    order: np.ndarray  # (N,) int64
-    offsets: np.ndarray  # (k+1,) int64
-    sorted_keys: np.ndarray  # (N,) uint64, keys[order]
-    best: np.ndarray  # (k,) int64
+    __slots__ = ("offsets", "best", "_order", "_sorted_keys", "_packed", "_packing", "_key_dtype")
+
+    def __init__(self, order, offsets: np.ndarray, sorted_keys, best: np.ndarray, packed: np.ndarray | None = None,
+                 packing: "_Packing | None" = None, key_dtype=None):
+        self.offsets = offsets  # (k+1,) int64
+        self.best = best  # (k,) int64
+        self._order, self._sorted_keys = order, sorted_keys
+        self._packed, self._packing, self._key_dtype = packed, packing, key_dtype
+
+    def _unpack(self) -> None:
+        self._order, self._sorted_keys = self._packing.unpack(self._packed, self._key_dtype)
+        self._packed = None
+
+    @property
+    def order(self) -> np.ndarray:
+        """(N,) int64 stored indices, by cluster, then key, then index."""
+        if self._order is None:
+            self._unpack()
+        return self._order
+
+    @property
+    def sorted_keys(self) -> np.ndarray:
+        """(N,) keys[order], the dtype of the keys."""
+        if self._sorted_keys is None:
+            self._unpack()
+        return self._sorted_keys
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def members(self, cluster: int) -> np.ndarray:
+        """Stored indices of cluster ``cluster``'s tuples (unpacking only that slice while still packed)."""
+        start, stop = self.offsets[cluster], self.offsets[cluster + 1]
+        if self._order is None:
+            return self._packing.unpack(self._packed[start:stop], self._key_dtype)[0]
+        return self._order[start:stop]
 
 
 class Relabelled(NamedTuple):
@@ -43,13 +77,17 @@ class _Packing(NamedTuple):
     key_bits: int
 
     @classmethod
-    def fitting(cls, n: int, n_clusters: int, keys: np.ndarray) -> "_Packing | None":
-        """The packing for n rows, labels < n_clusters and these keys, or None when 64 bits cannot hold them."""
+    def fitting(cls, n: int, n_clusters: int, keys: np.ndarray, key_range: tuple[int, int] | None = None) -> "_Packing | None":
+        """The packing for n rows, labels < n_clusters and these keys (whose (min, max) is ``key_range``
+        when given), or None when 64 bits cannot hold them."""
         index_bits = max(int(n - 1).bit_length(), 1)
         label_bits = max(int(n_clusters - 1).bit_length(), 1)
-        if n == 0 or keys.dtype.kind not in "ui" or keys.min() < 0:
+        if n == 0 or keys.dtype.kind not in "ui":
             return None
-        key_bits = max(int(keys.max()).bit_length(), 1)
+        low, high = _key_range(keys) if key_range is None else key_range
+        if low < 0:
+            return None
+        key_bits = max(int(high).bit_length(), 1)
         if index_bits + label_bits + key_bits > 64:
             return None
         return cls(index_bits, key_bits)
@@ -62,9 +100,14 @@ class _Packing(NamedTuple):
 
     def unpack(self, packed: np.ndarray, key_dtype) -> tuple[np.ndarray, np.ndarray]:
         """Sorted packed entries -> (order int64, sorted keys)."""
-        keys = ((packed >> np.uint64(self.index_bits)) & np.uint64((1 << self.key_bits) - 1)).astype(key_dtype, copy=False)
-        order = (packed & np.uint64((1 << self.index_bits) - 1)).view(np.int64)
-        return order, keys
+        keys = np.right_shift(packed, np.uint64(self.index_bits))
+        np.bitwise_and(keys, np.uint64((1 << self.key_bits) - 1), out=keys)
+        order = np.bitwise_and(packed, np.uint64((1 << self.index_bits) - 1)).view(np.int64)
+        return order, keys.astype(key_dtype, copy=False)
+
+
+def _key_range(keys: np.ndarray) -> tuple[int, int]:
+    return (int(keys.min()), int(keys.max())) if keys.size else (0, 0)
 
 
 def _cluster_key_order(labels: np.ndarray, keys: np.ndarray, n_clusters: int | None = None):
@@ -124,6 +167,7 @@ class ClusterIndexer:
 
     def build(self, labels: np.ndarray, n_clusters: int, keys: np.ndarray, rewards: np.ndarray) -> ClusterIndex:
         order, sorted_keys, self._packed, self._packing = _cluster_key_order(labels, keys, n_clusters)
+        self._key_range = _key_range(keys) if keys.dtype.kind in "ui" else None
         offsets = _offsets(np.bincount(labels, minlength=n_clusters))
         best = _best_from_scratch(labels, n_clusters, rewards, order, offsets)
         self.index, self._n_clusters = ClusterIndex(order, offsets, sorted_keys, best), n_clusters
@@ -137,9 +181,13 @@ class ClusterIndexer:
         Builds from scratch when there is no previous index, no change list, the packing no
         longer fits (N crossed a power of two, new label or key bits) or clusters shrank.
         """
-        n_old = 0 if self.index is None else self.index.order.shape[0]
-        packing = _Packing.fitting(labels.shape[0], n_clusters, keys)
-        if (relabelled is None or self._packed is None or packing != self._packing or n_clusters < self._n_clusters
+        n_old = 0 if self.index is None else len(self.index)
+        if relabelled is None or self._packed is None or labels.shape[0] < n_old:
+            return self.build(labels, n_clusters, keys, rewards)
+        low, high = _key_range(keys[n_old:])  # stored keys never change: only the new ones can widen the range
+        key_range = (min(low, self._key_range[0]), max(high, self._key_range[1])) if n_old < labels.shape[0] else self._key_range
+        packing = _Packing.fitting(labels.shape[0], n_clusters, keys, key_range)
+        if (packing != self._packing or n_clusters < self._n_clusters
                 or not np.array_equal(relabelled.rows[relabelled.before < 0], np.arange(n_old, labels.shape[0]))):
             return self.build(labels, n_clusters, keys, rewards)
         rows, before, after = relabelled
@@ -150,18 +198,18 @@ class ClusterIndexer:
         kept = np.delete(self._packed, at)
         inserted = np.sort(packing.pack(after, keys[rows], rows))
         self._packed = np.insert(kept, np.searchsorted(kept, inserted), inserted)
-        order, sorted_keys = packing.unpack(self._packed, keys.dtype)
         grown = n_clusters - self._n_clusters
         counts = np.concatenate([np.diff(old.offsets), np.zeros(grown, dtype=np.int64)])
         counts += np.bincount(after, minlength=n_clusters) - np.bincount(before[moved], minlength=n_clusters)
         offsets = _offsets(counts)
         best = np.concatenate([old.best, np.full(grown, -1, dtype=np.int64)])
-        self._update_best(best, rewards, order, offsets, rows, before, after)
-        self.index, self._n_clusters = ClusterIndex(order, offsets, sorted_keys, best), n_clusters
+        index = ClusterIndex(None, offsets, None, best, self._packed, packing, keys.dtype)
+        self._update_best(best, rewards, index, rows, before, after)
+        self.index, self._n_clusters, self._key_range = index, n_clusters, key_range
         return self.index
 
     @staticmethod
-    def _update_best(best: np.ndarray, rewards: np.ndarray, order: np.ndarray, offsets: np.ndarray,
+    def _update_best(best: np.ndarray, rewards: np.ndarray, index: ClusterIndex,
                      rows: np.ndarray, before: np.ndarray, after: np.ndarray) -> None:
         """Max reward per cluster, lowest index on ties: only clusters that lost their best are rescanned."""
         moved = before >= 0
@@ -176,7 +224,7 @@ class ClusterIndexer:
         wins = ~has | (rewards[candidates] > incumbent) | ((rewards[candidates] == incumbent) & (candidates < current))
         best[gainers[wins]] = candidates[wins]
         for cluster in lost_best:  # rare: a removed row was its cluster's best
-            members = order[offsets[cluster]:offsets[cluster + 1]]
+            members = index.members(cluster)
             if members.size == 0:
                 best[cluster] = -1
                 continue

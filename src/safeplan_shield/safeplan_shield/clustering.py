@@ -29,6 +29,7 @@ from __future__ import annotations
 from functools import cache
 
 import numpy as np
+from scipy.sparse import csr_matrix
 from threadpoolctl import ThreadpoolController
 
 from . import center_groups
@@ -40,6 +41,16 @@ SCRATCH_GROWTH = 2.0  # a full fit with a fresh seeding each time N doubles sinc
 SCRATCH_MAX_ROWS = 2048  # ... up to this many tuples (docs/benchmarks.md: cost per fit)
 
 _ASSIGN_CHUNK_ROWS = 8192  # keeps the (rows, k) distance block in cache
+
+
+def _rows_of(X: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """``X[rows]`` for the sweep's rows (at most two ascending runs) and the new ones, copied as slices."""
+    breaks = np.flatnonzero(np.diff(rows) != 1) + 1
+    if breaks.size > 3:
+        return X[rows]
+    starts = np.concatenate([[0], breaks])
+    stops = np.concatenate([breaks, [rows.size]])
+    return np.concatenate([X[rows[a]:rows[b - 1] + 1] for a, b in zip(starts, stops) if b > a] or [X[:0]])
 
 
 @cache
@@ -95,15 +106,16 @@ def inertia(X: np.ndarray, centers: np.ndarray, labels: np.ndarray) -> float:
 
 
 def member_sums(X: np.ndarray, labels: np.ndarray, n_clusters: int) -> tuple[np.ndarray, np.ndarray]:
-    """(M, d) rows with (M,) labels -> per-cluster float64 sums (k, d) and int64 counts (k,)."""
+    """(M, d) rows with (M,) labels -> per-cluster float64 sums (k, d) and int64 counts (k,).
+
+    A chunk at a time, as a (k, chunk) one-hot sparse matrix times the chunk's float64 rows.
+    """
     counts = np.bincount(labels, minlength=n_clusters).astype(np.int64)
     sums = np.zeros((n_clusters, X.shape[1]), dtype=np.float64)
-    order = np.argsort(labels, kind="stable")
-    for start in range(0, order.size, _ASSIGN_CHUNK_ROWS):  # rows grouped by cluster, a chunk at a time
-        rows = order[start:start + _ASSIGN_CHUNK_ROWS]
-        chunk_labels = labels[rows]
-        runs = np.flatnonzero(np.concatenate([[True], chunk_labels[1:] != chunk_labels[:-1]]))
-        sums[chunk_labels[runs]] += np.add.reduceat(X[rows], runs, axis=0, dtype=np.float64)
+    for start in range(0, labels.shape[0], _ASSIGN_CHUNK_ROWS):
+        chunk = labels[start:start + _ASSIGN_CHUNK_ROWS]
+        one_hot = csr_matrix((np.ones(chunk.size), chunk, np.arange(chunk.size + 1)), shape=(chunk.size, n_clusters)).T
+        sums += one_hot @ X[start:start + chunk.size].astype(np.float64)
     return sums, counts
 
 
@@ -273,7 +285,7 @@ class RecoveryClusters:
         self._set_centers(self._means(self.cluster_centers_, self._sums, self._counts))
         # E-step for the new tuples and a round-robin sweep of older ones (all of them while few).
         rows = np.concatenate([self._sweep_rows(n_old), np.arange(n_old, n_tuples)])
-        pool = X[rows]
+        pool = _rows_of(X, rows)
         fresh, sq_distances = self._assign(pool)
         if n_clusters > self.n_clusters_:  # the rule asks for more: draw them among these rows, k-means++ style
             fresh = self._add_centers(pool, fresh, sq_distances, n_clusters)
@@ -281,8 +293,9 @@ class RecoveryClusters:
         changed = fresh != labels[rows]
         moved, before, after = rows[changed], labels[rows[changed]], fresh[changed]
         known = before >= 0  # new tuples have no cluster to leave
-        removed, removed_counts = member_sums(X[moved[known]], before[known], self.n_clusters_)
-        added, added_counts = member_sums(X[moved], after, self.n_clusters_)
+        moved_rows = pool[changed]
+        removed, removed_counts = member_sums(moved_rows[known], before[known], self.n_clusters_)
+        added, added_counts = member_sums(moved_rows, after, self.n_clusters_)
         self._sums += added - removed
         self._counts += added_counts - removed_counts
         labels[moved] = after
@@ -296,7 +309,7 @@ class RecoveryClusters:
             return nearest_centers(pool, self.cluster_centers_, self._sq_norms, with_distances=True)
         self._groups = center_groups.CenterGroups(self.cluster_centers_, self._sq_norms, getattr(self, "_groups", None),
                                                   np.random.default_rng(self.random_state))  # its own draws: the fit's stay as they were
-        return self._groups.nearest(pool, with_distances=True)
+        return center_groups.nearest_in_parallel(self._groups, pool)
 
     def _add_centers(self, pool: np.ndarray, labels: np.ndarray, sq_distances: np.ndarray, n_clusters: int) -> np.ndarray:
         """Grow to ``n_clusters`` centres drawn from the (M, d) pool; returns the pool's labels among all of them."""

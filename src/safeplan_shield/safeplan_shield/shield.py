@@ -198,6 +198,18 @@ class _Stream:
         self.plan_next = 0  # the running plan's next step
 
 
+def _appended(store: np.ndarray | None, n_old: int, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Keep ``store[:n_old]``, append ``rows`` (doubling the store when full): (store, view of the filled part)."""
+    n = n_old + rows.shape[0]
+    if store is None or store.shape[0] < n or store.shape[1:] != rows.shape[1:] or store.dtype != rows.dtype:
+        grown = np.empty((max(n, 2 * (store.shape[0] if store is not None else 0)),) + rows.shape[1:], dtype=rows.dtype)
+        if n_old:
+            grown[:n_old] = store[:n_old]
+        store = grown
+    store[n_old:n] = rows
+    return store, store[:n]
+
+
 def _stream_id(stream) -> int:
     if type(stream) is int and stream >= 0:  # the per-step case, checked first
         return stream
@@ -611,9 +623,8 @@ class SafetyShield:
             relabelled = None  # the clusters' last rebuild is not this index's: build it whole
         n_old = self._n_indexed if relabelled is not None else 0
         new_buckets = self.action_space.buckets(stored.actions[n_old:])
-        new_keys = self.action_space.keys(new_buckets)
-        self._buckets = np.concatenate([self._buckets[:n_old], new_buckets]) if n_old else new_buckets
-        self._keys = np.concatenate([self._keys[:n_old], new_keys]) if n_old else new_keys
+        self._bucket_store, self._buckets = _appended(getattr(self, "_bucket_store", None), n_old, new_buckets)
+        self._key_store, self._keys = _appended(getattr(self, "_key_store", None), n_old, self.action_space.keys(new_buckets))
         if self._clusters is not None:
             labels, n_clusters = self._clusters.labels_, self._clusters.n_clusters_
             self._index: ClusterIndex = self._indexer.update(labels, n_clusters, self._keys, stored.rewards, relabelled)
