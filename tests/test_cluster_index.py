@@ -173,3 +173,23 @@ def test_pool_rows_copied_as_slices_equal_fancy_indexing(n_old, sweep, cursor, n
     count = min(sweep, n_old)
     rows = np.concatenate([(cursor + np.arange(count)) % n_old, np.arange(n_old, n_old + new)]).astype(np.int64)
     assert np.array_equal(_rows_of(X, rows), X[rows])
+
+
+def test_unstructured_data_falls_back_to_the_full_product(monkeypatch):
+    """Gaussian noise has no groups to prune: the search computes the full product instead (same
+    labels) and the clusters skip the groups for the next rebuilds, then try them again."""
+    rng = np.random.default_rng(4)
+    X = rng.normal(size=(6000, 32)).astype(np.float32)
+    centers = X[rng.choice(6000, 400, replace=False)]
+    norms = np.einsum("ij,ij->i", centers, centers)
+    groups = CenterGroups(centers, norms)
+    assert np.array_equal(groups.nearest(X), nearest_centers(X, centers, norms))
+    assert groups.compared_fraction > center_groups.FALLBACK_FRACTION
+    monkeypatch.setattr(center_groups, "MIN_CENTERS", 16)
+    monkeypatch.setattr(center_groups, "PLAIN_REBUILDS_AFTER_FALLBACK", 2)
+    clusters = RecoveryClusters("sqrt", refit_rows=64, refresh_rows=500, max_iter=5).rebuild(X[:3000])
+    used = []
+    for stop in range(3100, 3800, 100):
+        clusters.rebuild(X[:stop])
+        used.append(clusters._groups is not None)
+    assert used[:4] == [True, False, False, True]

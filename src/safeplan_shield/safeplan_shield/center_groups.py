@@ -27,6 +27,8 @@ import numpy as np
 from . import clustering  # kmeans_plusplus, at call time (clustering imports this module)
 
 MIN_CENTERS = 256  # below this, the full (rows, k) product is as cheap as the bookkeeping
+FALLBACK_FRACTION = 0.4  # computing more of the (rows, k) distances than this costs more than the full product
+PLAIN_REBUILDS_AFTER_FALLBACK = 15  # RecoveryClusters then skips the groups for this many rebuilds
 PARALLEL_MIN_ROWS = 8192  # each of two threads gets at least this many rows, or one thread does all
 CENTERS_PER_GROUP = 16  # Yinyang k-means uses k/10 groups; fewer, larger groups make fewer, larger products
 _GROUP_LLOYD_STEPS = 10  # from a fresh k-means++ seeding of the groups
@@ -70,6 +72,8 @@ class CenterGroups:
         order = np.argsort(group_of, kind="stable")  # ascending centre ids within each group
         bounds = np.searchsorted(group_of[order], np.arange(n_groups + 1))
         self.members = [order[bounds[m]:bounds[m + 1]] for m in range(n_groups)]
+        self._sizes = np.diff(bounds)
+        self.compared_fraction = None  # of the (rows, k) distances, how many the last ``nearest`` computed
         self._scaled = [(centers[ids] * np.float32(-2.0)).T.copy() for ids in self.members]
         self._max_center_sq = float(center_sq_norms.max()) if k else 0.0
 
@@ -129,6 +133,10 @@ class CenterGroups:
         open_groups = to_group <= reach
         open_groups[np.arange(m), first] = False  # searched already
         open_groups = np.ascontiguousarray(open_groups.T)  # (G, M): each group's rows in one run
+        compared = m * len(self.centroids) + int(np.diff(bounds) @ self._sizes) + int(open_groups.sum(axis=1) @ self._sizes)
+        self.compared_fraction = compared / max(1, m * self.centers.shape[0])
+        if self.compared_fraction > FALLBACK_FRACTION:  # the bounds prune too little here: the full product is cheaper
+            return clustering.nearest_centers(X, self.centers, self.center_sq_norms, with_distances)
         for group in np.flatnonzero(open_groups.any(axis=1)):
             self._search(X, group, best_val, best_id, np.flatnonzero(open_groups[group]))
         if not with_distances:

@@ -304,12 +304,16 @@ class RecoveryClusters:
 
     def _assign(self, pool: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nearest centre and squared distance of each (M, d) pool row; group-pruned when k is large."""
-        if self.n_clusters_ < center_groups.MIN_CENTERS:
-            self._groups = None
+        skip = getattr(self, "_plain_rebuilds", 0)
+        if self.n_clusters_ < center_groups.MIN_CENTERS or skip > 0:
+            self._groups, self._plain_rebuilds = None, max(0, skip - 1)
             return nearest_centers(pool, self.cluster_centers_, self._sq_norms, with_distances=True)
         self._groups = center_groups.CenterGroups(self.cluster_centers_, self._sq_norms, getattr(self, "_groups", None),
                                                   np.random.default_rng(self.random_state))  # its own draws: the fit's stay as they were
-        return center_groups.nearest_in_parallel(self._groups, pool)
+        assigned = center_groups.nearest_in_parallel(self._groups, pool)
+        if self._groups.compared_fraction > center_groups.FALLBACK_FRACTION:  # data without group structure:
+            self._plain_rebuilds = center_groups.PLAIN_REBUILDS_AFTER_FALLBACK  # try the groups again later
+        return assigned
 
     def _add_centers(self, pool: np.ndarray, labels: np.ndarray, sq_distances: np.ndarray, n_clusters: int) -> np.ndarray:
         """Grow to ``n_clusters`` centres drawn from the (M, d) pool; returns the pool's labels among all of them."""
