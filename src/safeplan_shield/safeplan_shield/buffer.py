@@ -51,18 +51,25 @@ def finite_feature(value, feature_dim: int, bounds: tuple[float, float] | None =
     array = np.asarray(value, dtype=np.float32)
     if array.shape != (feature_dim,):
         raise ValueError(f"feature must have shape ({feature_dim},), got {array.shape}")
-    if not np.isfinite(array).all():
+    smallest, largest = array.min(), array.max()  # NaN propagates into both: two reductions check everything
+    if not (np.isfinite(smallest) and np.isfinite(largest)):
         raise ValueError(f"feature must be finite, got NaN or Inf in shape ({feature_dim},)")
-    if bounds is not None and not features_in_bounds(array[None, :], bounds)[0]:
-        raise ValueError(f"feature must lie in [{bounds[0]:g}, {bounds[1]:g}], got values in "
-                         f"[{float(array.min()):.6g}, {float(array.max()):.6g}]")
+    if bounds is not None:
+        low, high, slack = _bounds_with_slack(bounds)
+        if smallest < low - slack or largest > high + slack:
+            raise ValueError(f"feature must lie in [{bounds[0]:g}, {bounds[1]:g}], got values in "
+                             f"[{float(smallest):.6g}, {float(largest):.6g}]")
     return array
+
+
+def _bounds_with_slack(bounds: tuple[float, float]) -> tuple[np.float32, np.float32, np.float32]:
+    low, high = np.float32(bounds[0]), np.float32(bounds[1])
+    return low, high, np.float32(1e-6) * max(np.float32(1.0), high - low)
 
 
 def features_in_bounds(features: np.ndarray, bounds: tuple[float, float]) -> np.ndarray:
     """(n, d) features -> (n,) bool: every entry within [low, high], allowing float32 rounding."""
-    low, high = np.float32(bounds[0]), np.float32(bounds[1])
-    slack = np.float32(1e-6) * max(np.float32(1.0), high - low)
+    low, high, slack = _bounds_with_slack(bounds)
     return np.all((features >= low - slack) & (features <= high + slack), axis=1)
 
 

@@ -200,7 +200,8 @@ class RecoveryClusters:
         Empty clusters (duplicate centres of a fit on few distinct points, or clusters
         emptied by a re-assignment) are never returned.
         """
-        distances = self._live_sq_norms - 2.0 * (self._live_centers @ feature)
+        distances = self._live_scaled @ feature  # -2 c.x: the -2 folded into the cached centres (same bits)
+        distances += self._live_sq_norms
         return int(self._live_ids[distances.argmin()])
 
     def inertia(self, X: np.ndarray) -> float:
@@ -218,6 +219,7 @@ class RecoveryClusters:
         self._live_ids = np.flatnonzero(self._counts > 0)
         self._live_centers = np.ascontiguousarray(self.cluster_centers_[self._live_ids])
         self._live_sq_norms = self._sq_norms[self._live_ids]
+        self._live_scaled = self._live_centers * np.asarray(-2.0, dtype=self._live_centers.dtype)
 
     def _full_fit(self, X: np.ndarray, n_clusters: int) -> None:
         """Lloyd from the grown previous centres (k not shrinking) and from a fresh k-means++ seeding."""
