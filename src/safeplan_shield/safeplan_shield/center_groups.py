@@ -160,6 +160,7 @@ def nearest_in_parallel(groups: CenterGroups, X: np.ndarray) -> tuple[np.ndarray
     if pool is None:
         return groups.nearest(X, with_distances=True)
     half = X.shape[0] // 2
-    first, second = pool.submit(groups.nearest, X[:half], True), pool.submit(groups.nearest, X[half:], True)
-    (labels_a, distances_a), (labels_b, distances_b) = first.result(), second.result()
+    with clustering._blas().limit(limits=1, user_api="blas"):  # two threads, not two BLAS pools each
+        first, second = pool.submit(groups.nearest, X[:half], True), pool.submit(groups.nearest, X[half:], True)
+        (labels_a, distances_a), (labels_b, distances_b) = first.result(), second.result()
     return np.concatenate([labels_a, labels_b]), np.concatenate([distances_a, distances_b])
