@@ -51,6 +51,8 @@ class DiscreteActions:
 
     def validate(self, action, field: str = "action") -> np.ndarray:
         """Return the action as a float64 array of shape (1,), or raise ValueError."""
+        if type(action) is int and 0 <= action < self.n:  # the per-step case, without a NumPy round trip
+            return np.array([float(action)])
         array = np.asarray(action)
         if array.shape not in ((), (1,)):
             raise ValueError(f"{field} must be a scalar in {self.describe()}, got shape {array.shape}")

@@ -6,6 +6,8 @@ the filled prefix without copying.
 """
 from __future__ import annotations
 
+import math
+from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
@@ -33,6 +35,8 @@ def is_recovery(cost: float, next_cost: float, threshold: float) -> bool:
 
 def finite_scalar(value, field: str) -> float:
     """Return ``value`` as a float, or raise ValueError naming the field and the shape."""
+    if type(value) is float and math.isfinite(value):  # the per-step case, without a NumPy round trip
+        return value
     array = np.asarray(value, dtype=np.float64)
     if array.shape not in ((), (1,)):
         raise ValueError(f"{field} must be a scalar, got shape {array.shape}")
@@ -51,15 +55,22 @@ def finite_feature(value, feature_dim: int, bounds: tuple[float, float] | None =
     array = np.asarray(value, dtype=np.float32)
     if array.shape != (feature_dim,):
         raise ValueError(f"feature must have shape ({feature_dim},), got {array.shape}")
-    smallest, largest = array.min(), array.max()  # NaN propagates into both: two reductions check everything
-    if not (np.isfinite(smallest) and np.isfinite(largest)):
+    smallest, largest = float(array.min()), float(array.max())  # NaN propagates into both: two reductions check all
+    if not (math.isfinite(smallest) and math.isfinite(largest)):
         raise ValueError(f"feature must be finite, got NaN or Inf in shape ({feature_dim},)")
     if bounds is not None:
-        low, high, slack = _bounds_with_slack(bounds)
-        if smallest < low - slack or largest > high + slack:
+        low, high = _widened(tuple(bounds))
+        if smallest < low or largest > high:
             raise ValueError(f"feature must lie in [{bounds[0]:g}, {bounds[1]:g}], got values in "
                              f"[{float(smallest):.6g}, {float(largest):.6g}]")
     return array
+
+
+@lru_cache(maxsize=64)
+def _widened(bounds: tuple[float, float]) -> tuple[float, float]:
+    """(low - slack, high + slack) as features_in_bounds computes them in float32, as Python floats."""
+    low, high, slack = _bounds_with_slack(bounds)
+    return float(low - slack), float(high + slack)
 
 
 def _bounds_with_slack(bounds: tuple[float, float]) -> tuple[np.float32, np.float32, np.float32]:
