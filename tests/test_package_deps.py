@@ -22,6 +22,7 @@ MODULE_KEYS = {
     "numpy": "python3-numpy",
     "sklearn": "python3-sklearn",
     "threadpoolctl": "python3-sklearn",  # scikit-learn's own dependency; no rosdep key of its own
+    "scipy": "python3-scipy",
     "yaml": "python3-yaml",
     "PIL": "python3-pil",
     "imageio": "python3-imageio",

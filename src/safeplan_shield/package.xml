@@ -16,6 +16,7 @@
   <exec_depend>python3-numpy</exec_depend>
   <!-- scikit-learn (benchmark.py); it also brings threadpoolctl (clustering.py), which has no rosdep key -->
   <exec_depend>python3-sklearn</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>  <!-- clustering.py: sparse one-hot member sums -->
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
   <export>
