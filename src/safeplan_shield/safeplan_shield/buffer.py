@@ -62,7 +62,7 @@ def finite_feature(value, feature_dim: int, bounds: tuple[float, float] | None =
         low, high = _widened(tuple(bounds))
         if smallest < low or largest > high:
             raise ValueError(f"feature must lie in [{bounds[0]:g}, {bounds[1]:g}], got values in "
-                             f"[{float(smallest):.6g}, {float(largest):.6g}]")
+                             f"[{smallest:.6g}, {largest:.6g}]")
     return array
 
 

@@ -67,8 +67,7 @@ class CenterGroups:
         spread = points - self.centroids.astype(np.float64)[group_of]
         radius = np.zeros(n_groups)
         np.maximum.at(radius, group_of, np.sqrt(_sq_norms(spread)))
-        self.radius = radius
-        self._radius32 = (radius * (1.0 + 1e-5)).astype(np.float32)
+        self._radius32 = (radius * (1.0 + 1e-5)).astype(np.float32)  # widened for its float32 rounding
         order = np.argsort(group_of, kind="stable")  # ascending centre ids within each group
         bounds = np.searchsorted(group_of[order], np.arange(n_groups + 1))
         self.members = [order[bounds[m]:bounds[m + 1]] for m in range(n_groups)]

@@ -436,11 +436,11 @@ class SafetyShield:
             # Rounding bound of float32 ||f||^2 - 2 f.x for two rows: slack * (2 max ||f||^2 + ||x||^2).
             self._slack = 2.0 * (self.feature_dim + 2) * float(np.finfo(np.float32).eps)
             self._margin = self._slack * 2.0 * float(self._feature_sq_norms.max())
+            relabelled = None
         else:
             self._clusters.rebuild(stored.features)
-            self._index_tuples(stored, self._clusters.relabelled_)
-            return
-        self._index_tuples(stored)
+            relabelled = self._clusters.relabelled_
+        self._index_tuples(stored, relabelled)
 
     def _rebuild_plans(self) -> None:
         plans = self.plans.view()
@@ -636,8 +636,8 @@ class SafetyShield:
         """(k, n) member counts per cluster and discrete action; ``_presence`` = counts > 0 (a_t in A)."""
         n_actions = self.action_space.n
         if relabelled is None:
-            self._action_counts = np.zeros((n_clusters, n_actions), dtype=np.int64)
-            np.add.at(self._action_counts.reshape(-1), labels * n_actions + self._buckets[:, 0], 1)
+            cells = np.bincount(labels * n_actions + self._buckets[:, 0], minlength=n_clusters * n_actions)
+            self._action_counts = cells.astype(np.int64).reshape(n_clusters, n_actions)
         else:
             rows, before, after = relabelled
             grown = n_clusters - self._action_counts.shape[0]
