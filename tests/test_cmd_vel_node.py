@@ -86,9 +86,13 @@ class Harness:
 
     def send_twist(self, linear_x, angular_z=0.0):
         """Publish one Twist and return the Twist the node published for it, as [lx, ly, lz, ax, ay, az]."""
+        return self.send_twist6([linear_x, 0.0, 0.0, 0.0, 0.0, angular_z])
+
+    def send_twist6(self, values):
+        """``send_twist`` with all six fields [lx, ly, lz, ax, ay, az]."""
         count = len(self.out)
         msg = Twist()
-        msg.linear.x, msg.angular.z = float(linear_x), float(angular_z)
+        (msg.linear.x, msg.linear.y, msg.linear.z, msg.angular.x, msg.angular.y, msg.angular.z) = map(float, values)
         self.twist_pub.publish(msg)
         self.spin_until(lambda: len(self.out) > count)
         return self.out[-1]
@@ -175,7 +179,10 @@ def test_grid_mapping_builds_a_box_of_the_limits(ros_context):
 
 
 @pytest.mark.parametrize("argument, message", [("state_timeout:=-1.0", "state_timeout"),
-                                               ("buffer_path:=/nonexistent/buffer.npz", "buffer_path")])
+                                               ("buffer_path:=/nonexistent/buffer.npz", "buffer_path"),
+                                               ("max_linear:=0.0", "max_linear must be a finite number of m/s > 0"),
+                                               ("max_angular:=.inf", "max_angular must be a finite number of rad/s > 0"),
+                                               ("max_linear:=-1.0", "max_linear")])
 def test_a_bad_start_up_value_is_one_line_and_exit_2(capsys, argument, message):
     assert main(["cmd_vel_shield", "--ros-args", "-p", "feature_dim:=2", "-p", argument]) == 2
     err = capsys.readouterr().err.strip()
@@ -196,3 +203,50 @@ def test_the_node_takes_its_state_from_its_copy_of_the_step_batch(ros_context, b
         assert harness.node.filter.state.step == 0
     finally:
         harness.close()
+
+
+def _values(status):
+    return {kv.key: kv.value for kv in status.values}
+
+
+def test_a_huge_twist_comes_out_at_the_caps_and_a_lowered_cap_applies_live(ros_context, backward_buffer):
+    harness = Harness(ros_context, make_node(ros_context, buffer_path=backward_buffer, state_timeout=60.0))
+    try:
+        assert (harness.node.filter.max_linear, harness.node.filter.max_angular) == (1.0, 3.0)  # the defaults
+        harness.send_state(0, cost=0.1)
+        assert harness.send_twist6([1e300] * 6) == [1.0, 1.0, 1.0, 3.0, 3.0, 3.0]  # safe: passed through, clamped
+        assert harness.send_twist6([-1e300] * 6) == [-1.0, -1.0, -1.0, -3.0, -3.0, -3.0]
+        assert harness.send_twist6([0.25, -0.5, 0.125, 1.5, -2.0, 2.75]) == [0.25, -0.5, 0.125, 1.5, -2.0, 2.75]
+        harness.send_state(1, cost=0.9)
+        assert harness.send_twist6([-1e300] * 6) == [-1.0, -1.0, -1.0, -3.0, -3.0, -3.0]  # backward, in A: kept, clamped
+        assert harness.node.set_parameters([Parameter("max_linear", value=0.5)])[0].successful  # an operator slows it
+        assert harness.node.filter.max_linear == 0.5
+        assert harness.send_twist(1e300) == [-0.5, 0, 0, 0, 0, 0]  # forward replaced by backward, slowed to the cap
+        assert harness.node.filter.clamped == 4
+        harness.spin_until(lambda: harness.diagnostics and _values(harness.diagnostics[-1])["clamped"] == "4")
+        assert list(_values(harness.diagnostics[-1]))[:7] == ["state_age_s", "stale", "safe", "shielded", "refused",
+                                                                "clamped", "not_in_danger"]
+    finally:
+        harness.close()
+
+
+def test_the_caps_have_descriptors_and_a_bad_cap_is_refused_live(ros_context):
+    node = make_node(ros_context, twist_mapping="grid", max_angular=2.0)
+    try:
+        for name, unit in (("max_linear", "m/s"), ("max_angular", "rad/s")):
+            descriptor = node.describe_parameter(name)
+            assert unit in descriptor.description and not descriptor.read_only and "refused" in descriptor.additional_constraints
+            assert descriptor.floating_point_range[0].from_value == 0.0
+        assert node.filter.max_angular == 2.0  # below the grid's 3 rad/s: accepted (with a warning)
+        for name, value, reason in (("max_linear", 0.0, "max_linear must be a finite number of m/s > 0"),
+                                    ("max_linear", float("nan"), "out of range"), ("max_linear", float("inf"), "max_linear must be"),
+                                    ("max_linear", -1.0, "out of range"), ("max_angular", 0.0, "max_angular must be"),
+                                    ("max_linear", 1, "Wrong parameter type")):
+            result = node.set_parameters([Parameter(name, value=value)])[0]
+            assert not result.successful and reason in result.reason and "\n" not in result.reason, (name, value, result.reason)
+        assert (node.get_parameter("max_linear").value, node.get_parameter("max_angular").value) == (1.0, 2.0)
+        assert (node.filter.max_linear, node.filter.max_angular) == (1.0, 2.0)
+        assert node.set_parameters([Parameter("max_linear", value=0.25), Parameter("max_angular", value=0.5)])[0].successful
+        assert (node.filter.max_linear, node.filter.max_angular) == (0.25, 0.5)
+    finally:
+        node.destroy_node()

@@ -5,7 +5,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from safeplan_shield import DiscreteActions, GridActions, Reason, SafetyShield, ShieldConfig
-from safeplan_shield.twist_filter import NAV_MOVE_NAMES, NAV_MOVES, REFUSAL_CAUSES, GridMapping, TableMapping, TwistFilter
+from safeplan_shield.twist_filter import (DEFAULT_MAX_ANGULAR, DEFAULT_MAX_LINEAR, NAV_MOVE_NAMES, NAV_MOVES, REFUSAL_CAUSES,
+                                         GridMapping, TableMapping, TwistFilter, check_limits, limits_note, mapping_reach)
 from safeplan_interfaces.msg import Step, StepBatch
 from safeplan_shield.messages import StepRecord, step_message
 
@@ -21,14 +22,29 @@ def state(episode=0, step=0, cost=0.0, reward=0.0, terminated=False, feature=FEA
     return step_message(StepRecord(episode, step, reward, cost, terminated, False, np.asarray(feature, float), np.zeros(3)))
 
 
-def table_filter(recoveries=(), timeout=0.5):
-    """A table-mapped filter (navigation moves at 1 m/s, 3 rad/s); ``recoveries``: (feature, action, reward) in D."""
+def table_filter(recoveries=(), timeout=0.5, **limits):
+    """A table-mapped filter (navigation moves at 1 m/s, 3 rad/s); ``recoveries``: (feature, action, reward) in D;
+    ``limits``: max_linear, max_angular (default 1.0, 3.0)."""
     mapping = TableMapping.navigation(1.0, 3.0)
     shield = SafetyShield(2, mapping.action_space, ShieldConfig(cluster_rule="brute_force"))
     for feature, action, reward in recoveries:
         shield.buffer.add(feature, action, reward)
     shield.end_episode()
-    return TwistFilter(shield, mapping, timeout)
+    return TwistFilter(shield, mapping, timeout, **limits)
+
+
+def grid_filter(recoveries=(), **limits):
+    """A grid-mapped filter (box +-1 m/s x +-3 rad/s, 10 bins) with ``recoveries`` in D."""
+    mapping = GridMapping((-1.0, -3.0), (1.0, 3.0), bins=10)
+    shield = SafetyShield(2, mapping.action_space, ShieldConfig(cluster_rule="brute_force"))
+    for feature, action, reward in recoveries:
+        shield.buffer.add(feature, action, reward)
+    shield.end_episode()
+    return TwistFilter(shield, mapping, **limits)
+
+
+def bits(values):
+    return np.asarray(values, dtype=np.float64).tobytes()
 
 
 def test_the_table_is_the_navigation_tasks_moves_in_their_action_order():
@@ -195,8 +211,148 @@ def test_the_published_twist_is_always_finite(values, cost, now):
     f.on_state(state(cost=cost), now=0.0)
     answer = f.on_twist(values, now=now)
     assert answer.twist.shape == (6,) and np.isfinite(answer.twist).all()
-    allowed = ([0.0] * 6,) if answer.status in ("refused", "stale") else (values, twist(-1.0).tolist())
+    clamped = np.clip(values, [-1.0] * 3 + [-3.0] * 3, [1.0] * 3 + [3.0] * 3).tolist()
+    allowed = ([0.0] * 6,) if answer.status in ("refused", "stale") else (clamped, twist(-1.0).tolist())
     assert answer.twist.tolist() in allowed
+
+
+# -- output limits (issue 20): max_linear / max_angular ------------------------------------------
+HUGE = 1e300
+CAPS = [DEFAULT_MAX_LINEAR] * 3 + [DEFAULT_MAX_ANGULAR] * 3  # [1, 1, 1, 3, 3, 3]
+
+
+def test_the_default_caps_are_the_default_mappings_reach():
+    assert (DEFAULT_MAX_LINEAR, DEFAULT_MAX_ANGULAR) == (1.0, 3.0)
+    assert mapping_reach(TableMapping.navigation()) == (1.0, 3.0) == mapping_reach(GridMapping())
+    assert mapping_reach(TableMapping.navigation(0.26, 1.82)) == (0.26, 1.82)
+    assert mapping_reach(GridMapping((-0.5, -4.0), (2.0, 1.0))) == (2.0, 4.0)
+    assert limits_note(TableMapping.navigation(), 1.0, 3.0) is None  # defaults: nothing the mapping commands is cut
+    assert limits_note(TableMapping.navigation(), 5.0, 9.0) is None
+    assert limits_note(GridMapping(), 0.5, 3.0) == "max_linear 0.5 is below the mapping's 1 m/s: those commands go out clamped"
+    assert limits_note(TableMapping.navigation(), 0.5, 2.0) == ("max_linear 0.5 is below the mapping's 1 m/s; max_angular 2 "
+                                                                "is below the mapping's 3 rad/s: those commands go out clamped")
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_a_huge_twist_in_a_safe_state_goes_out_exactly_at_the_caps(sign):
+    f = table_filter()
+    f.on_state(state(cost=0.1), now=0.0)
+    answer = f.on_twist([sign * HUGE] * 6, now=0.0)
+    assert answer.status == "safe" and answer.clamped and answer.twist.tolist() == [sign * c for c in CAPS]
+    assert answer.proposed.tolist() == [FORWARD if sign > 0 else BACKWARD]  # judged clamped: (1, 3) ties forward/left
+    assert f.clamped == 1 and f.counts["safe"] == 1
+
+
+@pytest.mark.parametrize("sign, move", [(1.0, FORWARD), (-1.0, BACKWARD)])
+def test_a_huge_kept_proposal_goes_out_exactly_at_the_caps(sign, move):
+    f = table_filter(recoveries=[(FEATURE, FORWARD, 1.0), (FEATURE, BACKWARD, 1.0)])
+    f.on_state(state(cost=0.9), now=0.0)
+    answer = f.on_twist([sign * HUGE] * 6, now=0.0)
+    assert answer.status == "shielded" and answer.decision.reason is Reason.PROPOSED_KEPT
+    assert answer.twist.tolist() == [sign * c for c in CAPS] and answer.executed.tolist() == [move]
+    assert answer.clamped and f.clamped == 1
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_a_huge_twist_in_the_grid_mapping_is_judged_clamped_and_goes_out_at_the_caps(sign):
+    f = grid_filter(recoveries=[(FEATURE, [sign * 0.45, sign * 1.9], 1.0)], max_linear=0.5, max_angular=2.0)
+    f.on_state(state(cost=0.9), now=0.0)
+    kept = f.on_twist([sign * HUGE] * 6, now=0.0)  # clamped to (0.5, 2.0): the stored move's bucket (not the edge's)
+    assert kept.decision.reason is Reason.PROPOSED_KEPT and kept.proposed.tolist() == [sign * 0.5, sign * 2.0]
+    assert kept.twist.tolist() == [sign * 0.5] * 3 + [sign * 2.0] * 3 and kept.clamped
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_a_stale_zero_stays_zero_and_a_refused_huge_twist_is_zero(sign):
+    f = table_filter(max_linear=0.25, max_angular=0.5)
+    stale = f.on_twist([sign * HUGE] * 6, now=0.0)
+    assert stale.stale and bits(stale.twist) == bits([0.0] * 6) and not stale.clamped
+    refused = f.on_twist([sign * HUGE] * 5 + [sign * np.inf], now=0.0)
+    assert refused.refused == "twist_non_finite" and bits(refused.twist) == bits([0.0] * 6)
+    assert f.clamped == 0
+
+
+def test_a_replacement_beyond_a_lowered_cap_goes_out_clamped_as_the_shields_move():
+    f = table_filter(recoveries=[(FEATURE, BACKWARD, 1.0)], max_linear=0.4, max_angular=3.0)
+    f.on_state(state(cost=0.9), now=0.0)
+    answer = f.on_twist(twist(0.3, 2.9), now=0.0)  # in the limits; nearest move: left, not in A
+    assert answer.decision.reason is Reason.REPLACED and answer.twist.tolist() == twist(-0.4).tolist()
+    assert answer.executed.tolist() == [BACKWARD] and answer.clamped and f.clamped == 1  # the backward move, slowed
+    f.on_state(state(step=1, cost=0.1, reward=0.5), now=0.1)
+    assert [a.tolist() for _, a, _ in f.last_stored] == [[BACKWARD]]  # a_t is the shield's move
+
+
+@pytest.mark.parametrize("values", [
+    [0.5, -0.0, 5e-324, -0.999999, 0.0, 2.999999],
+    [1.0, -1.0, 1.0, -3.0, 3.0, -3.0],  # exactly at the caps: in the limits
+    [np.nextafter(1.0, 0.0), 0.1, -0.2, 0.3, -np.nextafter(3.0, 0.0), 1.1]])
+@pytest.mark.parametrize("cost", [0.1, 0.9])
+def test_a_twist_within_the_limits_goes_out_bit_identical(values, cost):
+    f = table_filter(recoveries=[(FEATURE, move, 1.0) for move in range(5)])  # every move in A: kept in danger
+    f.on_state(state(cost=cost), now=0.0)
+    answer = f.on_twist(values, now=0.0)
+    assert answer.status == ("safe" if cost < 0.5 else "shielded") and answer.decision.intervened is False
+    assert bits(answer.twist) == bits(values) and not answer.clamped and f.clamped == 0
+
+
+def test_lowered_caps_apply_from_the_next_twist_and_a_refused_set_changes_nothing():
+    f = table_filter()
+    f.on_state(state(cost=0.1), now=0.0)
+    assert f.on_twist(twist(0.8, -2.0), now=0.0).twist.tolist() == twist(0.8, -2.0).tolist()
+    f.set_limits(0.5, 1.5)
+    assert f.on_twist(twist(0.8, -2.0), now=0.0).twist.tolist() == twist(0.5, -1.5).tolist()
+    with pytest.raises(ValueError, match="max_angular"):
+        f.set_limits(0.2, 0.0)
+    assert (f.max_linear, f.max_angular) == (0.5, 1.5)
+    assert f.on_twist([HUGE] * 6, now=0.0).twist.tolist() == [0.5] * 3 + [1.5] * 3 and f.clamped == 2
+
+
+BAD_LIMITS = [0.0, -0.0, -1.0, -1e-300, float("nan"), float("inf"), float("-inf"), True, "1.0", None]
+
+
+@pytest.mark.parametrize("value", BAD_LIMITS)
+@pytest.mark.parametrize("name", ["max_linear", "max_angular"])
+def test_a_bad_limit_is_refused_in_one_line(name, value):
+    limits = {"max_linear": 1.0, "max_angular": 3.0, name: value}
+    for attempt in (lambda: check_limits(**limits), lambda: table_filter(**limits)):
+        with pytest.raises(ValueError, match=f"^{name} must be a finite number of ") as error:
+            attempt()
+        assert "\n" not in str(error.value)
+    assert check_limits(2, np.float32(0.5)) == (2.0, 0.5)
+
+
+huge_or_finite = st.one_of(finite, st.sampled_from([HUGE, -HUGE, 1e308, -1e308, 5e-324, -0.0]))
+
+
+@settings(max_examples=300, deadline=None)
+@given(values=st.lists(huge_or_finite, min_size=6, max_size=6), cost=st.floats(0.0, 1.0),
+       max_linear=st.floats(1e-3, 1e3), max_angular=st.floats(1e-3, 1e3), kind=st.sampled_from(["table", "grid"]),
+       now=st.sampled_from([0.0, 0.4, 0.6]))
+def test_every_output_is_within_the_limits_and_is_the_clamped_input_unless_replaced(values, cost, max_linear, max_angular,
+                                                                                   kind, now):
+    if kind == "table":
+        f = table_filter(recoveries=[(FEATURE, BACKWARD, 1.0)], max_linear=max_linear, max_angular=max_angular)
+    else:
+        f = grid_filter(recoveries=[(FEATURE, [-0.5, 1.5], 1.0)], max_linear=max_linear, max_angular=max_angular)
+    f.on_state(state(cost=cost), now=0.0)
+    answer = f.on_twist(values, now=now)
+    cap = np.array([max_linear] * 3 + [max_angular] * 3)
+    assert (np.abs(answer.twist) <= cap).all()
+    clamped = np.clip(values, -cap, cap)
+    if answer.stale:
+        assert bits(answer.twist) == bits([0.0] * 6)
+    elif not answer.decision.intervened:
+        assert bits(answer.twist) == bits(clamped)
+        assert answer.proposed.tolist() == f.mapping.action_of(clamped[0], clamped[5]).tolist()
+    else:
+        expected = np.zeros(6)
+        expected[[0, 5]] = f.mapping.twist_of(answer.decision.action)
+        assert bits(answer.twist) == bits(np.clip(expected, -cap, cap))
+        assert answer.executed.tolist() == np.atleast_1d(answer.decision.action).tolist()  # the shield's action
+    replacement_cut = answer.decision is not None and answer.decision.intervened and bool(
+        (np.abs(f.mapping.twist_of(answer.decision.action)) > cap[[0, 5]]).any())
+    assert answer.clamped == (not answer.stale and (bool((np.abs(values) > cap).any()) or replacement_cut))
+    assert f.clamped == answer.clamped
 
 
 def test_the_state_is_taken_from_its_copy_of_a_step_batch():

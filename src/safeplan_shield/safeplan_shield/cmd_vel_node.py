@@ -3,7 +3,9 @@
 Subscribes geometry_msgs/Twist on ``cmd_vel_in`` and the state on ``step`` (StepBatch; entry
 ``copy``, parameter, default 0, is this robot's); publishes the filtered Twist on
 ``cmd_vel_out``, the shield's decision on ``intervention`` (InterventionBatch with one
-entry, as shield_node) and its health on ``/diagnostics``.
+entry, as shield_node) and its health on ``/diagnostics``. Every published Twist is capped
+component-wise by ``max_linear`` / ``max_angular`` (changeable at run time; a cap below the
+mapping's own moves is accepted with a warning, and those moves go out clamped).
 Put it between teleop or a Nav2 controller and the base with
 ``--ros-args -r cmd_vel_in:=/cmd_vel_teleop -r cmd_vel_out:=/cmd_vel``.
 """
@@ -25,7 +27,8 @@ from .messages import QUEUE_DEPTH, InterventionRecord, intervention_batch_messag
 from .node_main import run_node
 from .node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
 from .shield import ACTION_MATCHES, CONFIG_LIMITS, SafetyShield, ShieldConfig
-from .twist_filter import GridMapping, TableMapping, TwistFilter, check_timeout
+from .twist_filter import (DEFAULT_MAX_ANGULAR, DEFAULT_MAX_LINEAR, GridMapping, TableMapping, TwistFilter,
+                           check_limits, check_timeout, limits_note)
 
 CMD_VEL_DEPTH = 10  # the usual cmd_vel QoS (teleop_twist_keyboard, Nav2): reliable, volatile, keep last 10
 DIAGNOSTIC_PERIOD = 1.0  # s between /diagnostics reports (also one at every change of level)
@@ -51,7 +54,8 @@ SHIELD_PARAMETERS = {
     "plan_horizon": ("beyond the paper: recovery plans of up to H steps (1 = the paper's one-step method)", True),
 }
 _OPEN_ENDS = {"danger_threshold": "(0, 1]: 0 is refused", "match_tolerance": "(0, 1]: 0 is refused",
-              "release_prob": "[0, 1): 1 is refused", "state_timeout": "(0, 3600]: 0 is refused"}
+              "release_prob": "[0, 1): 1 is refused", "state_timeout": "(0, 3600]: 0 is refused",
+              "max_linear": "(0, inf): 0 and inf are refused", "max_angular": "(0, inf): 0 and inf are refused"}
 NODE_PARAMETERS = {  # name: (default, description, (low, high) or None, read-only)
     "state_timeout": (0.5, "s: a state older than this is stale and every Twist becomes zero", (0.0, 3600.0), False),
     "twist_mapping": ("table", "Twist <-> action: table (navigation moves) or grid (linear.x, angular.z box)", None, True),
@@ -59,6 +63,8 @@ NODE_PARAMETERS = {  # name: (default, description, (low, high) or None, read-on
     "copy": (0, "which copy of the step batch is this robot's state", (0, None), True),
     "drive_speed": (1.0, "table: m/s of forward and backward (navigation tasks: 1.0)", (0.0, None), True),
     "turn_rate": (3.0, "table: rad/s of turn left and right (navigation tasks: 3.0)", (0.0, None), True),
+    "max_linear": (DEFAULT_MAX_LINEAR, "m/s: every published linear.x/y/z is clamped to [-this, this]", (0.0, None), False),
+    "max_angular": (DEFAULT_MAX_ANGULAR, "rad/s: every published angular.x/y/z is clamped to [-this, this]", (0.0, None), False),
     "linear_min": (-1.0, "grid: lower bound of linear.x (m/s)", None, True),
     "linear_max": (1.0, "grid: upper bound of linear.x (m/s)", None, True),
     "angular_min": (-3.0, "grid: lower bound of angular.z (rad/s)", None, True),
@@ -120,7 +126,15 @@ class CmdVelShieldNode(Node):
         else:
             raise ValueError(f"twist_mapping must be 'table' or 'grid', got {kind!r}")
         shield = SafetyShield(self._value("feature_dim"), mapping.action_space, config)
-        return TwistFilter(shield, mapping, check_timeout(self._value("state_timeout")))
+        twist_filter = TwistFilter(shield, mapping, check_timeout(self._value("state_timeout")),
+                                   self._value("max_linear"), self._value("max_angular"))
+        self._note_limits(twist_filter.mapping, twist_filter.max_linear, twist_filter.max_angular)
+        return twist_filter
+
+    def _note_limits(self, mapping, max_linear: float, max_angular: float) -> None:
+        note = limits_note(mapping, max_linear, max_angular)
+        if note is not None:  # accepted: the cap wins, as a Nav2 velocity_smoother's max_velocity does
+            self.get_logger().warning(note)
 
     def _load_buffer(self) -> None:
         path = self._value("buffer_path")
@@ -136,10 +150,14 @@ class CmdVelShieldNode(Node):
         try:
             config = shield_config_of(self, values)
             timeout = check_timeout(values.get("state_timeout", self._value("state_timeout")))
+            limits = check_limits(*(values.get(name, self._value(name)) for name in ("max_linear", "max_angular")))
         except (ValueError, TypeError) as error:
             return SetParametersResult(successful=False, reason=str(error))
         if hasattr(self, "filter"):  # read-only parameters cannot change after start, so only these can
             self.shield.config, self.filter.state_timeout = config, timeout
+            if limits != (self.filter.max_linear, self.filter.max_angular):
+                self.filter.set_limits(*limits)
+                self._note_limits(self.filter.mapping, *limits)
         return SetParametersResult(successful=True)
 
     # -- callbacks ------------------------------------------------------------------
@@ -166,7 +184,8 @@ class CmdVelShieldNode(Node):
         now = self._now()
         stale = self.filter.is_stale(now)
         age = "none" if self.filter.received_at is None else f"{now - self.filter.received_at:.3f}"
-        values = {"state_age_s": age, **self.filter.counts, **self.shield.counts, "buffer_size": len(self.shield.buffer),
+        values = {"state_age_s": age, **self.filter.counts, "clamped": self.filter.clamped, **self.shield.counts,
+                  "buffer_size": len(self.shield.buffer),
                   **{f"refused_{cause}": n for cause, n in self.filter.refused.items()}}
         self._level = DiagnosticStatus.WARN if stale else DiagnosticStatus.OK
         self._diagnostics_pub.publish(diagnostic_array(self, f"{self.get_fully_qualified_name()}: cmd_vel filter", stale,

@@ -10,11 +10,18 @@ angular.z (a planar robot's drive and turn) map into the shield's action space:
 
 ``TwistFilter`` keeps the latest state (one copy's safeplan_interfaces Step, taken out of
 the ``step`` StepBatch: b_t, c_t, r_{t-1}) and its receive time, and answers each Twist: zero when the state is stale, unchanged
-when c_t < c_hat, else what ``SafetyShield.decide`` says (Algorithm 1, lines 8-10). The
-shield only ever changes a command by replacing it: a kept proposal goes out exactly as
-it came. Recoveries are recorded when the next state arrives (lines 12-13), and a
-terminated or truncated state ends the episode (line 17). Times are float seconds,
-passed in by the caller.
+when c_t < c_hat, else what ``SafetyShield.decide`` says (Algorithm 1, lines 8-10).
+
+Every answer is capped: each linear component (x, y, z) lies in [-max_linear, max_linear]
+and each angular one in [-max_angular, max_angular]. An incoming Twist is clamped
+component-wise (sign kept) *before* it is judged, so the shield decides on what can
+actually go out: the proposal is the clamped Twist's action, and a pass-through or kept
+proposal is the clamped Twist. A replacement (the stored action's Twist) is clamped the
+same way; its ``executed`` action stays the shield's choice (a table move slowed to the cap
+is still that move). Otherwise the shield only ever changes a command by replacing it: a
+kept proposal within the limits goes out exactly as it came. Recoveries are recorded when
+the next state arrives (lines 12-13), and a terminated or truncated state ends the episode
+(line 17). Times are float seconds, passed in by the caller.
 """
 from __future__ import annotations
 
@@ -35,6 +42,9 @@ REFUSAL_CAUSES = ("twist_shape", "twist_non_finite", "batch_copy", "feature_size
                   "cost_range", "state_order", "state_out_of_bounds")
 MAX_ABS_REWARD = 1e6  # |r_{t-1}| above this is refused (state_out_of_bounds): scores of D stay finite
 _FLOAT32_MAX = float(np.finfo(np.float32).max)  # the shield keeps b_t as float32
+# Output caps by default: the navigation table's drive_speed / turn_rate and the grid's default bounds, so the
+# default mappings command their full range unclamped and only out-of-range input is cut.
+DEFAULT_MAX_LINEAR, DEFAULT_MAX_ANGULAR = 1.0, 3.0
 
 
 class TableMapping:
@@ -101,12 +111,13 @@ TwistMapping = TableMapping | GridMapping
 class Filtered(NamedTuple):
     """The answer to one Twist. ``decision`` and ``proposed`` are None when stale or refused."""
 
-    twist: np.ndarray  # (6,) the Twist to publish
+    twist: np.ndarray  # (6,) the Twist to publish, within the limits
     status: str  # "stale", "refused", "safe" (c_t < c_hat, passed through) or "shielded" (decide was asked)
     decision: ShieldDecision | None
-    proposed: np.ndarray | None  # (action_dim,) the Twist as an action
-    executed: np.ndarray  # (action_dim,) the published Twist as an action
+    proposed: np.ndarray | None  # (action_dim,) the clamped Twist as an action
+    executed: np.ndarray  # (action_dim,) the published Twist as an action (a replacement: the shield's action)
     refused: str | None = None  # the cause, one of REFUSAL_CAUSES
+    clamped: bool = False  # the Twist, or the replacement, had a component beyond the limits
 
     @property
     def stale(self) -> bool:
@@ -117,16 +128,21 @@ class TwistFilter:
     """One shield stream (stream 0) driven by Twists and states.
 
     ``refused`` counts refused inputs by cause (they never reach the shield); ``counts``
-    counts answers by status (the shield's own ``counts`` break "shielded" down by reason).
+    counts answers by status (the shield's own ``counts`` break "shielded" down by reason);
+    ``clamped`` counts answers whose Twist or replacement had to be clamped to the limits.
     ``last_stored``: the (feature, action, score) tuples the last accepted state put in D.
+    ``max_linear`` (m/s) and ``max_angular`` (rad/s) may change between Twists: ``set_limits``.
     """
 
-    def __init__(self, shield: SafetyShield, mapping: TwistMapping, state_timeout: float = 0.5):
+    def __init__(self, shield: SafetyShield, mapping: TwistMapping, state_timeout: float = 0.5,
+                 max_linear: float = DEFAULT_MAX_LINEAR, max_angular: float = DEFAULT_MAX_ANGULAR):
         if mapping.action_space != shield.action_space:
             raise ValueError(f"mapping space {mapping.action_space.describe()} differs from the shield's "
                              f"{shield.action_space.describe()}")
         self.shield, self.mapping = shield, mapping
         self.state_timeout = check_timeout(state_timeout)
+        self.set_limits(max_linear, max_angular)
+        self.clamped = 0
         self.state: StepRecord | None = None  # latest accepted state s_t
         self.received_at: float | None = None
         self.refused = dict.fromkeys(REFUSAL_CAUSES, 0)
@@ -136,6 +152,17 @@ class TwistFilter:
         self._executed: np.ndarray | None = None  # action of the last Twist published since the latest state
         self._ended = False  # the latest state was final: no transition starts from it
         self._zero = mapping.action_of(0.0, 0.0)
+
+    # -- limits ---------------------------------------------------------------------
+    def set_limits(self, max_linear, max_angular) -> None:
+        """Validate (``check_limits``) and apply both caps from the next Twist; nothing changes on a ValueError."""
+        self.max_linear, self.max_angular = check_limits(max_linear, max_angular)
+        self._cap = np.array([self.max_linear] * 3 + [self.max_angular] * 3)
+
+    def clamp(self, twist: np.ndarray) -> tuple[np.ndarray, bool]:
+        """A finite (6,) twist clamped component-wise to the limits (sign kept; in-limit values bit-identical),
+        and whether any component was beyond them."""
+        return np.clip(twist, -self._cap, self._cap), bool((np.abs(twist) > self._cap).any())
 
     # -- state ----------------------------------------------------------------------
     def is_stale(self, now: float) -> bool:
@@ -193,7 +220,9 @@ class TwistFilter:
 
     # -- twists ---------------------------------------------------------------------
     def on_twist(self, twist, now: float) -> Filtered:
-        """Answer one (6,) Twist received at ``now``; the answer's twist is always finite."""
+        """Answer one (6,) Twist received at ``now``; the answer's twist is always finite and within the limits.
+
+        The Twist is clamped first and the shield judges the clamped one (its mapping is the proposal)."""
         twist = np.asarray(twist, dtype=np.float64)
         cause = "twist_shape" if twist.shape != (6,) else "twist_non_finite" if not np.isfinite(twist).all() else None
         if cause is not None:
@@ -201,23 +230,26 @@ class TwistFilter:
             return self._answer(np.zeros(6), "refused", None, None, self._zero, cause)
         if self.is_stale(now):
             return self._answer(np.zeros(6), "stale", None, None, self._zero)
+        twist, clamped = self.clamp(twist)
         proposed = self.mapping.action_of(twist[LINEAR_X], twist[ANGULAR_Z])
         state = self.state
         if not is_dangerous(state.cost, self.shield.config.danger_threshold):
             decision = ShieldDecision(self._natural(proposed), Reason.NOT_IN_DANGER, -1, 0)
-            return self._answer(twist.copy(), "safe", decision, proposed, proposed)
+            return self._answer(twist, "safe", decision, proposed, proposed, clamped=clamped)
         decision = self.shield.decide(proposed, state.feature, state.cost)
         if not decision.intervened:
-            return self._answer(twist.copy(), "shielded", decision, proposed, proposed)
+            return self._answer(twist, "shielded", decision, proposed, proposed, clamped=clamped)
         executed = np.atleast_1d(np.asarray(decision.action, dtype=np.float64))
         out = np.zeros(6)
         out[LINEAR_X], out[ANGULAR_Z] = self.mapping.twist_of(decision.action)
-        return self._answer(out, "shielded", decision, proposed, executed)
+        out, replacement_clamped = self.clamp(out)
+        return self._answer(out, "shielded", decision, proposed, executed, clamped=clamped or replacement_clamped)
 
-    def _answer(self, twist, status, decision, proposed, executed, cause=None) -> Filtered:
+    def _answer(self, twist, status, decision, proposed, executed, cause=None, clamped=False) -> Filtered:
         self.counts[status] += 1
+        self.clamped += clamped
         self._executed = executed
-        return Filtered(twist, status, decision, proposed, executed, cause)
+        return Filtered(twist, status, decision, proposed, executed, cause, clamped)
 
     def _refuse(self, cause: str) -> str:
         self.refused[cause] += 1
@@ -232,6 +264,34 @@ class TwistFilter:
         return {"episode": self.state.episode, "step": self.state.step, "reason": decision.reason.value,
                 "cluster": decision.cluster, "candidates": decision.candidates,
                 "proposed": filtered.proposed.tolist(), "executed": filtered.executed.tolist()}
+
+
+def mapping_reach(mapping: TwistMapping) -> tuple[float, float]:
+    """The largest |linear.x| and |angular.z| the mapping itself commands: the table's largest moves, or the
+    grid box's farthest bounds (a replacement of a stored grid action can still lie outside the box)."""
+    if isinstance(mapping, TableMapping):
+        reach = np.abs(mapping.table).max(axis=0)
+    else:
+        space = mapping.action_space
+        reach = np.maximum(np.abs(np.asarray(space.low, float)), np.abs(np.asarray(space.high, float)))
+    return float(reach[0]), float(reach[1])
+
+
+def limits_note(mapping: TwistMapping, max_linear: float, max_angular: float) -> str | None:
+    """One line when a cap is below what the mapping commands (its moves go out slowed to the cap), else None.
+    Not an error: a cap is the operator's last word, as Nav2's velocity_smoother max_velocity is."""
+    linear, angular = mapping_reach(mapping)
+    below = [f"{name} {cap:g} is below the mapping's {reach:g} {unit}" for name, cap, reach, unit in
+             (("max_linear", max_linear, linear, "m/s"), ("max_angular", max_angular, angular, "rad/s")) if cap < reach]
+    return "; ".join(below) + ": those commands go out clamped" if below else None
+
+
+def check_limits(max_linear, max_angular) -> tuple[float, float]:
+    """(max_linear, max_angular) as floats, or a one-line ValueError: each a finite number > 0."""
+    for name, value, unit in (("max_linear", max_linear, "m/s"), ("max_angular", max_angular, "rad/s")):
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not (np.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a finite number of {unit} > 0, got {value!r}")
+    return float(max_linear), float(max_angular)
 
 
 def check_timeout(value) -> float:
