@@ -54,18 +54,26 @@ def test_step_order_per_copy():
     assert bucket.take(0.5) is False and bucket.take(1.0) is True and bucket.take(-5.0) is False
 
 
-def test_a_restarted_sim_resynchronises_after_three_steps_and_one_hostile_record_does_not():
+def test_refused_records_never_move_a_position_and_only_a_rebind_adopts_a_restarted_sim():
     order = StepOrder(episode_stride=2)
     order.accept([rec(0, 40, 7), rec(1, 41, 7)])
-    assert order.check([rec(0, 0, 0), rec(1, 1, 0)]) == "out_of_order_step"  # a single spoofed restart
-    assert order.check([rec(0, 40, 8), rec(1, 41, 8)]) is None  # ... moves nothing
-    order.accept([rec(0, 40, 8), rec(1, 41, 8)])
-    restarted = [[rec(0, 0, t), rec(1, 1, t)] for t in range(4)]  # the sim restarted: episodes 0 and 1 again
-    assert [order.check(batch) for batch in restarted[:2]] == ["out_of_order_step"] * 2
-    assert order.check(restarted[2]) is None and order.resyncs == 0
-    order.accept(restarted[2])
-    assert order.resyncs == 2  # both copies adopted the new position
-    assert order.check(restarted[3]) is None and order.check([rec(0, 40, 9), rec(1, 41, 9)]) == "out_of_order_step"
+    restarted = [[rec(0, 0, t), rec(1, 1, t)] for t in range(4)]  # a restart (or a second publisher): episodes 0, 1
+    assert [order.check(batch) for batch in restarted] == ["out_of_order_step"] * 4  # agreeing batches adopt nothing
+    assert order.check([rec(0, 40, 8), rec(1, 41, 8)]) is None and order.resyncs == 0
+    order.rebind()  # the stream's bound publisher changed (publisher_binding): the next records set the position
+    assert order.check(restarted[0]) is None and order.resyncs == 1
+    order.accept(restarted[0])
+    assert order.check(restarted[1]) is None and order.check([rec(0, 40, 9), rec(1, 41, 9)]) == "out_of_order_step"
+    assert order.check([rec(0, 1, 0), rec(1, 1, 0)]) == "out_of_order_step"  # the stride still holds after a rebind
+
+
+def test_without_a_stride_an_episode_id_moves_forward_by_a_bounded_step():
+    order = StepOrder(max_episode_advance=4)
+    order.accept([rec(0, 3, 9)])
+    assert order.cause(rec(0, 2**64 - 1, 0)) == "out_of_order_step"  # one forged id cannot jump past every real one
+    assert order.cause(rec(0, 8, 0)) == "out_of_order_step" and order.cause(rec(0, 7, 0)) is None
+    with pytest.raises(ValueError, match="max_episode_advance"):
+        StepOrder(max_episode_advance=0)
 
 
 def test_session_refuses_replayed_and_out_of_order_step_batches_and_never_answers_them():

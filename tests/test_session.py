@@ -51,7 +51,7 @@ def test_stale_duplicate_and_malformed_actions_are_dropped_and_counted():
     assert session.on_action(act(0, 0, 7)) is None  # outside Discrete(3)
     assert session.on_action(act(0, 0, 1)) is not None
     assert session.on_action(act(0, 0, 0)) is None  # second answer to the same step
-    assert session.dropped == drops(duplicate_action=1, malformed_action=1) and set(session.early) == {(0, 1), (1, 0)}
+    assert session.dropped == drops(duplicate_action=1, malformed_action=1) and set(session.early) == {(0, 0, 1), (0, 1, 0)}
     session.on_step(step(0, 1, cost=0.9))
     assert session.take_early_action().step == 1
     assert session.on_action(act(0, 0, 1)) is None  # an older step: stale
@@ -94,10 +94,35 @@ def test_held_actions_are_bounded_and_outdated_ones_count_as_stale():
     session.on_step(step(0, 0, cost=0.1))
     for index in range(1, 1 + session.MAX_EARLY + 3):
         session.on_action(act(0, index, 1))
-    assert len(session.early) == session.MAX_EARLY and session.dropped["stale_action"] == 3
+    assert set(session.early) == {(0, 0, 1), (0, 0, 2)}  # MAX_EARLY_AHEAD = 2 steps ahead at most
+    assert session.dropped["early_action_refused"] == session.MAX_EARLY + 1
     session.on_step(step(1, 0, cost=0.1))  # a new episode: every held action of episode 0 is outdated
     assert session.take_early_action() is None and not session.early
-    assert session.dropped["stale_action"] == 3 + session.MAX_EARLY
+    assert session.dropped["stale_action"] == 2
+
+
+def test_far_future_early_actions_are_refused_and_cannot_evict_a_real_one():
+    session = new_session()
+    session.on_step(step(0, 0, cost=0.1))
+    session.on_action(act(0, 0, 0))
+    assert session.on_action(act(0, 1, 2)) is None  # the real proposal for step 1 overtook its step: held
+    for k in range(100):  # far-future keys: a later step, a far episode, 2^64 - 1
+        session.on_action(act(0, 3 + k, 1))
+        session.on_action(act(5 + k, 0, 1))
+        session.on_action(act(2**64 - 1, k, 1))
+    assert set(session.early) == {(0, 0, 1)} and session.dropped["early_action_refused"] == 300
+    session.on_step(step(0, 1, cost=0.1))
+    assert session.take_early_action().action_row.tolist() == [2.0]  # the real one, unchanged
+
+
+def test_held_actions_are_keyed_by_copy():
+    session = ShieldSession(SafetyShield(2, DiscreteActions(3)), copies=2)
+    session.on_step(step(0, 0, cost=0.1))  # copy 0, episode 0
+    assert session.on_action(act(0, 1, 2)) is None  # copy 0's real proposal for step 1: held
+    assert session.on_action(ActionRecord(0, 1, np.array([0.0]), copy=1)) is None  # copy 1 names the same (episode, step)
+    assert session.early[(0, 0, 1)].action.tolist() == [2.0] and (1, 0, 1) in session.early
+    session.on_step(step(0, 1, cost=0.1))
+    assert session.take_early_action().action_row.tolist() == [2.0]
 
 
 def test_interleaved_copies_are_paired_per_stream():
@@ -189,7 +214,7 @@ def test_raw_inputs_are_counted_by_cause_and_reported():
     assert session.on_action_data(Action(action=[float("nan")])) is None
     assert session.on_action_data(action_message(act(0, 0, 2))).action_row.tolist() == [2.0]
     assert session.on_action_data(action_message(act(0, 0, 1))) is None  # duplicate
-    assert session.on_action_data(action_message(act(0, 5, 1))) is None  # ahead: held, not dropped
+    assert session.on_action_data(action_message(act(0, 2, 1))) is None  # ahead: held, not dropped
     assert session.on_step_data(step_message(step(0, 1, cost=0.1, reward=2.0, terminated=True)))  # recovery, episode end
     assert session.on_action_data(action_message(act(0, 0, 1))) is None  # stale
     own, other = RecoveryRecord(7, 1.0, np.zeros(2), np.array([1.0])), RecoveryRecord(8, 1.5, np.ones(2), np.array([0.0]))
@@ -212,7 +237,7 @@ def test_raw_inputs_are_counted_by_cause_and_reported():
                       **{f"dropped_{cause}": 0 for cause in DROP_CAUSES[5:]}}
     assert session.report()[:2] == (False, "ok")  # nothing new since
     session.on_step_data(step_message(step(1, 0, cost=0.1)))
-    assert session.take_early_action() is None  # the held (0, 5) belongs to an episode that is over: stale
+    assert session.take_early_action() is None  # the held (0, 2) belongs to an episode that is over: stale
     assert session.report()[:2] == (True, "1 input(s) dropped since the last report (in all: malformed_step 2, "
                                           "malformed_action 3, stale_action 2, duplicate_action 1, rejected_fleet 1)")
 
@@ -293,7 +318,7 @@ def test_a_proposal_batch_that_overtakes_its_step_batch_is_held_and_answered_on_
     session.on_action_batch(answers(first, [1, 1]))
     second = [r._replace(step=1) for r in first]
     assert session.on_action_batch(answers(second, [2, 0])) is None  # ahead of its steps: held
-    assert set(session.early) == {(0, 1), (1, 1)}
+    assert set(session.early) == {(0, 0, 1), (1, 1, 1)}  # (copy, episode, step)
     ended, answer = session.on_step_batch(step_batch(second))
     assert not ended and keys(answer) == [(0, 0, 1, [2.0]), (1, 1, 1, [0.0])] and not session.early
     assert session.dropped == drops() and session.batches_answered == 2

@@ -63,6 +63,18 @@ class DiscreteActions:
             raise ValueError(f"{field} must be in {self.describe()} (0..{self.n - 1}), got {value!r}")
         return np.array([float(value)])
 
+    def contains(self, action) -> bool:
+        """Whether ``validate`` accepts the action (every valid index is inside the space)."""
+        try:
+            self.validate(action)
+        except ValueError:
+            return False
+        return True
+
+    def clip(self, actions: np.ndarray) -> np.ndarray:
+        """Valid discrete actions are already inside the space: returned as they are."""
+        return actions
+
     def buckets(self, actions: np.ndarray) -> np.ndarray:
         """(M, 1) stored actions -> (M, 1) int64 buckets."""
         return np.asarray(actions, dtype=np.float64).reshape(-1, 1).astype(np.int64)
@@ -101,6 +113,7 @@ class GridActions:
         object.__setattr__(self, "low", tuple(low.tolist()))
         object.__setattr__(self, "high", tuple(high.tolist()))
         object.__setattr__(self, "_low", low)
+        object.__setattr__(self, "_high", high)
         object.__setattr__(self, "_span", high - low)
         object.__setattr__(self, "_scale", self.bins / (high - low))
 
@@ -117,6 +130,15 @@ class GridActions:
             return _finite_float_vector(action, self.dim, field)
         except ValueError as error:
             raise ValueError(f"{error}; expected {self.describe()}") from None
+
+    def contains(self, action) -> bool:
+        """Whether the action is a finite (dim,) vector inside the box, low <= a <= high."""
+        array = np.asarray(action, dtype=np.float64)
+        return array.shape == (self.dim,) and bool(np.all(array >= self._low) & np.all(array <= self._high))
+
+    def clip(self, actions: np.ndarray) -> np.ndarray:
+        """(..., dim) finite actions clipped into the box (what the environment executes)."""
+        return np.minimum(np.maximum(actions, self._low), self._high)
 
     def buckets(self, actions: np.ndarray) -> np.ndarray:
         """(M, dim) actions -> (M, dim) int64 bucket indices in [0, bins-1]."""

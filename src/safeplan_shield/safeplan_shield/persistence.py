@@ -124,6 +124,8 @@ def read_buffer_file(path, feature_dim: int, action_space, feature_bounds: tuple
     if n and isinstance(stored_space, type(action_space)) and hasattr(action_space, "n"):
         if not (np.all(actions == np.round(actions)) and actions.min() >= 0 and actions.max() < action_space.n):
             raise BufferFileError(f"{path}: stores actions outside {action_space.describe()}")
+    if n and not all(map(action_space.contains, actions)):
+        raise BufferFileError(f"{path}: stores actions outside {action_space.describe()}")
     dropped = 0
     if feature_bounds is not None and n:
         keep = features_in_bounds(features.astype(np.float32), feature_bounds)
@@ -166,6 +168,8 @@ def _read_plans(path: Path, meta: dict, arrays: dict, feature_dim: int, action_s
         steps = actions[used]
         if not (np.all(steps == np.round(steps)) and steps.min() >= 0 and steps.max() < action_space.n):
             raise BufferFileError(f"{path}: stores plan actions outside {action_space.describe()}")
+    if p and not all(map(action_space.contains, actions[used])):
+        raise BufferFileError(f"{path}: stores plan actions outside {action_space.describe()}")
     actions = np.where(used[:, :, None], actions, 0.0).astype(np.float64)
     dropped = 0
     if feature_bounds is not None and p:

@@ -68,7 +68,10 @@ from .step_order import StepOrder, TokenBucket
 # fleet tuple out of bounds, over its source's rate, or from a source not on the allowlist.
 DROP_CAUSES = ("malformed_step", "malformed_action", "stale_action", "duplicate_action", "rejected_fleet",
                "replayed_step", "out_of_order_step", "step_out_of_bounds", "fleet_out_of_bounds",
-               "fleet_rate_limited", "fleet_not_allowed")
+               "fleet_rate_limited", "fleet_not_allowed", "action_out_of_box", "early_action_refused")
+# How far ahead of its copy's current step a proposal may arrive and be held (it overtook its step
+# record on the way: in practice the next step). Further ahead is ``early_action_refused``.
+MAX_EARLY_AHEAD = 2
 MAX_FLEET_SOURCES = 1024  # rate-limit buckets kept; the least recently seen source is forgotten beyond this
 
 
@@ -129,7 +132,7 @@ class ShieldSession:
         self.plans_stored = 0  # plans this shield's own recoveries stored (plan_horizon > 1)
         self.last_stored_plans: list[int] = []  # ids of the plans the last on_step (or flush) stored
         self._reported_drops = 0  # sum(dropped) at the last report()
-        self.early: dict[tuple[int, int], ActionRecord] = {}  # actions that overtook their step record
+        self.early: dict[tuple[int, int, int], ActionRecord] = {}  # (copy, episode, step): overtook its step record
         self.last_stored: list[Recovery] = []  # the tuples the last on_step (or flush) put in D
         self._last_stream = 0
         self._batch: list[tuple[int, int]] | None = None  # (episode, step) per copy of the current step batch
@@ -146,9 +149,9 @@ class ShieldSession:
         if not all(np.isfinite(values)) or min(values) <= 0 or values[2] < 1:
             raise ValueError("max_abs_reward and fleet_rate_limit must be finite and > 0 and fleet_burst >= 1, got "
                              f"{max_abs_reward!r}, {fleet_rate_limit!r}, {fleet_burst!r}")
-        allowed = frozenset(int(s) for s in fleet_allowed_sources)
-        if any(s < 0 for s in allowed):
-            raise ValueError(f"fleet_allowed_sources must be ids >= 0, got {sorted(allowed)}")
+        allowed = frozenset(s if isinstance(s, str) else int(s) for s in fleet_allowed_sources)
+        if any(s == "" or not isinstance(s, str) and s < 0 for s in allowed):
+            raise ValueError(f"fleet_allowed_sources must be ids >= 0 or node names, got {sorted(map(str, allowed))}")
         self.max_abs_reward, self.fleet_rate_limit, self.fleet_burst = values
         self.fleet_allowed_sources = allowed
         for bucket in getattr(self, "_buckets", {}).values():
@@ -235,22 +238,29 @@ class ShieldSession:
         try:
             record = action_record(msg, self.shield.action_space.dim)
             self._stream(record.copy)
+            self.shield.action_space.validate(record.action)
         except ValueError:
             self.dropped["malformed_action"] += 1
             return None
+        if not self.shield.action_space.contains(record.action):
+            self.dropped["action_out_of_box"] += 1
+            return None
         return self.on_action(record)
 
-    def on_fleet_data(self, msg, own_source: int, now: float | None = None) -> bool:
+    def on_fleet_data(self, msg, own_source: int, now: float | None = None, source=None) -> bool:
         """Store another shield's Recovery message; False for one of ours (source ``own_source``,
         already in D). ``now``: seconds on a monotonic clock (default time.monotonic()), for the
-        per-source rate limit. A refused one is counted by cause (``rejected_fleet`` when malformed,
-        ``fleet_not_allowed``, ``fleet_rate_limited``, ``fleet_out_of_bounds``) and a ValueError raised."""
+        per-source rate limit. ``source``: the sender's identity as the transport knows it (the
+        node name of the topic's bound writer, publisher_binding); the allowlist and the rate
+        limit key on it, and the message's self-declared ``source`` field is then ignored. A
+        refused one is counted by cause (``rejected_fleet`` when malformed, ``fleet_not_allowed``,
+        ``fleet_rate_limited``, ``fleet_out_of_bounds``) and a ValueError raised."""
         try:
             record = recovery_record(msg, self.shield.feature_dim, self.shield.action_space.dim)
         except ValueError:
             self.dropped["rejected_fleet"] += 1
             raise
-        source = int(record.source)
+        source = int(record.source) if source is None else source
         if source == own_source:
             return False
         self._admit_fleet(source, now)
@@ -262,7 +272,7 @@ class ShieldSession:
         self.fleet_received += 1
         return True
 
-    def on_fleet_plan_data(self, msg, own_source: int, now: float | None = None) -> int | None:
+    def on_fleet_plan_data(self, msg, own_source: int, now: float | None = None, source=None) -> int | None:
         """Store another shield's RecoveryPlan message (plan_horizon > 1); returns its plan id, or
         None for one of ours (source ``own_source``). Trust as ``on_fleet_data``, with the same
         causes and the source's same token bucket (one token per plan); out of bounds also covers
@@ -272,7 +282,7 @@ class ShieldSession:
         except ValueError:
             self.dropped["rejected_fleet"] += 1
             raise
-        source = int(record.source)
+        source = int(record.source) if source is None else source
         if source == own_source:
             return None
         self._admit_fleet(source, now)
@@ -284,7 +294,7 @@ class ShieldSession:
         self.fleet_plans_received += 1
         return plan
 
-    def _admit_fleet(self, source: int, now: float | None) -> None:
+    def _admit_fleet(self, source, now: float | None) -> None:
         """The allowlist and the per-source rate limit; counts and raises DroppedInput on a refusal."""
         if self.fleet_allowed_sources and source not in self.fleet_allowed_sources:
             self.dropped["fleet_not_allowed"] += 1
@@ -302,7 +312,7 @@ class ShieldSession:
             raise ValueError(f"plan_return must be finite with |plan_return| <= {self.max_abs_reward:g}, got {plan_return}")
         return self.shield.add_plan(feature, actions, plan_return)
 
-    def _bucket(self, source: int, now: float) -> bool:
+    def _bucket(self, source, now: float) -> bool:
         bucket = self._buckets.pop(source, None)  # re-inserted last: the dict is in order of last use
         if bucket is None:
             bucket = TokenBucket(self.fleet_rate_limit, self.fleet_burst, now)
@@ -347,6 +357,9 @@ class ShieldSession:
         except ValueError:
             self.dropped["malformed_action"] += 1
             return None
+        if not all(self.shield.action_space.contains(record.action) for record in records):
+            self.dropped["action_out_of_box"] += 1  # a continuous proposal outside [low, high]
+            return None
         for record in records:
             self.on_action(record)
         return self._answer()
@@ -364,17 +377,25 @@ class ShieldSession:
     def on_action(self, record: ActionRecord) -> Executed | None:
         """Filter a_t for its stream's current step (lines 8-10). Returns None when dropped or held.
 
-        An action for a step not seen yet (it overtook its step record on the way) is held
-        and answered by ``take_early_action`` once that step arrives; at most MAX_EARLY are
-        held, the oldest counting as stale when more come.
+        An action for a step not seen yet (it overtook its step record on the way) is held,
+        keyed by (copy, episode, step), and answered by ``take_early_action`` once that step
+        arrives. Only a step at most MAX_EARLY_AHEAD ahead of the copy's current one (the same
+        episode, or step < MAX_EARLY_AHEAD of the copy's next episode) is held; anything
+        further is ``early_action_refused``. At most MAX_EARLY_PER_STREAM are held per copy
+        (the one held longest counts as stale when more come), and a held entry expires
+        (stale) once its copy's stream passes it.
         """
         index = self._stream(record.copy)
         stream = self.streams[index]
         current = stream.current
         if current is None or (record.episode, record.step) > (current.episode, current.step):
-            self.early[(record.episode, record.step)] = record
-            while len(self.early) > self.MAX_EARLY:
-                self.early.pop(min(self.early))
+            if not self._may_hold(current, record):
+                self.dropped["early_action_refused"] += 1
+                return None
+            self.early[(index, record.episode, record.step)] = record
+            held = [k for k in self.early if k[0] == index]
+            for old in held[:max(0, len(held) - self.MAX_EARLY_PER_STREAM)]:
+                del self.early[old]  # dicts keep insertion order: the first held go first
                 self.dropped["stale_action"] += 1
             return None
         if (record.episode, record.step) != (current.episode, current.step):
@@ -401,11 +422,20 @@ class ShieldSession:
         stream.executed = Executed(record.episode, record.step, row, decision, proposed, index)
         return stream.executed
 
+    def _may_hold(self, current: StepRecord | None, record: ActionRecord) -> bool:
+        """Whether an early action is near enough to its copy's current step to be held."""
+        if current is None:
+            return record.step < MAX_EARLY_AHEAD  # no position yet: the first steps of an episode
+        if record.episode == current.episode:
+            return record.step - current.step <= MAX_EARLY_AHEAD
+        return record.episode == current.episode + self.copies and record.step < MAX_EARLY_AHEAD
+
     def take_early_action(self) -> Executed | None:
         """After ``on_step``: answer a held action for that stream's new step, if one came early."""
-        current = self.streams[self._last_stream].current
-        key = (current.episode, current.step)
-        for old in [k for k, r in self.early.items() if self._stream(r.copy) == self._last_stream and k < key]:
+        index = self._last_stream
+        current = self.streams[index].current
+        key = (index, current.episode, current.step)
+        for old in [k for k in self.early if k[0] == index and k < key]:
             del self.early[old]
             self.dropped["stale_action"] += 1
         record = self.early.pop(key, None)
@@ -415,6 +445,8 @@ class ShieldSession:
         """Store a recovery another shield found (fleet memory); ValueError when malformed or out of
         bounds (b_t outside the shield's feature bounds, a_t outside the action space, |r| > max_abs_reward)."""
         feature = finite_feature(feature, self.shield.feature_dim, self.shield.config.feature_bounds)
+        if not self.shield.action_space.contains(action):
+            raise ValueError(f"action must lie in {self.shield.action_space.describe()}")
         reward = float(np.asarray(reward, dtype=np.float64).reshape(()))
         if not abs(reward) <= self.max_abs_reward:  # NaN fails too
             raise ValueError(f"reward must be finite with |reward| <= {self.max_abs_reward:g}, got {reward}")

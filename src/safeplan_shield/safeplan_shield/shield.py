@@ -351,7 +351,7 @@ class SafetyShield:
         pending = state.pending if state is not None else ()
         if recovery or dangerous:
             feature = finite_feature(feature, self.feature_dim, self.config.feature_bounds).copy()
-            action = self.action_space.validate(action).copy()
+            action = self.action_space.clip(self.action_space.validate(action)).copy()  # D holds what ran: in the box
         if recovery or pending or dangerous:
             reward = finite_scalar(reward, "reward")
         if self._planning:
@@ -405,6 +405,8 @@ class SafetyShield:
         if not 1 <= rows.shape[0] <= self.config.plan_horizon:
             raise ValueError(f"a plan needs 1..{self.config.plan_horizon} actions, got {rows.shape[0]}")
         rows = np.stack([self.action_space.validate(row, f"actions[{i}]").reshape(-1) for i, row in enumerate(rows)])
+        if not all(self.action_space.contains(row) for row in rows):
+            raise ValueError(f"plan actions must lie in {self.action_space.describe()}")
         plan_return = finite_scalar(plan_return, "plan_return")
         return self.plans.add(feature, rows, plan_return)
 

@@ -10,12 +10,16 @@ refuses a record that does not follow it:
   episodes k, k + K, k + 2K, ...) a new episode id that is not the copy's next one.
 
 The first record a copy sends is taken as its position (a node may join a run late), so it
-is only checked against the stride scheme (episode % K == copy).
+is only checked against the stride scheme (episode % K == copy). Without a stride, a new
+episode id may move forward by at most ``max_episode_advance`` (one forged id such as 2^64-1
+cannot push a copy's position past every real record).
 
-Resynchronisation: a restarted sim starts again from episode k, step 0, which the order
-above refuses. Refused records that follow each other form a candidate position; after
-``RESYNC_AFTER`` consecutive ones, the copy adopts it (counted in ``resyncs``). One hostile
-record can neither move a copy's position nor lock the copy out for good.
+Resynchronisation: a restarted sim starts again from episode k, step 0, which the order above
+refuses. A restarted sim is a new DDS writer, so its stream is bound anew
+(publisher_binding.StreamBinding); the node then calls ``rebind()``, and each copy's next
+record is taken as its position (counted in ``resyncs``). Refused records never move a
+position, however many of them agree with each other (a second publisher cannot take a
+stream over by sending a few self-consistent batches).
 
 ``TokenBucket``: ``rate`` tokens per second up to ``burst``; times are passed in (seconds).
 """
@@ -26,14 +30,17 @@ from typing import Sequence
 ORDER_CAUSES = ("replayed_step", "out_of_order_step")
 
 
-RESYNC_AFTER = 3  # consecutive refused records that follow each other before a copy adopts them
+MAX_EPISODE_ADVANCE = 1024  # without a stride: how far one new episode id may jump ahead of the last
 
 
 class StepOrder:
-    def __init__(self, episode_stride: int | None = None):
+    def __init__(self, episode_stride: int | None = None, max_episode_advance: int = MAX_EPISODE_ADVANCE):
         self.stride = None if episode_stride is None else int(episode_stride)
+        if self.stride is not None and self.stride < 1 or int(max_episode_advance) < 1:
+            raise ValueError(f"episode_stride and max_episode_advance must be >= 1, got {episode_stride}, "
+                             f"{max_episode_advance}")
+        self.max_episode_advance = int(max_episode_advance)
         self.last: dict[int, tuple[int, int, bool]] = {}  # copy -> (episode, step, final)
-        self._candidate: dict[int, tuple[tuple[int, int, bool], int]] = {}  # copy -> (position, run length)
         self.resyncs = 0
 
     def _follows(self, copy: int, episode: int, step: int, last) -> str | None:
@@ -50,33 +57,28 @@ class StepOrder:
             return "out_of_order_step"
         if self.stride is not None and episode != previous_episode + self.stride:
             return "out_of_order_step"
+        if episode - previous_episode > self.max_episode_advance:
+            return "out_of_order_step"
         return None
 
     def cause(self, record) -> str | None:
-        """The refusal cause of one record (a StepRecord), or None when it follows its copy's last
-        one (or completes a resynchronisation run)."""
-        copy, episode, step = int(record.copy), int(record.episode), int(record.step)
-        cause = self._follows(copy, episode, step, self.last.get(copy))
-        if cause != "out_of_order_step":
-            return cause
-        position = (episode, step, bool(record.terminated or record.truncated))
-        candidate = self._candidate.get(copy)
-        run = candidate[1] + 1 if candidate is not None and self._follows(copy, episode, step, candidate[0]) is None else 1
-        self._candidate[copy] = (position, run)
-        return None if run >= RESYNC_AFTER else cause
+        """The refusal cause of one record (a StepRecord), or None when it follows its copy's last one."""
+        return self._follows(int(record.copy), int(record.episode), int(record.step), self.last.get(int(record.copy)))
 
     def check(self, records: Sequence) -> str | None:
-        """The cause of the first record of a batch that does not follow its copy, or None.
-        Every record is looked at, so each copy's resynchronisation run advances."""
-        causes = [self.cause(record) for record in records]
-        return next((c for c in causes if c is not None), None)
+        """The cause of the first record of a batch that does not follow its copy, or None."""
+        return next((c for c in map(self.cause, records) if c is not None), None)
 
     def accept(self, records: Sequence) -> None:
         for record in records:
-            candidate = self._candidate.pop(int(record.copy), None)
-            self.resyncs += candidate is not None and candidate[1] >= RESYNC_AFTER
             self.last[int(record.copy)] = (int(record.episode), int(record.step),
                                            bool(record.terminated or record.truncated))
+
+    def rebind(self) -> None:
+        """The stream's publisher changed (a restarted sim): each copy's next record sets its position."""
+        if self.last:
+            self.resyncs += 1
+        self.last.clear()
 
 
 class TokenBucket:
