@@ -34,4 +34,4 @@
     max_abs_reward: 1000.0    # step rewards and fleet scores with |r| above this are refused, > 0
     fleet_rate_limit: 200.0   # fleet tuples/s accepted from one source (token bucket), > 0
     fleet_burst: 400          # fleet tuples one source may send at once
-    fleet_allowed_sources: [-1]  # fleet source ids accepted; [-1] = any (a ROS integer array cannot be empty)
+    fleet_allowed_publishers: ["*"]  # fleet publishers accepted by node name or GID; ["*"] = any (a ROS string array cannot be empty)

@@ -15,14 +15,13 @@ def test_the_first_writer_is_bound_and_its_numbers_must_increase():
     assert binding.rebinds == 1 and binding.refused == dict.fromkeys(BINDING_CAUSES, 0) | {"sequence_regressed": 2}
 
 
-def test_a_second_writer_is_refused_and_the_real_stream_loses_nothing():
+def test_while_a_second_writer_is_on_the_topic_every_message_is_refused_and_the_binding_stays():
     binding = StreamBinding("/robot0/step")
     for n in range(1, 101):
         assert binding.admit([SIM], n) is None
-    real, rogue = iter(range(101, 131)), iter(range(1, 31))
-    results = [(binding.admit([SIM, ROGUE], next(real)), binding.admit([SIM, ROGUE], next(rogue))) for _ in range(30)]
-    assert all(r is None for r, _ in results) and all(f == "foreign_publisher" for _, f in results)
-    assert binding.refused["foreign_publisher"] == 30 and binding.bound == SIM and binding.last_sequence == 130
+    results = [binding.admit([SIM, ROGUE], n) for n in (101, 1, 102, 2, 103)]  # the real next numbers are refused too
+    assert results == ["foreign_publisher"] * 5 and binding.bound == SIM and binding.last_sequence == 100
+    assert binding.admit([SIM], 104) is None  # the second writer left: the bound stream goes on
 
 
 def test_a_hit_and_run_writer_that_left_before_its_message_was_read_is_refused_by_its_number():
@@ -69,21 +68,21 @@ def test_fully_qualified_names():
     assert fully_qualified("/robot0", "sim_node") == "/robot0/sim_node" and fully_qualified("/", "x") == "/x"
 
 
-@given(st.lists(st.tuples(st.booleans(), st.integers(1, 50)), max_size=60))
-def test_property_a_foreign_writer_is_never_admitted_unless_it_hits_the_next_number(events):
-    """Interleave the bound writer's increasing numbers with a rogue's arbitrary ones while both are on the
-    topic: every admitted rogue message carried exactly last + 1, and the bound writer's are admitted unless the
-    rogue took their number first."""
-    binding = StreamBinding("/t")
-    binding.admit([SIM], 1)
-    real = 1
-    for rogue_sends, number in events:
-        last = binding.last_sequence
-        if rogue_sends:
-            cause = binding.admit([SIM, ROGUE], number)
-            assert (cause is None) == (number == last + 1)
-        else:
-            real = max(real, last) + 1
-            assert binding.admit([SIM, ROGUE], real) is None
-        assert binding.last_sequence >= last
-
+@given(st.lists(st.tuples(st.sampled_from(["real", "rogue", "rogue_joins", "rogue_leaves"]), st.integers(1, 200)),
+                max_size=80))
+def test_property_no_message_is_admitted_while_a_second_writer_is_on_the_topic(events):
+    binding, rogue_present, real = StreamBinding("/t"), False, 0
+    for kind, number in events:
+        if kind in ("rogue_joins", "rogue_leaves"):
+            rogue_present = kind == "rogue_joins"
+            continue
+        if kind == "rogue" and not rogue_present:
+            continue  # a message of a writer that left: test_a_hit_and_run_writer...
+        writers = [SIM, ROGUE] if rogue_present else [SIM]
+        real += 1
+        cause = binding.admit(writers, real if kind == "real" else number)
+        if rogue_present:
+            assert cause in ("foreign_publisher", "ambiguous_publisher")
+        elif kind == "real":
+            assert cause is None and binding.bound == SIM
+    assert binding.bound in (None, SIM)

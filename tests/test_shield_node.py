@@ -16,7 +16,10 @@ from safeplan_interfaces.msg import Action, ActionBatch, InterventionBatch, Reco
 
 from safeplan_shield.node_util import diagnostic_array  # noqa: E402
 from safeplan_shield.shield_node import ShieldNode  # noqa: E402
-from safeplan_shield.messages import StepRecord, intervention_record, step_batch_message  # noqa: E402
+from safeplan_shield.messages import (RecoveryRecord, StepRecord, intervention_record, recovery_message,  # noqa: E402
+                                      step_batch_message)
+from std_srvs.srv import Trigger  # noqa: E402
+from safeplan_shield.bound_topics import BOUND_CAUSES  # noqa: E402
 
 
 class Harness:
@@ -100,14 +103,14 @@ def test_malformed_and_stale_actions_never_reach_the_output(ros_context):
     harness = Harness(ros_context, make_node(ros_context))
     try:
         harness.send_step(0, 0, cost=0.9)
-        for data in ([0, 0], [0, 0, 1, 1], [0, 0, float("nan")], [0, 0, 5], [0, 3, 1]):
+        for data in ([0, 0], [0, 0, 1, 1], [0, 0, float("nan")], [0, 0, 5], [0, 2, 1], [0, 9, 1]):
             harness.send_action(data)
         harness.send_action([0, 0, 1])
         harness.spin_until(lambda: harness.executed)
         assert harness.executed == [[0.0, 0.0, 1.0]]
         assert harness.shield.session.dropped == {**dict.fromkeys(harness.shield.session.dropped, 0),
-                                                  "malformed_action": 4}
-        assert set(harness.shield.session.early) == {(0, 3)}  # a future step's action is held, never applied
+                                                  "malformed_action": 4, "early_action_refused": 1}
+        assert set(harness.shield.session.early) == {(0, 0, 2)}  # a near future step's action is held, never applied
     finally:
         harness.close()
 
@@ -199,14 +202,18 @@ def test_an_unreadable_buffer_file_stops_start_up_with_one_line(tmp_path, capsys
 
 
 def test_two_shields_share_their_recoveries_on_the_fleet_topic(ros_context):
-    """Shield A (root namespace) learns a recovery; shield B (namespace /robot1) receives it."""
+    """Shield A (root namespace) learns a recovery; shield B (namespace /robot1) receives it on A's own
+    fleet topic. A spoofer on A's topic, a topic named after a node that does not publish it, and a
+    malformed tuple on the spoofer's own topic are each refused, and nothing of theirs reaches D."""
     a = make_node(ros_context, fleet_topic="/fleet/recoveries")
     b = ShieldNode(context=ros_context, namespace="robot1", parameter_overrides=[
         Parameter(k, value=v) for k, v in {"feature_dim": 2, "n_actions": 3, "fleet_topic": "/fleet/recoveries"}.items()])
     harness = Harness(ros_context, a)
     harness.executor.add_node(b)
     try:
-        harness.spin_until(lambda: a._fleet_pub.get_subscription_count() == 2)
+        assert a._fleet_pub.topic_name == "/fleet/recoveries/shield_node"
+        assert b._fleet_pub.topic_name == "/fleet/recoveries/robot1/shield_node"
+        harness.spin_until(lambda: a._fleet_pub.get_subscription_count() == 1 and b._fleet_pub.get_subscription_count() == 1)
         harness.send_step(0, 0, cost=0.9)
         harness.send_action([0, 0, 2])
         harness.spin_until(lambda: harness.executed)
@@ -214,12 +221,26 @@ def test_two_shields_share_their_recoveries_on_the_fleet_topic(ros_context):
         harness.spin_until(lambda: b.session.fleet_received == 1)
         stored = b.shield.buffer.view()
         assert stored.actions.tolist() == [[2.0]] and stored.rewards.tolist() == [1.5] and len(a.shield.buffer) == 1
-        assert a.session.fleet_received == 0  # A skipped its own tuple
-        bad = harness.peer.create_publisher(Recovery, "/fleet/recoveries", 10)
-        harness.spin_until(lambda: bad.get_subscription_count() == 2)
-        bad.publish(Recovery(source=1, reward=0.0, feature=[0.0], action=[0.0]))  # b_t too short for feature_dim 2
-        harness.spin_until(lambda: b.session.dropped["rejected_fleet"] == 1)
-        assert len(b.shield.buffer) == 1
+        assert a.session.fleet_received == 0 and set(a.bound) == {"step", "proposed_action",
+                                                                   "/fleet/recoveries/robot1/shield_node"}
+        good = recovery_message(RecoveryRecord(1, 999.0, np.array([0.5, 0.5]), np.array([1.0])))
+        spoof = harness.peer.create_publisher(Recovery, "/fleet/recoveries/shield_node", 10)  # A's own topic
+        harness.spin_until(lambda: spoof.get_subscription_count() == 1)
+        for _ in range(5):
+            spoof.publish(good)
+        harness.spin_until(lambda: b.refused_counts()["refused_foreign_publisher"] == 5)
+        named = harness.peer.create_publisher(Recovery, "/fleet/recoveries/robot9/shield_node", 10)  # not the peer's name
+        own = harness.peer.create_publisher(Recovery, "/fleet/recoveries/peer", 10)
+        harness.spin_until(lambda: named.get_subscription_count() == 2 and own.get_subscription_count() == 2)
+        named.publish(good)
+        own.publish(Recovery(source=1, reward=0.0, feature=[0.0], action=[0.0]))  # b_t too short for feature_dim 2
+        harness.spin_until(lambda: b.refused_counts()["refused_publisher_not_allowed"] == 1
+                           and b.session.dropped["rejected_fleet"] == 1)
+        assert len(b.shield.buffer) == 1 and b.session.fleet_received == 1
+        reset = b.create_client(Trigger, "/robot1/shield_node/reset_bindings")
+        future = reset.call_async(Trigger.Request())
+        harness.spin_until(future.done)
+        assert future.result().success and b.bound["step"].binding.bound is None
     finally:
         harness.executor.remove_node(b)
         b.destroy_node()
@@ -328,7 +349,7 @@ def test_diagnostics_count_every_dropped_input_by_cause(ros_context):
     harness = Harness(ros_context, shield, namespace="robot0")
     reports = []
     harness.peer.create_subscription(DiagnosticArray, "/diagnostics", reports.append, 10)
-    fleet = harness.peer.create_publisher(Recovery, "/fleet/recoveries", 10)
+    fleet = harness.peer.create_publisher(Recovery, "/fleet/recoveries/robot0/peer", 10)  # the peer's own fleet topic
     dropped = shield.session.dropped
     try:
         harness.spin_until(lambda: fleet.get_subscription_count() == 1 and reports)
@@ -361,7 +382,11 @@ def test_diagnostics_count_every_dropped_input_by_cause(ros_context):
                              "dropped_malformed_action": "2", "dropped_stale_action": "1", "dropped_duplicate_action": "1",
                              "dropped_rejected_fleet": "1", "dropped_replayed_step": "0", "dropped_out_of_order_step": "0",
                              "dropped_step_out_of_bounds": "0", "dropped_fleet_out_of_bounds": "0",
-                             "dropped_fleet_rate_limited": "0", "dropped_fleet_not_allowed": "0"}
+                             "dropped_fleet_rate_limited": "0", "dropped_fleet_not_allowed": "0",
+                             "dropped_action_out_of_box": "0", "dropped_early_action_refused": "0",
+                             **{f"refused_{c}": "0" for c in BOUND_CAUSES},
+                             "step_publisher": counts[final]["step_publisher"], "fleet_sources": "1"}
+    assert counts[final]["step_publisher"].startswith("/robot0/peer (gid ")
     status = reports[final].status[0]
     assert (status.name, status.hardware_id, status.level) == ("/robot0/shield_node: shield", "robot0", DiagnosticStatus.WARN)
     assert status.message.endswith("(in all: malformed_step 1, malformed_action 2, stale_action 1, duplicate_action 1, "
@@ -487,13 +512,14 @@ def test_two_plan_shields_share_their_plans_and_a_hostile_plan_is_counted(ros_co
     harness.executor.add_node(b)
     try:
         assert a.fleet_plan_topic == "/fleet/recoveries_plans"
-        harness.spin_until(lambda: a._fleet_plan_pub.get_subscription_count() == 2)
+        assert a._fleet_plan_pub.topic_name == "/fleet/recoveries_plans/shield_node"
+        harness.spin_until(lambda: a._fleet_plan_pub.get_subscription_count() == 1)
         learn_a_plan(harness)
         harness.spin_until(lambda: b.session.fleet_plans_received == 1)
         plans = b.shield.plans.view()
         assert (plans.actions.tolist(), plans.lengths.tolist(), plans.returns.tolist()) == ([[[2.0], [1.0], [0.0]]], [2], [3.0])
         assert a.session.fleet_plans_received == 0 and len(a.shield.plans) == 1  # A skipped its own plan
-        bad = harness.peer.create_publisher(RecoveryPlan, "/fleet/recoveries_plans", 10)
+        bad = harness.peer.create_publisher(RecoveryPlan, "/fleet/recoveries_plans/peer", 10)  # the peer's own topic
         harness.spin_until(lambda: bad.get_subscription_count() == 2)
         bad.publish(RecoveryPlan(source=1, plan_return=0.0, length=4, start_feature=[0.0, 0.0], actions=[0.0] * 4))
         harness.spin_until(lambda: b.session.dropped["fleet_out_of_bounds"] == 1)  # longer than plan_horizon 3

@@ -25,6 +25,27 @@ from .shield import Reason
 # Every safeplan data topic is reliable, volatile, keep last QUEUE_DEPTH (publishers and
 # subscribers). With one batched message per vectorised step, this is QUEUE_DEPTH steps.
 QUEUE_DEPTH = 1000
+# Size bounds a node checks on a message's serialised bytes before it decodes anything (an
+# oversized batch is refused in O(1)): a header and per entry its fixed fields and float64 arrays,
+# with slack. Observations are the policy's; a node that does not know their size allows this many.
+MAX_OBSERVATION_VALUES = 4096
+_HEADER_BYTES, _ENTRY_BYTES = 1024, 128
+
+
+def step_batch_max_bytes(copies: int, feature_dim: int, obs_values: int = MAX_OBSERVATION_VALUES) -> int:
+    return _HEADER_BYTES + int(copies) * (_ENTRY_BYTES + 8 * (int(feature_dim) + int(obs_values)))
+
+
+def action_batch_max_bytes(copies: int, action_dim: int) -> int:
+    """Also bounds an InterventionBatch's and a PolicyInfoBatch's entries (two action vectors each at most)."""
+    return _HEADER_BYTES + int(copies) * (_ENTRY_BYTES + 16 * int(action_dim))
+
+
+def recovery_max_bytes(feature_dim: int, action_values: int) -> int:
+    """A Recovery, or a RecoveryPlan with ``action_values`` = plan_horizon x action_dim."""
+    return _HEADER_BYTES + 8 * (int(feature_dim) + int(action_values))
+
+
 REASON_CODES = {reason: getattr(Intervention, reason.name) for reason in Reason}
 REASONS = {code: reason for reason, code in REASON_CODES.items()}
 

@@ -13,10 +13,11 @@ combines the two, per topic:
 * while only the bound writer is on the topic, a message is accepted when its sequence number
   is above the last accepted one (gaps are lost messages). A number at or below it cannot be
   the bound writer's (DDS never re-delivers): ``sequence_regressed``;
-* while another writer is on the topic too (contested), only the bound writer's next number
-  (last + 1) is accepted; everything else is ``foreign_publisher``. So a second publisher's
-  messages are refused and the real stream loses nothing, unless the other writer brings its
-  own counter to exactly the next number first (the residual risk, docs/security.md);
+* while another writer is on the topic too (contested), every message is ``foreign_publisher``:
+  nothing tells the writers' messages apart. Accepting the bound writer's next number (last + 1)
+  would keep the real stream going, but a second writer that watches the topic can bring its
+  own counter to that number first (it did, in the node tests, within five messages), so a
+  contested stream fails closed: it stalls, it is never taken over (docs/security.md);
 * when the bound writer leaves the graph, the binding resets (a restarted sim is a new
   writer), and so does ``reset()`` (the operator's service). ``rebinds`` counts new bindings;
   ``just_bound`` tells the caller that this message starts a new binding (the step order may
@@ -76,13 +77,10 @@ class StreamBinding:
                 return self._refuse("publisher_not_allowed")
             self.bound, self.last_sequence, self.just_bound = writers[0], None, True
             self.rebinds += 1
-        elif sequence is not None and self.last_sequence is not None:
-            if len(writers) > 1 and sequence != self.last_sequence + 1:
-                return self._refuse("foreign_publisher")
-            if sequence <= self.last_sequence:
-                return self._refuse("sequence_regressed")
         elif len(writers) > 1:
-            return self._refuse("foreign_publisher")  # no sequence numbers: nothing tells the writers apart
+            return self._refuse("foreign_publisher")
+        elif sequence is not None and self.last_sequence is not None and sequence <= self.last_sequence:
+            return self._refuse("sequence_regressed")
         if sequence is not None:
             self.last_sequence = int(sequence)
         return None

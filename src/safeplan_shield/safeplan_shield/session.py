@@ -296,7 +296,8 @@ class ShieldSession:
 
     def _admit_fleet(self, source, now: float | None) -> None:
         """The allowlist and the per-source rate limit; counts and raises DroppedInput on a refusal."""
-        if self.fleet_allowed_sources and source not in self.fleet_allowed_sources:
+        names = source if isinstance(source, tuple) else (source,)  # a Writer: its node name or its GID
+        if self.fleet_allowed_sources and not self.fleet_allowed_sources.intersection(names):
             self.dropped["fleet_not_allowed"] += 1
             raise DroppedInput("fleet_not_allowed", f"source {source} is not in fleet_allowed_sources")
         if not self._bucket(source, time.monotonic() if now is None else float(now)):

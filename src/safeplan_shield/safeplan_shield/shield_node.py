@@ -10,6 +10,16 @@ with plan_horizon > 1 every plan it stores is also published on ``fleet_plan_top
 ``diagnostics_period`` seconds it reports its counts (decisions, D, dropped inputs by cause)
 on ``/diagnostics``. Topics remap with ``--ros-args -r step:=/my/step``. Layouts and
 parameters: docs/interfaces.md.
+
+Identity from the transport (docs/security.md): ``step`` and ``proposed_action`` are bound to
+the first DDS writer seen on them (bound_topics.BoundSubscription; a second writer's messages are
+refused and counted, a restarted sim is bound anew and its position adopted). Each shield
+publishes its fleet tuples on its own topic, ``<fleet_topic><its node name>`` (for example
+``/fleet/recoveries/robot0/shield_node``), and subscribes to the other shields' topics under
+``fleet_topic`` as they appear, each bound to the one node the topic is named after. So a
+fleet source is who publishes, not what a message says; ``fleet_allowed_publishers`` names the
+node names or GIDs accepted. The service ``~/reset_bindings`` (std_srvs/Trigger) forgets every
+binding.
 """
 from __future__ import annotations
 
@@ -23,11 +33,14 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from safeplan_interfaces.msg import ActionBatch, InterventionBatch, Recovery, RecoveryPlan, StepBatch
+from std_srvs.srv import Trigger
 
 from .actions import DiscreteActions, GridActions
 from .node_main import run_node
+from .bound_topics import BOUND_CAUSES, BoundSubscription
 from .messages import (QUEUE_DEPTH, ActionRecord, InterventionRecord, RecoveryPlanRecord, RecoveryRecord,
-                       action_batch_message, intervention_batch_message, recovery_message, recovery_plan_message)
+                       action_batch_max_bytes, action_batch_message, intervention_batch_message, recovery_max_bytes,
+                       recovery_message, recovery_plan_message, step_batch_max_bytes)
 from .node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
 from .persistence import remove_stale_temporaries
 from .session import DroppedInput, ShieldSession
@@ -53,8 +66,10 @@ _STRUCTURAL = ("feature_dim", "action_kind", "n_actions", "action_low", "action_
                "refit_rows", "refresh_rows", "max_iter", "seed", "rank_horizon", "plan_horizon",
                "feature_low", "feature_high", "buffer_path", "copies", "fleet_topic", "fleet_plan_topic")
 # The session's trust bounds (ShieldSession.configure_trust), changeable at run time.
-_TRUST = ("max_abs_reward", "fleet_rate_limit", "fleet_burst", "fleet_allowed_sources")
-ANY_SOURCE = -1  # fleet_allowed_sources [-1]: any source (a ROS integer array parameter cannot be empty)
+_TRUST = ("max_abs_reward", "fleet_rate_limit", "fleet_burst", "fleet_allowed_publishers")
+ANY_PUBLISHER = "*"  # fleet_allowed_publishers ["*"]: any node (a ROS string array parameter cannot be empty)
+MAX_FLEET_TOPICS = 64  # other shields' fleet topics subscribed at most (topic spam cannot exhaust the node)
+FLEET_SCAN_PERIOD = 1.0  # s between looks for new fleet topics
 
 
 class ShieldNode(Node):
@@ -70,18 +85,23 @@ class ShieldNode(Node):
         self._load_buffer()
         self._executed_pub = self.create_publisher(ActionBatch, "executed_action", QUEUE_DEPTH)
         self._intervention_pub = self.create_publisher(InterventionBatch, "intervention", QUEUE_DEPTH)
-        self.create_subscription(StepBatch, "step", self._on_step, QUEUE_DEPTH)
-        self.create_subscription(ActionBatch, "proposed_action", self._on_action, QUEUE_DEPTH)
+        dims = (self.shield.feature_dim, self.shield.action_space.dim)
+        self.bound = {
+            "step": BoundSubscription(self, StepBatch, "step", self._on_step, QUEUE_DEPTH,
+                                      step_batch_max_bytes(copies, dims[0]), on_rebind=lambda _: self.session.order.rebind()),
+            "proposed_action": BoundSubscription(self, ActionBatch, "proposed_action", self._on_action, QUEUE_DEPTH,
+                                                 action_batch_max_bytes(copies, dims[1]))}
+        self.create_service(Trigger, "~/reset_bindings", self._reset_bindings)
         self.fleet_id = random.getrandbits(48)
-        self._fleet_pub = None
+        self._fleet_pub = self._fleet_plan_pub = None
         if self._value("fleet_topic"):
-            self._fleet_pub = self.create_publisher(Recovery, self._value("fleet_topic"), QUEUE_DEPTH)
-            self.create_subscription(Recovery, self._value("fleet_topic"), self._on_fleet, QUEUE_DEPTH)
-        self._fleet_plan_pub = None
-        if self._value("fleet_topic") and self.shield.config.plan_horizon > 1:
-            self._fleet_plan_pub = self.create_publisher(RecoveryPlan, self.fleet_plan_topic, QUEUE_DEPTH)
-            self.create_subscription(RecoveryPlan, self.fleet_plan_topic, self._on_fleet_plan, QUEUE_DEPTH)
+            self._fleet_pub = self.create_publisher(Recovery, self.own_fleet_topic(self._value("fleet_topic")), QUEUE_DEPTH)
+            if self.shield.config.plan_horizon > 1:
+                self._fleet_plan_pub = self.create_publisher(RecoveryPlan, self.own_fleet_topic(self.fleet_plan_topic),
+                                                             QUEUE_DEPTH)
+            self.create_timer(FLEET_SCAN_PERIOD, self.scan_fleet_topics)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_DEPTH)
+        self._reported_refusals = 0
         if self._value("diagnostics_period") > 0:
             self.create_timer(self._value("diagnostics_period"), self.publish_diagnostics)
         self.get_logger().info(f"shield ready: feature_dim={self.shield.feature_dim}, actions {self.shield.action_space.describe()}, "
@@ -90,6 +110,40 @@ class ShieldNode(Node):
     @property
     def shield(self) -> SafetyShield:
         return self.session.shield
+
+    def own_fleet_topic(self, prefix: str) -> str:
+        """``prefix`` followed by this node's fully qualified name: '/fleet/recoveries/robot0/shield_node'."""
+        return prefix.rstrip("/") + self.get_fully_qualified_name()
+
+    def scan_fleet_topics(self) -> None:
+        """Subscribe to other shields' fleet (and plan) topics that appeared, each bound to the node it names."""
+        kinds = [(self._value("fleet_topic"), Recovery, "safeplan_interfaces/msg/Recovery", self._on_fleet,
+                  recovery_max_bytes(self.shield.feature_dim, self.shield.action_space.dim))]
+        if self._fleet_plan_pub is not None:
+            kinds.append((self.fleet_plan_topic, RecoveryPlan, "safeplan_interfaces/msg/RecoveryPlan", self._on_fleet_plan,
+                          recovery_max_bytes(self.shield.feature_dim,
+                                             self.shield.config.plan_horizon * self.shield.action_space.dim)))
+        own = self.get_fully_qualified_name()
+        for name, types in self.get_topic_names_and_types():
+            for prefix, msg_type, type_name, callback, max_bytes in kinds:
+                prefix = prefix.rstrip("/")
+                source = name[len(prefix):]
+                if (not name.startswith(prefix + "/") or type_name not in types or source == own
+                        or name in self.bound or len(self.bound) >= 2 + MAX_FLEET_TOPICS):
+                    continue
+                self.bound[name] = BoundSubscription(self, msg_type, name, None, QUEUE_DEPTH, max_bytes, allowed=(source,))
+                self.bound[name].callback = lambda msg, sub=self.bound[name], cb=callback: cb(msg, sub.binding.bound)
+
+    def _reset_bindings(self, request, response):
+        for subscription in self.bound.values():
+            subscription.reset()
+        response.success, response.message = True, f"reset {len(self.bound)} bindings"
+        self.get_logger().info(response.message)
+        return response
+
+    def refused_counts(self) -> dict[str, int]:
+        """Messages the transport checks refused, by cause, over every bound subscription."""
+        return {f"refused_{c}": sum(b.refused[c] for b in self.bound.values()) for c in BOUND_CAUSES}
 
     @property
     def fleet_plan_topic(self) -> str:
@@ -120,8 +174,8 @@ class ShieldNode(Node):
         declare(self, "fleet_rate_limit", 200.0, "fleet tuples per second accepted from one source (token bucket), > 0",
                 False, (0.0, 1e6), "> 0: 0 is refused")
         declare(self, "fleet_burst", 400, "fleet tuples one source may send at once (token bucket size)", False, (1, 1_000_000))
-        declare(self, "fleet_allowed_sources", [ANY_SOURCE],
-                "fleet source ids accepted; [-1] = any (ROS integer arrays cannot be empty)", False)
+        declare(self, "fleet_allowed_publishers", [ANY_PUBLISHER],
+                "fleet publishers accepted, by fully qualified node name or endpoint GID (hex); ['*'] = any", False)
 
     def _value(self, name):
         return self.get_parameter(name).value
@@ -133,8 +187,8 @@ class ShieldNode(Node):
 
     def _trust_values(self, overrides=None) -> dict:
         values = {name: (overrides or {}).get(name, self._value(name)) for name in _TRUST}
-        sources = [int(s) for s in values["fleet_allowed_sources"]]
-        values["fleet_allowed_sources"] = () if sources in ([], [ANY_SOURCE]) else sources
+        publishers = [str(s) for s in values.pop("fleet_allowed_publishers")]
+        values["fleet_allowed_sources"] = () if publishers in ([], [ANY_PUBLISHER]) else publishers
         return values
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
@@ -215,20 +269,30 @@ class ShieldNode(Node):
             self._fleet_plan_pub.publish(recovery_plan_message(RecoveryPlanRecord(
                 self.fleet_id, float(plans.returns[plan]), plans.features[plan], actions)))
 
-    def _on_fleet_plan(self, msg: RecoveryPlan) -> None:
+    def _on_fleet_plan(self, msg: RecoveryPlan, writer) -> None:
         try:
-            self.session.on_fleet_plan_data(msg, self.fleet_id, time.monotonic())
+            self.session.on_fleet_plan_data(msg, self.fleet_id, time.monotonic(), source=writer)
         except ValueError as error:
             self.get_logger().warning(f"dropped fleet plan: {error}", throttle_duration_sec=5.0)
 
-    def _on_fleet(self, msg: Recovery) -> None:
+    def _on_fleet(self, msg: Recovery, writer) -> None:
         try:
-            self.session.on_fleet_data(msg, self.fleet_id, time.monotonic())
+            self.session.on_fleet_data(msg, self.fleet_id, time.monotonic(), source=writer)
         except ValueError as error:
             self.get_logger().warning(f"dropped fleet recovery: {error}", throttle_duration_sec=5.0)
 
     def publish_diagnostics(self) -> None:
         warn, message, counts = self.session.report()
+        refused = self.refused_counts()
+        new = sum(refused.values()) - self._reported_refusals
+        if new:
+            self._reported_refusals += new
+            causes = ", ".join(f"{c[len('refused_'):]} {n}" for c, n in refused.items() if n)
+            message = f"{new} message(s) refused by the publisher checks since the last report (in all: {causes})" + (
+                f"; {message}" if warn else "")
+            warn = True
+        counts.update(refused, step_publisher=self.bound["step"].binding.describe(),
+                      fleet_sources=len(self.bound) - 2)
         name = f"{self.get_fully_qualified_name()}: shield"
         self._diagnostics_pub.publish(diagnostic_array(self, name, warn, message, counts))
 
