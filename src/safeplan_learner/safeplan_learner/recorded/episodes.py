@@ -18,18 +18,25 @@ recording (no MCAP end; ``.mcap.tmp`` while the recorder runs, renamed
 ``episode_*.incomplete.mcap`` at its next start) is skipped with a one-line warning naming
 it; ``safeplan replay`` still reads what it holds. ``load_episodes`` never raises for a
 file: whatever goes wrong with one (unreadable, corrupt, invalid) is one warning line.
+
+Each episode is ingested once, by content, whatever its file name or folder: an episode's
+key is the SHA-256 of its step records (their CDR bytes in step order: the trajectory, with
+the sim's stamps), and ``load_episodes`` with an ``EpisodeIndex`` skips a file whose key was
+read before (one warning naming both files, counted in ``duplicates``): a copy under another
+name, in a second folder, or re-recorded from a replay.
 """
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
-from safeplan_sim.mcap_io import INCOMPLETE, REASON_NAMES, read_episode
+from safeplan_sim.mcap_io import INCOMPLETE, REASON_NAMES, decode_message, read_file
+from safeplan_sim.record_checks import MAX_MAGNITUDE  # the recorder refuses the same on arrival
 
 REPLACED = REASON_NAMES.index("replaced")
-MAX_MAGNITUDE = 1e6  # |observation|, |reward| and |action| above this are refused (finite, but no task makes them)
 
 
 class EpisodeRollout(NamedTuple):
@@ -46,6 +53,7 @@ class EpisodeRollout(NamedTuple):
     interventions: int  # shield replacements in this episode
     defaults: int  # steps that ran the sim's safe default (no executed action recorded)
     versions: np.ndarray  # (T,) policy version that proposed a_t, -1 when unknown
+    digest: str = ""  # SHA-256 (hex) of the step records' CDR bytes in step order: the episode's content key
 
     @property
     def length(self) -> int:
@@ -68,27 +76,27 @@ def load_episode(path, feature_dim: int, default_action: np.ndarray, obs_dim: in
     ``action_space`` (the task's): executed actions outside it are refused (discrete: an integer index)."""
     path = Path(path)
     default_action = np.atleast_1d(np.asarray(default_action, dtype=np.float64))
-    metadata, messages = read_episode(path)
-    custom = metadata.get("custom_data") or {}
+    file = read_file(path)  # every CRC, the footer and the layout checked; then every message decoded
+    messages = [(raw.cdr, decode_message(file.path, raw), raw.topic) for raw in file.messages]
+    custom = file.metadata.get("custom_data") or {}
     if custom.get(INCOMPLETE):
         raise ValueError(f"{path}: incomplete recording ({custom[INCOMPLETE]}); not trained on")
     copies = int(custom["copies"]) if str(custom.get("copies", "")).isdigit() else 0
-    steps, executed, versions, interventions, owner, last = {}, {}, {}, 0, None, -1
-    for message in messages:
-        value = message.data
+    steps, executed, versions, interventions, owner, last, step_bytes = {}, {}, {}, 0, None, -1, {}
+    for cdr, value, message_topic in messages:
         if owner is None:
             owner = (value.episode, value.copy)
             for key in ("episode", "copy"):
                 if str(custom.get(key, "")).isdigit() and int(custom[key]) != getattr(value, key):
-                    raise ValueError(f"{path}: {message.topic} is for {key} {getattr(value, key)}, the file's "
+                    raise ValueError(f"{path}: {message_topic} is for {key} {getattr(value, key)}, the file's "
                                      f"metadata says {custom[key]}")
             if copies and (value.copy >= copies or value.episode % copies != value.copy):
                 raise ValueError(f"{path}: episode {value.episode} of copy {value.copy} does not fit the run's "
                                  f"{copies} copies (copy k runs episodes k, k+K, ...)")
         elif (value.episode, value.copy) != owner:
-            raise ValueError(f"{path}: {message.topic} step {value.step} is for episode {value.episode} copy "
+            raise ValueError(f"{path}: {message_topic} step {value.step} is for episode {value.episode} copy "
                              f"{value.copy}, the file's is episode {owner[0]} copy {owner[1]}")
-        topic = message.topic.rsplit("/", 1)[-1]
+        topic = message_topic.rsplit("/", 1)[-1]
         if topic == "step":
             if value.step <= last:
                 raise ValueError(f"{path}: step records out of order (step {value.step} after {last})")
@@ -98,7 +106,7 @@ def load_episode(path, feature_dim: int, default_action: np.ndarray, obs_dim: in
             if abs(value.reward) > MAX_MAGNITUDE or np.max(np.abs(value.obs), initial=0.0) > MAX_MAGNITUDE:
                 raise ValueError(f"{path}: step {value.step}: reward or observation magnitude above {MAX_MAGNITUDE:g}")
             last = value.step
-            steps[value.step] = value
+            steps[value.step], step_bytes[value.step] = value, cdr
         elif topic == "executed_action":
             if value.action.size != default_action.size:
                 raise ValueError(f"{path}: executed_action step {value.step}: {value.action.size} values, "
@@ -130,7 +138,26 @@ def load_episode(path, feature_dim: int, default_action: np.ndarray, obs_dim: in
         path, last.episode, np.array([r.obs for r in records[:-1]]).reshape(final, -1), actions,
         np.array([r.reward for r in records[1:]]), np.array([r.cost for r in records[1:]]), last.obs,
         last.terminated, last.truncated, bool(last.terminated and last.cost >= 1.0), int(interventions),
-        sum(t not in executed for t in range(final)), np.array([versions.get(t, -1) for t in range(final)]))
+        sum(t not in executed for t in range(final)), np.array([versions.get(t, -1) for t in range(final)]),
+        content_digest(step_bytes[t] for t in range(final + 1)))
+
+
+def content_digest(step_records) -> str:
+    """SHA-256 (hex) of an episode's step records (CDR bytes, in step order), each length-prefixed."""
+    digest = hashlib.sha256()
+    for cdr in step_records:
+        digest.update(len(cdr).to_bytes(8, "little"))
+        digest.update(cdr)
+    return digest.hexdigest()
+
+
+class EpisodeIndex:
+    """The episodes ingested so far, by content: ``first[digest]`` is the file each was read from;
+    ``duplicates`` counts the files skipped as the same episode again."""
+
+    def __init__(self):
+        self.first: dict[str, Path] = {}
+        self.duplicates = 0
 
 
 def finished_episode_files(folders) -> list[Path]:
@@ -140,14 +167,23 @@ def finished_episode_files(folders) -> list[Path]:
 
 
 def load_episodes(paths, feature_dim: int, default_action: np.ndarray, obs_dim: int | None = None,
-                  warn=None, action_space=None) -> tuple[list[EpisodeRollout], list[Path]]:
+                  warn=None, action_space=None, index: EpisodeIndex | None = None) -> tuple[list[EpisodeRollout], list[Path]]:
     """(episodes, skipped files): a file that is not a valid complete episode (corrupt, truncated,
     incomplete, an old-layout recording, unreadable) is skipped with one ``warn(line)`` naming it,
-    never an exception."""
+    never an exception; so is one holding an episode already ingested (``index``, kept across calls by
+    the caller; without one, duplicates within these paths)."""
     episodes, skipped = [], []
+    index = index if index is not None else EpisodeIndex()
     for path in paths:
         try:
-            episodes.append(load_episode(path, feature_dim, default_action, obs_dim, action_space))
+            episode = load_episode(path, feature_dim, default_action, obs_dim, action_space)
+            first = index.first.get(episode.digest)
+            if first is not None:
+                index.duplicates += 1
+                raise ValueError(f"{path}: the same episode as {first} (step records' SHA-256 {episode.digest[:16]}), "
+                                 "already ingested")
+            index.first[episode.digest] = episode.path
+            episodes.append(episode)
         except Exception as error:  # noqa: BLE001 - no file may stop the learner
             skipped.append(Path(path))
             line = str(error).strip().splitlines()[0] if str(error).strip() else ""

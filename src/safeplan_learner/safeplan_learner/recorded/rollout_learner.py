@@ -25,7 +25,7 @@ from ..algos.registry import ALGOS, RunConfig
 from ..algos.lagrange import Lagrange
 from ..learning.rollout_buffer import RolloutBuffer
 from ..learning.networks import ActorCritic
-from .episodes import EpisodeRollout, load_episodes
+from .episodes import EpisodeIndex, EpisodeRollout, load_episodes
 from ..learning.trainer import BACKBONES, CHECKPOINT, update_backbone
 
 GRAPH_ALGOS = ("ppo", "ppo_lag", "ppo_buffer", "ppo_lag_buffer")
@@ -49,12 +49,14 @@ class RolloutLearner:
         self.optimizers = BACKBONES[self.spec.backbone].make_optimizers(self.ac, run.algo_config)
         self.lagrange = Lagrange(run.lagrange) if run.lagrange is not None else None
         self.epoch, self.env_steps, self.cumulative_failures = 0, 0, 0
+        self.ingested = EpisodeIndex()  # every episode read, by content: a copy of one is skipped (duplicates)
 
     def load_files(self, paths, warn=None) -> tuple[list[EpisodeRollout], list[Path]]:
         """(episodes, skipped files) of recorded episode files with this task's sizes; each skipped file
-        (corrupt, truncated, incomplete, old-layout or invalid, actions outside the action space) gets one
-        ``warn(line)`` naming it."""
-        return load_episodes(paths, self.feature_dim, self.default_action, self.obs_dim, warn, self.action_space)
+        (corrupt, truncated, incomplete, old-layout or invalid, actions outside the action space, or an episode
+        this learner has read before, under any name: ``ingested``) gets one ``warn(line)`` naming it."""
+        return load_episodes(paths, self.feature_dim, self.default_action, self.obs_dim, warn, self.action_space,
+                             self.ingested)
 
     def update(self, episodes: list[EpisodeRollout]) -> dict:
         """One epoch from whole episodes: GAE (bootstrapping truncated ends), then the backbone's update."""
