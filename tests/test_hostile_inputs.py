@@ -216,6 +216,13 @@ class Peer:
     def pub(self, kind, topic):
         return self.node.create_publisher(kind, topic, 1000)
 
+    def source(self, name, fleet_topic):
+        """A fleet participant: a node ``/name`` publishing on its own topic ``<fleet_topic>/name``."""
+        node = rclpy.create_node(name, context=self.node.context)
+        self.executor.add_node(node)
+        self.extra = [*getattr(self, "extra", []), node]
+        return node.create_publisher(Recovery, f"{fleet_topic}/{name}", 1000)
+
     def tap(self, kind, topic):
         self.received[topic] = []
         self.node.create_subscription(kind, topic, self.received[topic].append, 1000)
@@ -233,7 +240,7 @@ class Peer:
 
     def close(self):
         self.executor.shutdown()
-        for node in (*self.nodes, self.node):
+        for node in (*self.nodes, self.node, *getattr(self, "extra", [])):
             node.destroy_node()
 
 
@@ -270,16 +277,17 @@ def test_shield_node_fuzz(ros_context):
     from safeplan_interfaces.msg import InterventionBatch
     from safeplan_shield.shield_node import ShieldNode
     shield = ShieldNode(context=ros_context, parameter_overrides=params(
-        feature_dim=2, n_actions=3, copies=2, fleet_topic="/fuzz/fleet", fleet_allowed_sources=[5, 6], fleet_burst=2,
+        feature_dim=2, n_actions=3, copies=2, fleet_topic="/fuzz/fleet", fleet_allowed_publishers=["/src5", "/src6"], fleet_burst=2,
         fleet_rate_limit=0.001, feature_low=-1.0, feature_high=1.0, diagnostics_period=0.0))
     peer = Peer(ros_context, shield)
     try:
-        steps, actions, fleet = (peer.pub(StepBatch, "step"), peer.pub(ActionBatch, "proposed_action"),
-                                 peer.pub(Recovery, "/fuzz/fleet"))
+        steps, actions = peer.pub(StepBatch, "step"), peer.pub(ActionBatch, "proposed_action")
+        sources = {n: peer.source(f"src{n}", "/fuzz/fleet") for n in (5, 6, 9)}  # each source on its own fleet topic
         peer.tap(ActionBatch, "executed_action")
         peer.tap(InterventionBatch, "intervention")
         peer.spin_until(lambda: steps.get_subscription_count() and actions.get_subscription_count()
-                        and fleet.get_subscription_count() and shield._executed_pub.get_subscription_count())
+                        and all(p.get_subscription_count() for p in sources.values())
+                        and shield._executed_pub.get_subscription_count())
         session, expected = shield.session, zero_drops()
         base = [rec(0, 0, 0, cost=0.9), rec(1, 1, 0, cost=0.9)]
         steps.publish(step_batch_message(base))
@@ -303,7 +311,7 @@ def test_shield_node_fuzz(ros_context):
                            (recovery(6, reward=math.nan), "rejected_fleet"), (recovery(9), "fleet_not_allowed"),
                            (recovery(6), None), (recovery(6, action=7.0), "fleet_out_of_bounds"),
                            (recovery(6), "fleet_rate_limited")):
-            fleet.publish(msg)
+            sources[msg.source].publish(msg)  # the transport names the source; the payload's id is not read
             if cause:
                 expected[cause] += 1
         peer.spin_until(lambda: session.dropped == expected)
@@ -469,7 +477,7 @@ def test_a_k4_graph_survives_one_hostile_message_on_every_topic(ros_context):
     from safeplan_shield.cmd_vel_node import CmdVelShieldNode
     from safeplan_shield.shield_node import ShieldNode
     from safeplan_sim.sim_node import SimNode
-    sim_node = SimNode(context=ros_context, parameter_overrides=params(task="goal_nav", copies=4, action_timeout=30.0,
+    sim_node = SimNode(context=ros_context, parameter_overrides=params(task="goal_nav", copies=4, action_timeout=2.0,
                                                                        min_subscribers=3))
     shield = ShieldNode(context=ros_context, parameter_overrides=params(feature_dim=66, n_actions=5, copies=4,
                                                                         fleet_topic="/fuzz/fleet", feature_low=-1.0,
@@ -485,12 +493,15 @@ def test_a_k4_graph_survives_one_hostile_message_on_every_topic(ros_context):
     try:
         last = []
         peer.node.create_subscription(StepBatch, "step", last.append, 1000)
+        fleet = peer.source("rogue7", "/fuzz/fleet")
+        sim = sim_node.sim
+        peer.spin_until(lambda: sim.started and sim.batches_applied >= 5 and fleet.get_subscription_count(), timeout=60)
+        # a second writer on every topic, joining the running graph (the bound ones then refuse it)
         pubs = {name: peer.pub(kind, topic) for name, kind, topic in (
             ("step", StepBatch, "step"), ("proposed", ActionBatch, "proposed_action"),
             ("executed", ActionBatch, "executed_action"), ("intervention", InterventionBatch, "intervention"),
-            ("info", PolicyInfoBatch, "policy_info"), ("fleet", Recovery, "/fuzz/fleet"), ("twist", Twist, "cmd_vel_in"))}
-        sim = sim_node.sim
-        peer.spin_until(lambda: sim.started and sim.batches_applied >= 5, timeout=60)
+            ("info", PolicyInfoBatch, "policy_info"), ("twist", Twist, "cmd_vel_in"))}
+        pubs["fleet"] = fleet
         peer.spin_until(lambda: last and [(s.episode, s.step) for s in last[-1].steps] == sim.keys())
         before = sim.batches_applied
         replay = last[-1]
@@ -504,12 +515,19 @@ def test_a_k4_graph_survives_one_hostile_message_on_every_topic(ros_context):
         pubs["info"].publish(PolicyInfoBatch(infos=[PolicyInfo(copy=3, log_prob=math.inf, value=1e308)]))
         pubs["fleet"].publish(recovery_message(RecoveryRecord(7, 1e308, np.full(66, 1e12), np.array([0.0]))))
         pubs["twist"].publish(Twist(linear=type(Twist().linear)(x=math.nan)))
+        peer.spin_for(0.3)
+        for name in ("step", "proposed", "executed"):  # the second writers leave: the bound streams go on
+            peer.node.destroy_publisher(pubs[name])
         peer.spin_until(lambda: sim.batches_applied >= before + 10, timeout=60)
         order = ("replayed_step", "out_of_order_step")  # the graph may have moved on before the copy arrives
-        assert sum(shield.session.dropped[c] for c in order) == 1 and sum(policy.dropped[c] for c in order) == 1
+        refused = shield.refused_counts()
+        assert shield.bound["step"].refused["foreign_publisher"] >= 1 and sum(shield.session.dropped[c] for c in order) == 0
+        assert shield.bound["proposed_action"].refused["foreign_publisher"] >= 1
+        assert sim_node._action_bound.refused["foreign_publisher"] >= 1 and sim.dropped["malformed"] == 0
+        assert refused["refused_ambiguous_publisher"] == refused["refused_publisher_not_allowed"] == 0
+        assert sum(policy.dropped[c] for c in order) == 1  # the policy's step stream is checked by order only
         assert shield.session.dropped["fleet_out_of_bounds"] == 1  # the poisoned tuple is not in D
         assert (np.abs(shield.shield.buffer.view().features) <= 1.0 + 1e-6).all()
-        assert shield.session.dropped["malformed_action"] >= 1 and sim.dropped["malformed"] + sim.dropped["stale"] >= 1
         assert cmd_vel.filter.refused["twist_non_finite"] == 1
         assert applied and all(isinstance(a, int) and 0 <= a < 5 for a in applied)
     finally:

@@ -12,6 +12,7 @@ from safeplan_interfaces.msg import ActionBatch, StepBatch  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
 from safeplan_shield.messages import ActionRecord, action_batch_message, step_batch_records  # noqa: E402
+from safeplan_shield.bound_topics import BOUND_CAUSES  # noqa: E402
 from safeplan_sim.sim_node import SimNode  # noqa: E402
 
 
@@ -81,7 +82,8 @@ def test_a_missing_action_gets_the_safe_default_and_a_diagnostic(graph):
     assert node.sim.defaults_applied >= 2
     status = diagnostics[0].status[0]
     assert (status.name, status.hardware_id, status.level) == ("/sim_node: safe default action", "safeplan", DiagnosticStatus.WARN)
-    assert [kv.key for kv in status.values] == ["defaults_applied", "dropped_malformed", "dropped_stale", "dropped_duplicate"]
+    assert [kv.key for kv in status.values] == ["defaults_applied", "dropped_malformed", "dropped_stale", "dropped_duplicate",
+                                                *(f"refused_{c}" for c in BOUND_CAUSES), "action_publisher"]
     assert abs(diagnostics[0].header.stamp.sec - time.time()) < 60  # stamped with the node's (system) clock
 
 

@@ -26,7 +26,8 @@ from safeplan_shield.node_main import run_node
 from safeplan_shield.node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
 from safeplan_interfaces.msg import ActionBatch, StepBatch
 
-from safeplan_shield.messages import QUEUE_DEPTH, action_batch_records, step_batch_message
+from safeplan_shield.bound_topics import BoundSubscription
+from safeplan_shield.messages import QUEUE_DEPTH, action_batch_max_bytes, action_batch_records, step_batch_message
 
 from .lockstep import LockstepSim
 
@@ -57,7 +58,10 @@ class SimNode(Node):
                                self.get_parameter("seed").value)
         self._step_pub = self.create_publisher(StepBatch, "step", QUEUE_DEPTH)
         self._diagnostics = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_DEPTH)
-        self._action_sub = self.create_subscription(ActionBatch, "executed_action", self._on_action, QUEUE_DEPTH)
+        # bound to its first DDS writer (the shield, or the policy when unshielded): a second writer is refused
+        self._action_bound = BoundSubscription(self, ActionBatch, "executed_action", self._on_action, QUEUE_DEPTH,
+                                               action_batch_max_bytes(self.sim.copies, self.sim.action_dim))
+        self._action_sub = self._action_bound.subscription
         self.create_service(Trigger, "~/reset", self._on_reset)
         self._published_at = None
         self._ready_since = None
@@ -101,7 +105,9 @@ class SimNode(Node):
         self._diagnostics.publish(diagnostic_array(
             self, f"{self.get_fully_qualified_name()}: safe default action", True,
             f"no valid action batch for the {self.sim.copies} copies in time; applied the safe default",
-            {"defaults_applied": self.sim.defaults_applied, **{f"dropped_{c}": n for c, n in self.sim.dropped.items()}}))
+            {"defaults_applied": self.sim.defaults_applied, **{f"dropped_{c}": n for c, n in self.sim.dropped.items()},
+             **{f"refused_{c}": n for c, n in self._action_bound.refused.items()},
+             "action_publisher": self._action_bound.binding.describe()}))
 
     def _on_action(self, msg: ActionBatch) -> None:
         try:
