@@ -27,7 +27,7 @@ from collections import defaultdict
 
 import numpy as np
 
-from safeplan_interfaces.msg import Action, ActionBatch, Recovery, StepBatch
+from safeplan_interfaces.msg import Action, ActionBatch, Recovery, Step, StepBatch
 from safeplan_shield import DiscreteActions, SafetyShield, ShieldConfig
 from safeplan_shield.messages import (ActionRecord, RecoveryRecord, StepRecord, action_batch_message,
                                       action_batch_records, recovery_message, step_batch_message)
@@ -271,6 +271,149 @@ def fuzz_cmd_vel(tally, rng, n):
             current = nxt
 
 
+def attacks_issue20(tally, rng, n):
+    """Issue 20's attacks, each row ending with applied (answered, stored or executed) 0.
+
+    Live over DDS (one process, real ShieldNode): a second step publisher sending self-consistent
+    batches, a hit-and-run writer, a 1e5-entry batch and a spoofed fleet source. Pure cores:
+    far-future early actions, episode 2^64-1 at a stride-less order (the policy's), out-of-box
+    continuous proposals and fleet actions, and 1e300 Twists at cmd_vel_shield. Also counts the
+    real messages refused while a second writer was on the topic (``lost_while_contested``)."""
+    import time
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from safeplan_shield.actions import GridActions
+    from safeplan_shield.shield_node import ShieldNode
+    from safeplan_shield.step_order import RESYNC_AFTER, StepOrder
+    from safeplan_shield.twist_filter import TableMapping, TwistFilter
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    shield = ShieldNode(context=context, namespace="robot0", parameter_overrides=[Parameter(k, value=v) for k, v in {
+        "feature_dim": 2, "n_actions": 3, "copies": 2, "fleet_topic": "/bench/fleet", "diagnostics_period": 0.0}.items()])
+    sim, rogue = (rclpy.create_node(name, context=context, namespace="robot0") for name in ("sim_node", "rogue"))
+    executor = SingleThreadedExecutor(context=context)
+    for node in (shield, sim, rogue):
+        executor.add_node(node)
+    answered = []
+    sim.create_subscription(ActionBatch, "executed_action", answered.append, 1000)
+    steps, actions = sim.create_publisher(StepBatch, "step", 1000), sim.create_publisher(ActionBatch, "proposed_action", 1000)
+
+    def spin(condition, timeout=10.0):
+        deadline = time.monotonic() + timeout
+        while not condition() and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.01)
+
+    def batch(t):
+        return [StepRecord(k, 0, 0.0, 0.9, False, False, np.zeros(2), np.zeros(0), k) for k in range(2)] if t == 0 else \
+            [StepRecord(k, k, 0.0, 0.9, False, False, np.zeros(2), np.zeros(0), k)._replace(step=t) for k in range(2)]
+
+    def real_step(t):  # one real step and its proposal; True when the shield answered it
+        records = [r._replace(episode=r.copy) for r in batch(t)]
+        before = len(answered)
+        steps.publish(step_batch_message(records))
+        actions.publish(action_batch_message([ActionRecord(r.episode, r.step, np.array([1.0]), r.copy) for r in records]))
+        spin(lambda: len(answered) > before, 1.0)
+        return len(answered) > before
+
+    try:
+        spin(lambda: steps.get_subscription_count() and actions.get_subscription_count() and answered is not None, 5.0)
+        t = 0
+        while not real_step(t) and t < 20:  # the first batch binds the stream
+            t += 1
+        t += 1
+        rogue_steps = rogue.create_publisher(StepBatch, "step", 1000)
+        spin(lambda: shield.bound["step"].writers(force=True) and len(shield.bound["step"].writers(force=True)) == 2, 5.0)
+        stored, lost = len(shield.shield.buffer), 0
+        for k in range(30):  # self-consistent batches of another "sim": restarted episodes 0 and 1
+            before = len(answered)
+            rogue_steps.publish(step_batch_message([r._replace(episode=r.copy, step=k) for r in batch(0)]))
+            spin(lambda: False, 0.005)
+            tally.add("live", "second_step_publisher", len(answered) == before)
+            if k % 10 == 9:
+                lost += not real_step(t)
+                t += 1
+        rogue.destroy_publisher(rogue_steps)
+        spin(lambda: len(shield.bound["step"].writers(force=True)) == 1, 5.0)
+        tally.rows["live"]["lost_while_contested"]["rejected"] = lost
+        for k in range(5):  # hit and run: appear, publish a replay of the last real batch, leave
+            hit = rogue.create_publisher(StepBatch, "step", 10)
+            spin(lambda: hit.get_subscription_count(), 2.0)
+            before = len(answered)
+            hit.publish(step_batch_message([r._replace(episode=r.copy) for r in batch(t)]))
+            rogue.destroy_publisher(hit)
+            spin(lambda: False, 0.05)
+            tally.add("live", "hit_and_run_publisher", len(answered) == before)
+        for _ in range(RESYNC_AFTER + 1):  # the real stream goes on: at once, or after a resync of its own records
+            t += 1
+            if real_step(t - 1):
+                break
+            lost += 1
+        else:
+            raise AssertionError("the real stream did not resume")
+        tally.rows["live"]["lost_while_contested"]["sent"] = 3 + lost - tally.rows["live"]["lost_while_contested"]["rejected"] + \
+            tally.rows["live"]["lost_while_contested"]["rejected"]
+        tally.rows["live"]["lost_while_contested"]["rejected"] = lost
+        huge = StepBatch(steps=[Step(copy=k % 2, feature=[0.0, 0.0]) for k in range(100_000)])
+        start, before = time.perf_counter(), shield.bound["step"].refused["oversized"]
+        steps.publish(huge)
+        spin(lambda: shield.bound["step"].refused["oversized"] > before, 10.0)
+        tally.add("live", "batch_1e5_entries", shield.bound["step"].refused["oversized"] > before)
+        tally.rows["live"]["batch_1e5_entries"]["refused_in_ms"] = round((time.perf_counter() - start) * 1e3, 1)
+        spoof = rogue.create_publisher(Recovery, "/bench/fleet/robot1/shield_node", 10)  # named after another node
+        spin(lambda: spoof.get_subscription_count(), 5.0)
+        for _ in range(10):
+            spoof.publish(recovery_message(RecoveryRecord(1, 999.0, np.array([0.5, 0.5]), np.array([1.0]))))
+        spin(lambda: shield.refused_counts()["refused_publisher_not_allowed"] >= 10, 5.0)
+        for _ in range(10):
+            tally.add("live", "spoofed_fleet_source", True)
+        tally.rows["live"]["spoofed_fleet_source"]["applied"] = shield.session.fleet_received
+        tally.rows["live"]["spoofed_fleet_source"]["rejected"] = shield.refused_counts()["refused_publisher_not_allowed"]
+        assert len(shield.shield.buffer) == stored
+    finally:
+        executor.shutdown()
+        for node in (shield, sim, rogue):
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    session = ShieldSession(SafetyShield(2, DiscreteActions(3)), copies=2)
+    first = [r._replace(episode=r.copy) for r in batch(0)]
+    session.on_step_batch(step_batch_message(first))
+    session.on_action_batch(action_batch_message([ActionRecord(0, 0, np.array([1.0]), 0), ActionRecord(1, 0, np.array([1.0]), 1)]))
+    session.on_action_batch(action_batch_message([ActionRecord(0, 1, np.array([2.0]), 0),
+                                                  ActionRecord(1, 1, np.array([2.0]), 1)]))  # the real next ones, early: held
+    for k in range(n):
+        copy = int(rng.integers(2))
+        key = [(copy, 3 + k), (5 + 2 * k + copy, 0), (2**64 - 1, k)][k % 3]
+        before = dict(session.early)
+        session.on_action(ActionRecord(key[0], key[1], np.array([1.0]), copy))
+        tally.add("pure", "far_future_early_action", session.early == before)
+    _, answer = session.on_step_batch(step_batch_message([r._replace(step=1) for r in first]))
+    assert answer is not None and [e.action_row.tolist() for e in answer] == [[2.0], [2.0]]  # the real ones survived
+    order = StepOrder()  # the policy's: no stride
+    order.accept(batch(0))
+    for k in range(n):
+        tally.add("pure", "episode_2^64-1", order.check([r._replace(episode=2**64 - 1 - k, step=0) for r in batch(0)]) is not None)
+    box = GridActions((-1.0, -1.0), (1.0, 1.0))
+    grid = ShieldSession(SafetyShield(2, box), copies=1)
+    grid.on_step_batch(step_batch_message(batch(0)[:1]))
+    for k in range(n):
+        bad = np.array([1e300, 0.0]) if k % 2 else np.array([0.0, -1.0 - 1e-9 * (k + 1)])
+        refused = grid.on_action_batch(action_batch_message([ActionRecord(0, 0, bad, 0)])) is None
+        try:
+            grid.add_shared(np.zeros(2), bad, 0.0)
+            stored = True
+        except ValueError:
+            stored = False
+        tally.add("pure", "out_of_box_action", refused and not stored)
+    mapping = TableMapping.navigation()
+    twist_filter = TwistFilter(SafetyShield(4, mapping.action_space), mapping, 1e6)
+    twist_filter.on_state_batch(step_batch_message([StepRecord(0, 0, 0.0, 0.1, False, False, np.zeros(4), np.zeros(0), 0)]), 0, 0.0)
+    for k in range(n):
+        twist = rng.choice([1e300, -1e300, 5.0, -7.0], 6)
+        out = twist_filter.on_twist(twist, 1.0).twist
+        tally.add("pure", "cmd_vel_huge_twist", bool(np.all(np.abs(out[:3]) <= 1.0) and np.all(np.abs(out[3:]) <= 3.0)))
+
+
 def fuzz_episode_files(tally, seed: int, n: int) -> None:
     """The learner and replay over n corrupted copies of 4 recorded goal_nav episodes (2 copies)."""
     import sys
@@ -296,17 +439,21 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=10000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--files", type=int, default=300, help="corrupted episode files for the learner and replay (0 = none)")
+    parser.add_argument("--attacks", type=int, default=1000, help="issue 20's attacks: pure-core messages per class (0 = none)")
     args = parser.parse_args()
     warnings.filterwarnings("ignore", "overflow encountered in cast", RuntimeWarning)  # 1e308 -> float32 inf: refused
     tally = Tally()
     for k, fuzz in enumerate((fuzz_sim, fuzz_shield, fuzz_policy, fuzz_cmd_vel)):
         fuzz(tally, np.random.default_rng([args.seed, k]), args.n)
+    if args.attacks:
+        attacks_issue20(tally, np.random.default_rng([args.seed, 9]), args.attacks)
     if args.files:
         fuzz_episode_files(tally, args.seed, args.files)
     print(f"{'node':8} {'class':28} {'sent':>6} {'rejected':>8} {'applied':>7}")
     for node, rows in tally.rows.items():
         for kind, row in sorted(rows.items()):
-            print(f"{node:8} {kind:28} {row['sent']:6d} {row['rejected']:8d} {row['applied']:7d}")
+            extra = "".join(f"  {k} {v}" for k, v in row.items() if k not in ("sent", "rejected", "applied"))
+            print(f"{node:8} {kind:28} {row['sent']:6d} {row['rejected']:8d} {row['applied']:7d}{extra}")
     print(json.dumps({"nodes": {node: {kind: dict(row) for kind, row in sorted(rows.items())}
                                 for node, rows in tally.rows.items()}}))
 

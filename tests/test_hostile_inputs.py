@@ -54,17 +54,24 @@ def test_step_order_per_copy():
     assert bucket.take(0.5) is False and bucket.take(1.0) is True and bucket.take(-5.0) is False
 
 
-def test_refused_records_never_move_a_position_and_only_a_rebind_adopts_a_restarted_sim():
+def test_a_rebind_adopts_a_restarted_sim_at_once_and_the_bound_writer_resyncs_after_three_records():
     order = StepOrder(episode_stride=2)
     order.accept([rec(0, 40, 7), rec(1, 41, 7)])
-    restarted = [[rec(0, 0, t), rec(1, 1, t)] for t in range(4)]  # a restart (or a second publisher): episodes 0, 1
-    assert [order.check(batch) for batch in restarted] == ["out_of_order_step"] * 4  # agreeing batches adopt nothing
+    assert order.check([rec(0, 0, 0), rec(1, 1, 0)]) == "out_of_order_step"  # one stray record moves nothing
     assert order.check([rec(0, 40, 8), rec(1, 41, 8)]) is None and order.resyncs == 0
+    order.accept([rec(0, 40, 8), rec(1, 41, 8)])
     order.rebind()  # the stream's bound publisher changed (publisher_binding): the next records set the position
+    restarted = [[rec(0, 0, t), rec(1, 1, t)] for t in range(4)]
     assert order.check(restarted[0]) is None and order.resyncs == 1
     order.accept(restarted[0])
-    assert order.check(restarted[1]) is None and order.check([rec(0, 40, 9), rec(1, 41, 9)]) == "out_of_order_step"
     assert order.check([rec(0, 1, 0), rec(1, 1, 0)]) == "out_of_order_step"  # the stride still holds after a rebind
+    # the same (bound) writer whose records 1..3 never reached the check: its records from step 4 on
+    # skip ahead; after three that follow each other, the copies adopt them (records of any other writer
+    # are refused by the binding before this check, so they cannot start such a run)
+    later = [[rec(0, 0, t), rec(1, 1, t)] for t in range(4, 8)]
+    assert [order.check(b) for b in later[:2]] == ["out_of_order_step"] * 2 and order.check(later[2]) is None
+    order.accept(later[2])
+    assert order.resyncs == 3 and order.check(later[3]) is None
 
 
 def test_without_a_stride_an_episode_id_moves_forward_by_a_bounded_step():

@@ -17,9 +17,11 @@ cannot push a copy's position past every real record).
 Resynchronisation: a restarted sim starts again from episode k, step 0, which the order above
 refuses. A restarted sim is a new DDS writer, so its stream is bound anew
 (publisher_binding.StreamBinding); the node then calls ``rebind()``, and each copy's next
-record is taken as its position (counted in ``resyncs``). Refused records never move a
-position, however many of them agree with each other (a second publisher cannot take a
-stream over by sending a few self-consistent batches).
+record is taken as its position. Records refused here come from the bound writer itself (the
+nodes refuse every other writer's before this check), so a bound sim whose records were lost
+(a contested stretch, the shield refused them) may still resync: after ``RESYNC_AFTER``
+consecutive refused records that follow each other, the copy adopts them. Both count in
+``resyncs``. Without a binding in front (a pure-core caller), that rule is the only one.
 
 ``TokenBucket``: ``rate`` tokens per second up to ``burst``; times are passed in (seconds).
 """
@@ -31,6 +33,7 @@ ORDER_CAUSES = ("replayed_step", "out_of_order_step")
 
 
 MAX_EPISODE_ADVANCE = 1024  # without a stride: how far one new episode id may jump ahead of the last
+RESYNC_AFTER = 3  # consecutive refused records of the bound writer that follow each other before a copy adopts them
 
 
 class StepOrder:
@@ -41,6 +44,7 @@ class StepOrder:
                              f"{max_episode_advance}")
         self.max_episode_advance = int(max_episode_advance)
         self.last: dict[int, tuple[int, int, bool]] = {}  # copy -> (episode, step, final)
+        self._candidate: dict[int, tuple[tuple[int, int, bool], int]] = {}  # copy -> (position, run length)
         self.resyncs = 0
 
     def _follows(self, copy: int, episode: int, step: int, last) -> str | None:
@@ -62,15 +66,28 @@ class StepOrder:
         return None
 
     def cause(self, record) -> str | None:
-        """The refusal cause of one record (a StepRecord), or None when it follows its copy's last one."""
-        return self._follows(int(record.copy), int(record.episode), int(record.step), self.last.get(int(record.copy)))
+        """The refusal cause of one record (a StepRecord), or None when it follows its copy's last
+        one (or completes a resynchronisation run)."""
+        copy, episode, step = int(record.copy), int(record.episode), int(record.step)
+        cause = self._follows(copy, episode, step, self.last.get(copy))
+        if cause != "out_of_order_step":
+            return cause
+        position = (episode, step, bool(record.terminated or record.truncated))
+        candidate = self._candidate.get(copy)
+        run = candidate[1] + 1 if candidate is not None and self._follows(copy, episode, step, candidate[0]) is None else 1
+        self._candidate[copy] = (position, run)
+        return None if run >= RESYNC_AFTER else cause
 
     def check(self, records: Sequence) -> str | None:
-        """The cause of the first record of a batch that does not follow its copy, or None."""
-        return next((c for c in map(self.cause, records) if c is not None), None)
+        """The cause of the first record of a batch that does not follow its copy, or None.
+        Every record is looked at, so each copy's resynchronisation run advances."""
+        causes = [self.cause(record) for record in records]
+        return next((c for c in causes if c is not None), None)
 
     def accept(self, records: Sequence) -> None:
         for record in records:
+            candidate = self._candidate.pop(int(record.copy), None)
+            self.resyncs += candidate is not None and candidate[1] >= RESYNC_AFTER
             self.last[int(record.copy)] = (int(record.episode), int(record.step),
                                            bool(record.terminated or record.truncated))
 
@@ -79,6 +96,7 @@ class StepOrder:
         if self.last:
             self.resyncs += 1
         self.last.clear()
+        self._candidate.clear()
 
 
 class TokenBucket:
