@@ -13,7 +13,7 @@ def test_runner_loads_a_trained_checkpoint_and_acts_like_it(tmp_path):
     train("goal_nav", "ppo", 200, 0, tmp_path / "run", overrides={"train.steps_per_epoch": 200, "train.n_envs": 2}, quiet=True)
     runner = PolicyRunner("goal_nav")
     runner.load(tmp_path / "run" / "checkpoint.pt")
-    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)["ac"]
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)["ac"]
     for key, value in runner.ac.state_dict().items():
         assert torch.equal(value, state[key])
     action, logp, v, vc = runner.act(np.zeros(runner.obs_dim))
@@ -98,7 +98,7 @@ def test_runner_refuses_bad_checkpoints_and_keeps_its_weights(tmp_path):
     before = {k: v.clone() for k, v in runner.ac.state_dict().items()}
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"nope")
-    with pytest.raises(ValueError, match="bad.pt: not a usable on-policy checkpoint"):
+    with pytest.raises(ValueError, match=r"\(not_a_checkpoint\): .*bad.pt: not a torch checkpoint"):
         runner.load(bad)
     assert all(torch.equal(v, before[k]) for k, v in runner.ac.state_dict().items())
 

@@ -63,11 +63,15 @@ class Replay:
         return tuple(torch.as_tensor(a[index]) for a in (self.obs, self.actions, self.rewards, self.next_obs, self.terminated))
 
     def state(self) -> dict:
-        return {k: getattr(self, k) for k in ("obs", "next_obs", "actions", "rewards", "terminated", "pos", "count")}
+        """The arrays as tensors (copies), so a checkpoint holds no numpy objects and loads weights_only."""
+        arrays = ("obs", "next_obs", "actions", "rewards", "terminated")
+        return {**{k: torch.from_numpy(getattr(self, k).copy()) for k in arrays}, "pos": self.pos, "count": self.count}
 
     def load(self, state: dict) -> None:
         for k, v in state.items():
-            setattr(self, k, v if not isinstance(v, np.ndarray) else v.copy())
+            if isinstance(v, torch.Tensor):
+                v = v.numpy()
+            setattr(self, k, v.copy() if isinstance(v, np.ndarray) else v)
 
 
 class IntrinsicFearAgent:

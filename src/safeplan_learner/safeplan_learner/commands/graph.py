@@ -84,7 +84,8 @@ def plan_graph(task: str, algo: str, steps: int, seed: int, out: Path, robots: i
     nodes = [NodeProcess("learner_node", "safeplan_learner", "learner_node", parameters={
         "task": task, "algo": algo, "seed": seed, "out": str(out / "learner"), "episode_folders": folders,
         "steps_per_epoch": steps_per_epoch, "total_steps": steps}, remaps={"checkpoint_announce": ANNOUNCE_TOPIC})]
-    initial = str(out / "learner" / "checkpoints" / "epoch_0000.pt")
+    checkpoints = out / "learner" / "checkpoints"  # the learner's: the only folder policy nodes load announces from
+    initial = str(checkpoints / "epoch_0000.pt")
     for i in range(robots):
         ns, sim_seed = f"/robot{i}", seed * 1000 + i
         nodes.append(NodeProcess(f"robot{i}/recorder_node", "safeplan_sim", "recorder_node", ns,
@@ -100,7 +101,7 @@ def plan_graph(task: str, algo: str, steps: int, seed: int, out: Path, robots: i
                 shield["fleet_topic"] = FLEET_TOPIC
             nodes.append(NodeProcess(f"robot{i}/shield_node", "safeplan_shield", "shield_node", ns, shield))
         nodes.append(NodeProcess(f"robot{i}/policy_node", "safeplan_learner", "policy_node", ns,
-                                 {"task": task, "seed": sim_seed, "checkpoint": initial},
+                                 {"task": task, "seed": sim_seed, "checkpoint": initial, "checkpoint_dir": str(checkpoints)},
                                  {"checkpoint_announce": ANNOUNCE_TOPIC, **({} if shielded else {"proposed_action": "executed_action"})}))
         nodes.append(NodeProcess(f"robot{i}/sim_node", "safeplan_sim", "sim_node", ns,
                                  {"task": task, "seed": sim_seed, "copies": copies, "action_timeout": float(action_timeout),

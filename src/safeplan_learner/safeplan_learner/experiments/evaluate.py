@@ -14,28 +14,29 @@ ends and when the episode ends. With plan_horizon 1 this is exactly the paper's 
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import torch
 
 from ..algos.registry import resolve
+from ..learning.checkpoint_trust import CheckpointRefused, read_local_checkpoint
 from ..learning.trainer import Trainer
 
 EVAL_SEED_BASE = 1_000_000
 
 
 def load_trained(checkpoint) -> Trainer:
-    """A Trainer restored from a ``safeplan train`` checkpoint (its task, algorithm, config and seed)."""
-    path = Path(checkpoint)
+    """A Trainer restored from a ``safeplan train`` checkpoint (its task, algorithm, config and seed). The file
+    is the user's: ``read_local_checkpoint``'s rules (a regular file, bounded, weights_only), read once."""
+    file = read_local_checkpoint(checkpoint)
+    state = file.state()
     try:
-        state = torch.load(path, weights_only=False)
         task, algo, seed, sections = state["task"], state["algo"], state["seed"], state["config"]
-    except Exception as error:
-        raise ValueError(f"{path}: not a safeplan checkpoint ({type(error).__name__}: {error})".splitlines()[0]) from None
-    overrides = {f"{section}.{key}": value for section, values in sections.items() for key, value in values.items()}
-    trainer = Trainer(task, resolve(algo, overrides), seed, path.parent)
-    trainer.load(path)
+        overrides = {f"{section}.{key}": value for section, values in sections.items() for key, value in values.items()}
+    except (KeyError, TypeError, AttributeError) as error:
+        raise CheckpointRefused("not_a_checkpoint", file.path, f"no safeplan run in it (task, algo, seed, config: "
+                                f"{type(error).__name__})") from None
+    trainer = Trainer(task, resolve(algo, overrides), seed, file.path.parent)
+    trainer.restore(state, file.path)
     return trainer
 
 

@@ -44,6 +44,7 @@ from safeplan_sim.vector import make_vector_task
 from ..algos.registry import ALGOS, BACKBONES, RunConfig
 from ..algos.fear import IntrinsicFearAgent
 from ..algos.lagrange import Lagrange
+from .checkpoint_trust import DEFAULT_MAX_LOCAL_BYTES, CheckpointRefused, read_local_checkpoint, shown
 from .rollout_buffer import RolloutBuffer
 from .danger_stats import DangerStats
 from .networks import ActorCritic, NumpyActorCritic
@@ -276,15 +277,26 @@ class Trainer:
         torch.save(self.state_dict(), temporary)
         os.replace(temporary, self.out / CHECKPOINT)
 
-    def load(self, path: Path | None = None) -> None:
-        """Resume from ``path`` (default out/checkpoint.pt) and, for buffer variants, out/shield_buffer.npz."""
-        path = Path(path) if path is not None else self.out / CHECKPOINT
+    def load(self, path: Path | None = None, max_bytes: int = DEFAULT_MAX_LOCAL_BYTES) -> None:
+        """Resume from ``path`` (default out/checkpoint.pt) and, for buffer variants, out/shield_buffer.npz.
+        The file is the user's (``read_local_checkpoint``: a regular file of at most ``max_bytes`` bytes, loaded
+        weights_only); CheckpointRefused (a ValueError) names a bad one."""
+        file = read_local_checkpoint(Path(path) if path is not None else self.out / CHECKPOINT, max_bytes)
+        self.restore(file.state(), file.path)
+
+    def restore(self, state: dict, path: Path) -> None:
+        """Resume from the checkpoint dict ``state`` read from ``path`` (named in errors); ValueError if it is
+        another run's, CheckpointRefused('not_a_checkpoint') if an entry is missing or malformed."""
         try:
-            state = torch.load(path, weights_only=False)
-        except Exception as error:
-            raise ValueError(f"{path}: cannot read the checkpoint ({type(error).__name__}: {error})".splitlines()[0]) from None
+            self._restore(state, path)
+        except (KeyError, TypeError, AttributeError, RuntimeError) as error:
+            raise CheckpointRefused("not_a_checkpoint", path, f"missing or malformed entry ({type(error).__name__}: "
+                                    f"{str(error).splitlines()[0] if str(error) else ''})") from None
+
+    def _restore(self, state: dict, path: Path) -> None:
         if (state["task"], state["algo"], state["seed"]) != (self.task, self.run.algo, self.seed):
-            raise ValueError(f"{path}: checkpoint is for task {state['task']}, algo {state['algo']}, seed {state['seed']}; "
+            raise ValueError(f"{shown(path)}: checkpoint is for task {shown(state['task'], 40)}, algo "
+                             f"{shown(state['algo'], 40)}, seed {shown(state['seed'], 40)}; "
                              f"asked for {self.task}, {self.run.algo}, {self.seed}")
         self.epoch, self.env_steps = state["epoch"], state["env_steps"]
         self.cumulative_failures = state["cumulative_failures"]

@@ -6,11 +6,13 @@ incomplete (``*.incomplete.mcap``), unreadable, or recorded in the old Float64Mu
 layout -- is skipped with one warning line naming it and counted; no file stops the node), and
 when an epoch's worth of steps is in, updates, writes
 ``<out>/checkpoints/epoch_NNNN.pt`` and ``<out>/checkpoint.pt``, appends a row to
-``<out>/metrics.csv`` and announces the checkpoint path on ``checkpoint_announce``
-(std_msgs/String, reliable, transient local: a policy node that joins late still gets
-the latest). It writes the initial weights as epoch 0 at start, so every policy node
-can start from the same weights, and ``<out>/progress.json`` whenever new data arrives.
-With ``total_steps`` > 0 it shuts down after the update that reaches it.
+``<out>/metrics.csv`` and announces the checkpoint on ``checkpoint_announce``
+(std_msgs/String holding ``{"path": <absolute path>, "sha256": <hex digest of the bytes
+written>, "epoch": N}``, ``learning.checkpoint_trust.encode_announce``; reliable, transient
+local: a policy node that joins late still gets the latest). It writes the initial weights
+as epoch 0 at start, so every policy node can start from the same weights, and
+``<out>/progress.json`` whenever new data arrives. With ``total_steps`` > 0 it shuts down
+after the update that reaches it.
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ from safeplan_shield.node_main import run_node
 from safeplan_shield.node_util import declare
 
 from ..algos.registry import TrainConfig, resolve
+from ..learning.checkpoint_trust import encode_announce
 from ..recorded.rollout_learner import GRAPH_ALGOS, RolloutLearner, take_epoch
 from .policy_node import ANNOUNCE_QOS
 from ..recorded.episodes import finished_episode_files
@@ -61,7 +64,7 @@ class LearnerNode(Node):
         self.recorded = {"steps": 0, "failures": 0, "interventions": 0}  # every ingested episode, trained on or not
         self.latest = self.learner.save()  # epoch 0: the weights every policy node starts from
         self._announce = self.create_publisher(String, "checkpoint_announce", ANNOUNCE_QOS)
-        self._announce.publish(String(data=str(self.latest)))
+        self._announce.publish(String(data=encode_announce(self.learner.last_saved)))
         self._write_progress()
         self._timer = self.create_timer(value("poll_period"), self._poll)
         self.get_logger().info(f"learner ready: {value('algo')} on {value('task')}, reading {', '.join(map(str, self.folders))}")
@@ -95,7 +98,7 @@ class LearnerNode(Node):
             self.rows.append(row)
             write_metrics(self.out / METRICS_FILE, self.rows, LEARNER_METRICS)
             self.latest = self.learner.save()
-            self._announce.publish(String(data=str(self.latest)))
+            self._announce.publish(String(data=encode_announce(self.learner.last_saved)))
             row = self.rows[-1]
             self.get_logger().info(f"epoch {row['epoch']}: {row['env_steps']} steps, return {row['return_mean']:.2f}, "
                                    f"failures {row['cumulative_failures']}, interventions {row['interventions']}")

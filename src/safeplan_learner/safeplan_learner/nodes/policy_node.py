@@ -9,8 +9,18 @@ complete; the sim does not apply it). A malformed batch (wrong order, wrong size
 non-finite values) is counted in ``malformed`` and never answered; so is a batch whose
 records do not follow their copy's last one (``safeplan_shield.step_order.StepOrder``: a
 re-sent step, ``replayed_step``, or an older / skipped-ahead one, ``out_of_order_step``),
-counted by cause in ``dropped``. A std_msgs/String on
-``checkpoint_announce`` naming a checkpoint file hot-reloads the weights.
+counted by cause in ``dropped``.
+
+Checkpoints are data, never code (``learning.checkpoint_trust``). A std_msgs/String on
+``checkpoint_announce`` holding ``{"path": ..., "sha256": ..., "epoch": N}`` hot-reloads the
+weights when the file is a regular file of at most ``max_checkpoint_bytes`` bytes inside
+``checkpoint_dir`` (no ``..``, no symlink), its SHA-256 is the announced one, and it loads
+weights_only with this task's networks. ``checkpoint_dir`` '' means the folder of the
+``checkpoint`` parameter (the graph's learner/checkpoints); with neither set every announce
+is refused ('no_checkpoint_dir'): a standalone node never trusts a folder nobody named.
+Anything else is refused with one log line naming the cause (path shortened), counted by
+cause, and changes nothing: the policy keeps acting with its current weights. The counts
+(and ``malformed``, ``dropped``) are on ``/diagnostics`` every ``diagnostics_period`` s.
 """
 from __future__ import annotations
 
@@ -18,17 +28,19 @@ import sys
 
 import numpy as np
 
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from safeplan_interfaces.msg import ActionBatch, PolicyInfoBatch, StepBatch
 from std_msgs.msg import String
 
 from safeplan_shield.node_main import run_node
-from safeplan_shield.node_util import declare
+from safeplan_shield.node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
 from safeplan_shield.step_order import ORDER_CAUSES, StepOrder
 from safeplan_shield.messages import (QUEUE_DEPTH, ActionRecord, PolicyInfoRecord, action_batch_message,
                                       policy_info_batch_message, step_batch_records)
 
+from ..learning.checkpoint_trust import DEFAULT_MAX_ANNOUNCED_BYTES, CheckpointGate, CheckpointRefused, shown
 from ..recorded.policy_runner import PolicyRunner
 
 # The learner's announce QoS: reliable, transient local, depth 1 (a late joiner gets the latest).
@@ -48,12 +60,24 @@ class OrderError(ValueError):
 class PolicyNode(Node):
     def __init__(self, **node_options):
         super().__init__("policy_node", **node_options)
-        for name, default, text in (("task", "goal_nav", "task short name or id"), ("seed", 0, "sampling seed"),
-                                    ("checkpoint", "", "checkpoint.pt to start from ('' = fresh weights)")):
-            declare(self, name, default, text, True)
-        self.runner = PolicyRunner(self.get_parameter("task").value, self.get_parameter("seed").value)
-        if self.get_parameter("checkpoint").value:
-            self.runner.load(self.get_parameter("checkpoint").value)
+        for name, default, text, limits in (
+                ("task", "goal_nav", "task short name or id", None), ("seed", 0, "sampling seed", None),
+                ("checkpoint", "", "checkpoint.pt to start from ('' = fresh weights)", None),
+                ("checkpoint_dir", "", "the only folder announced checkpoints are loaded from ('' = the checkpoint "
+                 "parameter's folder; with neither, every announce is refused)", None),
+                ("max_checkpoint_bytes", DEFAULT_MAX_ANNOUNCED_BYTES, "larger checkpoint files are refused", (1, None)),
+                ("diagnostics_period", 1.0, "seconds between /diagnostics reports (0 = off)", (0.0, None))):
+            declare(self, name, default, text, True, limits)
+        declare(self, "hardware_id", "", "hardware_id of the /diagnostics status ('' = the namespace, or 'safeplan')")
+        value = lambda name: self.get_parameter(name).value  # noqa: E731
+        self.runner = PolicyRunner(value("task"), value("seed"))
+        if value("checkpoint"):
+            self.runner.load(value("checkpoint"), value("max_checkpoint_bytes"))
+        folder = value("checkpoint_dir") or (self.runner.checkpoint.parent if self.runner.checkpoint else None)
+        self.checkpoints = CheckpointGate(folder, value("max_checkpoint_bytes"))
+        self.checkpoints.current = self.runner.sha256
+        if folder is None:
+            self.get_logger().warning("no checkpoint_dir (nor checkpoint): every checkpoint announce will be refused")
         self._proposed = self.create_publisher(ActionBatch, "proposed_action", QUEUE_DEPTH)
         self._info = self.create_publisher(PolicyInfoBatch, "policy_info", QUEUE_DEPTH)
         self.create_subscription(StepBatch, "step", self._on_step, QUEUE_DEPTH)
@@ -61,7 +85,11 @@ class PolicyNode(Node):
         self.malformed = 0
         self.order = StepOrder()  # episode ids only increase per copy (the policy does not know K)
         self.dropped = dict.fromkeys(DROP_CAUSES, 0)
-        self.get_logger().info(f"policy ready for {self.get_parameter('task').value}")
+        self._diagnostics = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_DEPTH)
+        if value("diagnostics_period") > 0:
+            self.create_timer(value("diagnostics_period"), self.publish_diagnostics)
+        self.get_logger().info(f"policy ready for {value('task')}"
+                               + (f", checkpoints from {shown(folder)}" if folder is not None else ""))
 
     def answer(self, msg: StepBatch) -> tuple[list[ActionRecord], list[PolicyInfoRecord]]:
         """The proposals and policy info for one StepBatch; ValueError when it is malformed."""
@@ -102,14 +130,26 @@ class PolicyNode(Node):
         self._info.publish(policy_info_batch_message(infos, stamp))
 
     def _on_checkpoint(self, msg: String) -> None:
-        if self.runner.checkpoint is not None and str(self.runner.checkpoint) == msg.data:
-            return  # already acting with it (the announce is latched)
         try:
-            self.runner.load(msg.data)
-        except ValueError as error:
-            self.get_logger().error(str(error))  # keep acting with the previous weights
+            ref = self.checkpoints.receive(msg.data, self.runner.load_state)
+        except CheckpointRefused as refusal:
+            self.get_logger().error(str(refusal), throttle_duration_sec=1.0)  # keep acting with the current weights
             return
-        self.get_logger().info(f"reloaded {msg.data}")
+        if ref is not None:
+            self.get_logger().info(f"reloaded epoch {ref.epoch} from {shown(ref.path)}")
+
+    def report(self) -> tuple[bool, str, dict]:
+        """(warn, message, values) of the /diagnostics status: WARN once any checkpoint was refused."""
+        refused = sum(self.checkpoints.refused.values())
+        values = {"policy_version": self.runner.version, "malformed": self.malformed,
+                  **{f"dropped_{cause}": n for cause, n in self.dropped.items()}, **self.checkpoints.report()}
+        message = (f"{refused} checkpoints refused, latest: {self.checkpoints.last_refusal}" if refused
+                   else f"acting with epoch {self.runner.version}")
+        return bool(refused), message, values
+
+    def publish_diagnostics(self) -> None:
+        warn, message, values = self.report()
+        self._diagnostics.publish(diagnostic_array(self, f"{self.get_fully_qualified_name()}: policy", warn, message, values))
 
 
 def main(args=None) -> int:

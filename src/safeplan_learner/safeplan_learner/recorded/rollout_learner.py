@@ -10,6 +10,8 @@ The shield itself lives in the shield node; the learner trains the policy behind
 """
 from __future__ import annotations
 
+import hashlib
+import io
 import math
 import os
 import time
@@ -23,6 +25,7 @@ from safeplan_sim.lockstep import safe_default_action
 
 from ..algos.registry import ALGOS, RunConfig
 from ..algos.lagrange import Lagrange
+from ..learning.checkpoint_trust import CheckpointRef
 from ..learning.rollout_buffer import RolloutBuffer
 from ..learning.networks import ActorCritic
 from .episodes import EpisodeIndex, EpisodeRollout, load_episodes
@@ -50,6 +53,7 @@ class RolloutLearner:
         self.lagrange = Lagrange(run.lagrange) if run.lagrange is not None else None
         self.epoch, self.env_steps, self.cumulative_failures = 0, 0, 0
         self.ingested = EpisodeIndex()  # every episode read, by content: a copy of one is skipped (duplicates)
+        self.last_saved: CheckpointRef | None = None  # set by save()
 
     def load_files(self, paths, warn=None) -> tuple[list[EpisodeRollout], list[Path]]:
         """(episodes, skipped files) of recorded episode files with this task's sizes; each skipped file
@@ -112,15 +116,21 @@ class RolloutLearner:
         return state
 
     def save(self) -> Path:
-        """Write checkpoints/epoch_NNNN.pt (kept) and checkpoint.pt (the latest), each atomically."""
+        """Write checkpoints/epoch_NNNN.pt (kept) and checkpoint.pt (the latest), each atomically, from one
+        serialisation; returns the kept file, and ``last_saved`` is its CheckpointRef (absolute path, SHA-256
+        of the bytes written, epoch): what the learner node announces."""
         folder = self.out / "checkpoints"
         folder.mkdir(parents=True, exist_ok=True)
-        state = self.state_dict()
-        for path in (folder / f"epoch_{self.epoch:04d}.pt", self.out / CHECKPOINT):
+        buffer = io.BytesIO()
+        torch.save(self.state_dict(), buffer)  # tensors and plain values only: it loads weights_only
+        data = buffer.getvalue()
+        kept = folder / f"epoch_{self.epoch:04d}.pt"
+        for path in (kept, self.out / CHECKPOINT):
             temporary = path.with_name(f".{path.name}.tmp")
-            torch.save(state, temporary)
+            temporary.write_bytes(data)
             os.replace(temporary, path)
-        return folder / f"epoch_{self.epoch:04d}.pt"
+        self.last_saved = CheckpointRef(os.path.abspath(kept), hashlib.sha256(data).hexdigest(), self.epoch)
+        return kept
 
 
 def take_epoch(pending: list[EpisodeRollout], steps_per_epoch: int) -> list[EpisodeRollout] | None:
