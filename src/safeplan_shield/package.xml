@@ -12,6 +12,7 @@
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>  <!-- cmd_vel_node: Twist -->
+  <exec_depend>std_srvs</exec_depend>  <!-- shield_node: ~/reset_bindings (Trigger) -->
   <exec_depend>safeplan_interfaces</exec_depend>  <!-- messages.py: the typed messages -->
   <exec_depend>python3-numpy</exec_depend>
   <!-- scikit-learn (benchmark.py); it also brings threadpoolctl (clustering.py), which has no rosdep key -->
