@@ -354,6 +354,22 @@ def test_the_learner_nodes_announce_reaches_a_policy_node(ros_context, tmp_path)
             executor.spin_once(timeout_sec=0.05)
         assert policy.checkpoints.reloads == 1 and sum(policy.checkpoints.refused.values()) == 0
         assert policy.runner.sha256 == learner.learner.last_saved.sha256 and policy.runner.version == 0
+        assert policy.bound["checkpoint_announce"].binding.bound.node == "/learner_node"
+        # a second announcer (even naming the real file and digest) is refused on its identity, and counted
+        from std_msgs.msg import String
+        from safeplan_learner.nodes.policy_node import ANNOUNCE_QOS
+        import rclpy
+        rogue = rclpy.create_node("rogue", context=ros_context)
+        executor.add_node(rogue)
+        announce = rogue.create_publisher(String, "checkpoint_announce", ANNOUNCE_QOS)
+        announce.publish(String(data=encode_announce(learner.learner.last_saved)))
+        deadline = time.monotonic() + 10
+        while not policy.bound["checkpoint_announce"].refused["foreign_publisher"] and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        assert policy.bound["checkpoint_announce"].refused["foreign_publisher"] >= 1 and policy.checkpoints.reloads == 1
+        assert policy.report()[2]["refused_foreign_publisher"] >= 1 and policy.report()[0]
+        executor.remove_node(rogue)
+        rogue.destroy_node()
     finally:
         executor.shutdown()
         for node in (learner, policy):

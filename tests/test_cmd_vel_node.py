@@ -250,3 +250,30 @@ def test_the_caps_have_descriptors_and_a_bad_cap_is_refused_live(ros_context):
         assert (node.filter.max_linear, node.filter.max_angular) == (0.25, 0.5)
     finally:
         node.destroy_node()
+
+
+def test_a_second_twist_writer_is_refused_and_the_first_goes_on_once_it_leaves(ros_context):
+    harness = Harness(ros_context, make_node(ros_context, state_timeout=60.0))
+    try:
+        harness.send_state(0, cost=0.1)
+        assert harness.send_twist(0.5) == [0.5, 0, 0, 0, 0, 0]
+        bound = harness.node.bound["cmd_vel_in"]
+        assert bound.binding.bound.node == "/teleop_peer"
+        rogue = rclpy.create_node("rogue", context=ros_context)
+        harness.executor.add_node(rogue)
+        rogue_pub = rogue.create_publisher(Twist, TELEOP, 10)
+        harness.spin_until(lambda: rogue_pub.get_subscription_count())
+        count = len(harness.out)
+        for _ in range(3):
+            rogue_pub.publish(Twist())
+            harness.twist_pub.publish(Twist())  # while contested, the real writer's are refused too (fail closed)
+        harness.spin_until(lambda: bound.refused["foreign_publisher"] == 6)
+        assert len(harness.out) == count  # nothing answered
+        harness.executor.remove_node(rogue)
+        rogue.destroy_node()
+        harness.spin_until(lambda: len(bound.writers(force=True)) == 1)
+        assert harness.send_twist(0.25) == [0.25, 0, 0, 0, 0, 0] and bound.binding.bound.node == "/teleop_peer"
+        harness.node._report()
+        harness.spin_until(lambda: harness.diagnostics and _values(harness.diagnostics[-1]).get("refused_foreign_publisher") == "6")
+    finally:
+        harness.close()

@@ -532,7 +532,7 @@ def test_a_k4_graph_survives_one_hostile_message_on_every_topic(ros_context):
         assert shield.bound["proposed_action"].refused["foreign_publisher"] >= 1
         assert sim_node._action_bound.refused["foreign_publisher"] >= 1 and sim.dropped["malformed"] == 0
         assert refused["refused_ambiguous_publisher"] == refused["refused_publisher_not_allowed"] == 0
-        assert sum(policy.dropped[c] for c in order) == 1  # the policy's step stream is checked by order only
+        assert policy.bound["step"].refused["foreign_publisher"] >= 1 and sum(policy.dropped[c] for c in order) == 0
         assert shield.session.dropped["fleet_out_of_bounds"] == 1  # the poisoned tuple is not in D
         assert (np.abs(shield.shield.buffer.view().features) <= 1.0 + 1e-6).all()
         assert cmd_vel.filter.refused["twist_non_finite"] == 1

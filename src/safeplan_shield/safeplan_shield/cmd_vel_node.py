@@ -22,8 +22,9 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from safeplan_interfaces.msg import InterventionBatch, StepBatch
 
+from .bound_topics import BOUND_CAUSES, BoundSubscription
 from .clustering import CLUSTER_RULES
-from .messages import QUEUE_DEPTH, InterventionRecord, intervention_batch_message
+from .messages import QUEUE_DEPTH, InterventionRecord, intervention_batch_message, step_batch_max_bytes
 from .node_main import run_node
 from .node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
 from .shield import ACTION_MATCHES, CONFIG_LIMITS, SafetyShield, ShieldConfig
@@ -33,6 +34,8 @@ from .twist_filter import (DEFAULT_MAX_ANGULAR, DEFAULT_MAX_LINEAR, GridMapping,
 CMD_VEL_DEPTH = 10  # the usual cmd_vel QoS (teleop_twist_keyboard, Nav2): reliable, volatile, keep last 10
 DIAGNOSTIC_PERIOD = 1.0  # s between /diagnostics reports (also one at every change of level)
 STALE_MESSAGE = "state stale: publishing zero velocity"
+TWIST_MAX_BYTES = 64  # a Twist is 6 float64 behind a 4-byte CDR header: 52 bytes
+MAX_EXTRA_COPIES = 256  # the step batch may hold this many copies beyond this robot's entry
 
 # Every ShieldConfig field as a parameter: description, read-only. Ranges: shield.CONFIG_LIMITS.
 # Read-only fields shape the buffer itself; the others apply from the next Twist.
@@ -98,8 +101,10 @@ class CmdVelShieldNode(Node):
         self._out_pub = self.create_publisher(Twist, "cmd_vel_out", CMD_VEL_DEPTH)
         self._intervention_pub = self.create_publisher(InterventionBatch, "intervention", QUEUE_DEPTH)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_DEPTH)
-        self.create_subscription(Twist, "cmd_vel_in", self._on_twist, CMD_VEL_DEPTH)
-        self.create_subscription(StepBatch, "step", self._on_state, QUEUE_DEPTH)
+        # each bound to its first DDS writer (teleop or the controller; the state source): a second one is refused
+        self.bound = {"cmd_vel_in": BoundSubscription(self, Twist, "cmd_vel_in", self._on_twist, CMD_VEL_DEPTH, TWIST_MAX_BYTES),
+                      "step": BoundSubscription(self, StepBatch, "step", self._on_state, QUEUE_DEPTH, step_batch_max_bytes(
+                          self._value("copy") + MAX_EXTRA_COPIES, self._value("feature_dim")))}
         self._level = None  # the level last reported on /diagnostics
         self.create_timer(DIAGNOSTIC_PERIOD, self._report)
         self.get_logger().info(f"cmd_vel shield ready: {self._value('twist_mapping')} mapping, actions "
@@ -186,7 +191,9 @@ class CmdVelShieldNode(Node):
         age = "none" if self.filter.received_at is None else f"{now - self.filter.received_at:.3f}"
         values = {"state_age_s": age, **self.filter.counts, "clamped": self.filter.clamped, **self.shield.counts,
                   "buffer_size": len(self.shield.buffer),
-                  **{f"refused_{cause}": n for cause, n in self.filter.refused.items()}}
+                  **{f"refused_{cause}": n for cause, n in self.filter.refused.items()},
+                  **{f"refused_{c}": sum(b.refused[c] for b in self.bound.values()) for c in BOUND_CAUSES},
+                  **{f"{name}_publisher": b.binding.describe() for name, b in self.bound.items()}}
         self._level = DiagnosticStatus.WARN if stale else DiagnosticStatus.OK
         self._diagnostics_pub.publish(diagnostic_array(self, f"{self.get_fully_qualified_name()}: cmd_vel filter", stale,
                                                        STALE_MESSAGE if stale else "state fresh: filtering", values))

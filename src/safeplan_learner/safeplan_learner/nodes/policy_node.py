@@ -34,10 +34,11 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from safeplan_interfaces.msg import ActionBatch, PolicyInfoBatch, StepBatch
 from std_msgs.msg import String
 
+from safeplan_shield.bound_topics import BOUND_CAUSES, BoundSubscription
 from safeplan_shield.node_main import run_node
 from safeplan_shield.node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
 from safeplan_shield.step_order import ORDER_CAUSES, StepOrder
-from safeplan_shield.messages import (QUEUE_DEPTH, ActionRecord, PolicyInfoRecord, action_batch_message,
+from safeplan_shield.messages import (QUEUE_DEPTH, ActionRecord, PolicyInfoRecord, action_batch_message, step_batch_max_bytes,
                                       policy_info_batch_message, step_batch_records)
 
 from ..learning.checkpoint_trust import DEFAULT_MAX_ANNOUNCED_BYTES, CheckpointGate, CheckpointRefused, shown
@@ -50,6 +51,8 @@ ANNOUNCE_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durab
 # Observations and features with entries beyond this are refused (huge finite inputs overflow the
 # networks into NaN), and an answer with a non-finite log-prob or value is never published.
 MAX_ABS_INPUT = 1e6
+MAX_COPIES = 256  # the step batch size bound (in bytes) allows this many copies; K itself is fixed by the first batch
+MAX_ANNOUNCE_BYTES = 8192  # a checkpoint announce is a small JSON object
 DROP_CAUSES = (*ORDER_CAUSES, "out_of_bounds", "non_finite_output", "wrong_copies")
 
 
@@ -80,8 +83,13 @@ class PolicyNode(Node):
             self.get_logger().warning("no checkpoint_dir (nor checkpoint): every checkpoint announce will be refused")
         self._proposed = self.create_publisher(ActionBatch, "proposed_action", QUEUE_DEPTH)
         self._info = self.create_publisher(PolicyInfoBatch, "policy_info", QUEUE_DEPTH)
-        self.create_subscription(StepBatch, "step", self._on_step, QUEUE_DEPTH)
-        self.create_subscription(String, "checkpoint_announce", self._on_checkpoint, ANNOUNCE_QOS)
+        # each bound to its first DDS writer (the sim; the learner): a second writer is refused (docs/security.md)
+        self.bound = {
+            "step": BoundSubscription(self, StepBatch, "step", self._on_step, QUEUE_DEPTH,
+                                      step_batch_max_bytes(MAX_COPIES, self.runner.feature_dim, self.runner.obs_dim),
+                                      on_rebind=lambda _: self.order.rebind()),
+            "checkpoint_announce": BoundSubscription(self, String, "checkpoint_announce", self._on_checkpoint, ANNOUNCE_QOS,
+                                                     MAX_ANNOUNCE_BYTES)}
         self.malformed = 0
         self.order = StepOrder()  # episode ids only increase per copy (the policy does not know K)
         self.dropped = dict.fromkeys(DROP_CAUSES, 0)
@@ -141,11 +149,16 @@ class PolicyNode(Node):
     def report(self) -> tuple[bool, str, dict]:
         """(warn, message, values) of the /diagnostics status: WARN once any checkpoint was refused."""
         refused = sum(self.checkpoints.refused.values())
+        transport = {f"refused_{c}": sum(b.refused[c] for b in self.bound.values()) for c in BOUND_CAUSES}
         values = {"policy_version": self.runner.version, "malformed": self.malformed,
-                  **{f"dropped_{cause}": n for cause, n in self.dropped.items()}, **self.checkpoints.report()}
+                  **{f"dropped_{cause}": n for cause, n in self.dropped.items()}, **self.checkpoints.report(),
+                  **transport, "step_publisher": self.bound["step"].binding.describe(),
+                  "announce_publisher": self.bound["checkpoint_announce"].binding.describe()}
         message = (f"{refused} checkpoints refused, latest: {self.checkpoints.last_refusal}" if refused
                    else f"acting with epoch {self.runner.version}")
-        return bool(refused), message, values
+        if sum(transport.values()):
+            message += f"; {sum(transport.values())} messages refused by the publisher checks"
+        return bool(refused) or bool(sum(transport.values())), message, values
 
     def publish_diagnostics(self) -> None:
         warn, message, values = self.report()
