@@ -8,7 +8,7 @@ from safeplan_learner.algos.registry import resolve
 from safeplan_learner.recorded.episodes import finished_episode_files, load_episode
 from safeplan_learner.recorded.policy_runner import PolicyRunner
 from safeplan_learner.recorded.rollout_learner import RolloutLearner, take_epoch
-from safeplan_sim.mcap_io import STEP, EpisodeWriter, StepData, decode_step
+from safeplan_sim.mcap_io import EPISODE_TOPICS, EpisodeWriter, StepData, decode_step
 from safeplan_sim.replay import read_recording
 
 
@@ -34,7 +34,7 @@ def _step(t, final=False, episode=0):
 
 
 def test_incomplete_or_gapped_episode_files_are_refused_by_name(tmp_path):
-    topics = {"/step": STEP}
+    topics = EPISODE_TOPICS
     with EpisodeWriter(tmp_path / "episode_000000.mcap", topics) as writer:
         for t in (0, 1, 3):
             writer.write("/step", _step(t, final=t == 3), t)

@@ -13,7 +13,8 @@ from safeplan_sim import mcap_io
 from safeplan_sim.mcap_io import (ACTION, INTERVENTION, POLICY_INFO, STEP, ActionData, EpisodeWriter, OldLayoutError,
                                   PolicyInfoData, StepData, read_episode)
 
-TOPICS = {"/step": STEP, "/proposed_action": ACTION, "/executed_action": ACTION, "/policy_info": POLICY_INFO}
+TOPICS = {"/step": STEP, "/proposed_action": ACTION, "/executed_action": ACTION, "/intervention": INTERVENTION,
+          "/policy_info": POLICY_INFO}
 SHARE = Path(sys.prefix) / "share"
 
 
@@ -45,7 +46,7 @@ def test_rosbag2_profile_one_schema_per_type_channels_and_metadata_record(tmp_pa
         assert reader.get_header().profile == "ros2"
         summary = reader.get_summary()
         schemas = {s.name: s for s in summary.schemas.values()}
-        assert len(summary.schemas) == 3 and set(schemas) == {STEP, ACTION, POLICY_INFO}  # 4 channels, 3 types
+        assert len(summary.schemas) == 4 and set(schemas) == {STEP, ACTION, INTERVENTION, POLICY_INFO}  # 5 channels
         assert all(s.encoding == "ros2msg" for s in schemas.values())
         channels = {c.topic: c for c in summary.channels.values()}
         assert channels["/proposed_action"].schema_id == channels["/executed_action"].schema_id == schemas[ACTION].id
@@ -57,7 +58,8 @@ def test_rosbag2_profile_one_schema_per_type_channels_and_metadata_record(tmp_pa
     bag = yaml.safe_load(records["rosbag2"]["serialized_metadata"])
     assert bag["version"] == 9 and bag["storage_identifier"] == "mcap" and bag["ros_distro"] == "jazzy"
     assert bag["message_count"] == 9 and bag["duration"] == {"nanoseconds": 2}
-    assert {t["topic_metadata"]["name"]: t["message_count"] for t in bag["topics_with_message_count"]} == {**dict.fromkeys(TOPICS, 3), "/policy_info": 0}
+    assert {t["topic_metadata"]["name"]: t["message_count"] for t in bag["topics_with_message_count"]} == {
+        **dict.fromkeys(TOPICS, 3), "/intervention": 0, "/policy_info": 0}
     assert bag["custom_data"] == {"task": "goal_nav", "seed": "3"}
 
 

@@ -1,5 +1,5 @@
 """The recorder core: one file per episode from per-copy typed messages, grace period, gaps, old files,
-bounds on open files and hostile ids, idle and stale files."""
+bounds on open files and hostile ids, idle and stale files (hostile messages: test_record_trust.py)."""
 import os
 
 import numpy as np
@@ -8,8 +8,8 @@ import pytest
 from episode_helpers import record_episodes
 from safeplan_learner.recorded.episodes import load_episode
 from safeplan_shield.messages import ActionRecord
-from safeplan_sim.mcap_io import ActionData, InterventionData, StepData, read_episode
-from safeplan_sim.recorder import EpisodeRecorder
+from safeplan_sim.mcap_io import ActionData, InterventionData, StepData, encode, read_episode
+from safeplan_sim.recorder import REFUSALS, EpisodeRecorder
 from safeplan_sim.replay import episode_decisions, episode_steps, read_recording
 
 
@@ -18,7 +18,7 @@ def step(episode, index, final=False, copy=0):
 
 
 def test_one_file_per_episode_closed_a_grace_period_after_its_final_step(tmp_path):
-    recorder = EpisodeRecorder(tmp_path, custom_data={"task": "goal_nav"}, grace_ns=5)
+    recorder = EpisodeRecorder(tmp_path, custom_data={"copies": 2}, grace_ns=5)  # no task: the first records fix sizes
     recorder.add_record("/step", step(0, 0), 10)
     recorder.add_record("/step", step(1, 0, copy=1), 11)  # another copy's episode, interleaved
     recorder.add_record("/executed_action", ActionData(0, 0, 0, np.array([2.0])), 12)
@@ -28,32 +28,35 @@ def test_one_file_per_episode_closed_a_grace_period_after_its_final_step(tmp_pat
     assert [p.name for p in recorder.close_ended(18)] == ["episode_000000.mcap"]
     recorder.add_record("/intervention", InterventionData(0, 0, 1, 0, -1, 0, np.array([1.0]), np.array([1.0])), 19)
     assert recorder.dropped == 1  # after the close: dropped and counted
-    assert not recorder.add_record("/executed_action", ActionData(0, 1, 1, np.array([2.0])), 20)  # copy 0's file
+    assert not recorder.add_record("/executed_action", ActionData(0, 1, 1, np.array([2.0])), 20)  # copy 1's episode
     assert recorder.dropped == 2 and recorder.gaps == 0
-    assert recorder.refused["closed"] == 1 and recorder.refused["wrong_copy"] == 1
+    assert recorder.refused["closed"] == 1 and recorder.refused["off_scheme"] == 1
     # episode 1 never got its final step: closed at shutdown under the incomplete name
     assert [p.name for p in recorder.close_all()] == ["episode_000000.mcap", "episode_000001_incomplete.mcap"]
     metadata, messages = read_episode(tmp_path / "episode_000000.mcap")
     messages = list(messages)
     assert [m.topic for m in messages] == ["/step", "/executed_action", "/step", "/intervention"]
-    assert metadata["custom_data"] == {"task": "goal_nav", "episode": "0", "copy": "0"} and metadata["message_count"] == 4
+    assert metadata["custom_data"] == {"copies": "2", "episode": "0", "copy": "0"} and metadata["message_count"] == 4
     custom = read_episode(tmp_path / "episode_000001_incomplete.mcap")[0]["custom_data"]
     assert custom["copy"] == "1" and custom["incomplete"] == "no final step: the recorder stopped mid-episode"
 
 
 def test_a_missing_step_is_counted_on_arrival(tmp_path):
-    """The K=16 loss (records 152-158 gone) was only seen when the learner read the files; now it shows live."""
-    recorder = EpisodeRecorder(tmp_path, grace_ns=0)
-    for t in (0, 1, 2, 6, 7):
-        recorder.add_record("/step", step(4, t, copy=4), t)
+    """The K=16 loss (records 152-158 gone) was only seen when the learner read the files; now it shows live.
+    A step that skips ahead is not stored (stored, it would spoil the file: a forged step 500 would too)."""
+    recorder = EpisodeRecorder(tmp_path, custom_data={"copies": 8}, grace_ns=0)
+    assert [recorder.add_record("/step", step(4, t, copy=4), t) for t in (0, 1, 2, 6, 7)] == [True] * 3 + [False] * 2
     assert recorder.gaps == 1 and recorder.last_gap == "episode 4 (copy 4): step 6 after step 2"
-    recorder.close_all()
+    assert recorder.refused["out_of_order_step"] == 2 and recorder.dropped == 2
+    assert recorder.add_record("/step", step(4, 3, copy=4), 8)  # the late delivery still fits
+    [path] = recorder.close_all()
+    assert [m.data.step for m in read_episode(path)[1]] == [0, 1, 2, 3]
 
 
 def test_a_burst_of_episode_ends_is_closed_a_few_files_per_call(tmp_path):
-    recorder = EpisodeRecorder(tmp_path, grace_ns=0, close_budget=4)
+    recorder = EpisodeRecorder(tmp_path, custom_data={"copies": 16}, grace_ns=0, close_budget=4)
     for k in range(16):
-        recorder.add_record("/step", step(k, 0, final=True, copy=k), 1)
+        assert recorder.add_record("/step", step(k, 0, copy=k), 1) and recorder.add_record("/step", step(k, 1, True, k), 1)
     assert len(recorder.close_ended(2)) == 4 and len(recorder.close_ended(3)) == 8
     assert len(recorder.close_all()) == 16
 
@@ -97,28 +100,43 @@ def _open_fds() -> int:
     return len(os.listdir("/proc/self/fd"))
 
 
-def test_200_hostile_episode_ids_keep_open_writers_and_descriptors_bounded_and_every_refusal_counted(tmp_path):
+def test_200_hostile_ids_open_no_file_and_keep_descriptors_bounded_with_every_refusal_counted(tmp_path):
     recorder = EpisodeRecorder(tmp_path, custom_data={"copies": 4}, max_open_episodes=8, grace_ns=0)
     assert recorder.max_open == 8
+    for k in range(4):  # the real run: copy k in episode k
+        assert recorder.add_record("/step", step(k, 0, copy=k), 1) and recorder.add_record("/step", step(k, 1, copy=k), 2)
     before, peak = _open_fds(), 0
     rng = np.random.default_rng(7)
-    ids = ([(e, e % 4) for e in range(0, 50)]  # fit the scheme: 8 open, the other 42 refused as too many
+    cdr = lambda e, c, t=0, final=False: encode(step(e, t, final, c))  # noqa: E731
+    ids = ([(int(e), int(e % 4)) for e in rng.integers(8, 2**40, 50)]  # on the scheme, but no copy's next: no file
            + [(int(e), int(e % 4 + 1) % 4) for e in rng.integers(0, 2**40, 50)]  # off the scheme (copy k: k + nK)
-           + [(-1, 0), (2**64, 0), (1e300, 0), ("7", 3), (None, 0), (True, 1), (3, -1), (3, 2**32)] * 6 + [(-5, 3), (2**70, 2)]
-           + [(2**64 - 4 + k % 4, k % 4) for k in range(50)])  # huge ids in the scheme (4 distinct), bound reached
-    assert len(ids) == 200
+           + [(2**64 - 4 + k % 4, k % 4) for k in range(50)])  # huge ids on the scheme
+    assert len(ids) == 150
     for episode, copy in ids:
-        stored = recorder.add("/step", copy, episode, 0, b"\0\1\0\0", 1)
-        assert stored == (type(episode) is int and 0 <= episode < 8 and copy == episode % 4)
+        assert not recorder.add("/step", copy, episode, 0, cdr(episode, copy), 3)
         peak = max(peak, _open_fds() - before)
-    assert len(recorder.writers) == 8 and peak <= 8
-    assert recorder.refused == {"closed": 0, "unknown_topic": 0, "wrong_copy": 0, "bad_id": 50, "off_scheme": 50,
-                                "too_many_open": 92, "exists": 0, "write_error": 0}
-    assert recorder.dropped == 192 and recorder.add("/nope", 0, 0, 1, b"", 2) is False
+    for given in [(-1, 0), (2**64, 0), (1e300, 0), ("7", 3), (None, 0), (3, -1), (3, 2**32), (2, 1)] * 6 + [(-5, 3), (2**70, 2)]:
+        assert not recorder.add("/step", given[1], given[0], 0, cdr(3, 3), 4)  # ids given that are not the message's
+    assert not recorder.add("/step", 0, 0, 2, b"\0\1\0\0", 5)  # and bytes that are no Step
+    assert len(recorder.writers) == 4 and peak <= 0
+    assert recorder.refused == {**dict.fromkeys(REFUSALS, 0), "out_of_sequence": 100, "off_scheme": 50, "bad_id": 50,
+                                "malformed": 1}
+    assert recorder.dropped == 201 and recorder.add("/nope", 0, 0, 1, b"", 2) is False
     assert recorder.refused["unknown_topic"] == 1
     recorder.close_all()
     assert _open_fds() <= before and len(list(tmp_path.glob("*.tmp"))) == 0
-    assert sorted(p.name for p in tmp_path.iterdir()) == [f"episode_{e:06d}_incomplete.mcap" for e in range(8)]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"episode_{e:06d}_incomplete.mcap" for e in range(4)]
+
+
+def test_at_most_max_open_episodes_files_and_nothing_open_is_closed_for_one_more(tmp_path):
+    recorder = EpisodeRecorder(tmp_path, custom_data={"copies": 4}, max_open_episodes=3, grace_ns=0)
+    stored = [recorder.add_record("/step", step(k, 0, copy=k), 1) for k in range(4)]
+    assert stored == [True, True, True, False] and recorder.refused["too_many_open"] == 1
+    assert not recorder.add_record("/step", step(3, 1, copy=3), 2) and recorder.refused["too_many_open"] == 2
+    assert recorder.add_record("/step", step(0, 1, True), 3) and len(recorder.close_ended(3)) == 1
+    assert recorder.add_record("/step", step(7, 0, copy=3), 4)  # copy 3's next episode: room again
+    assert sorted(recorder.writers) == [1, 2, 7]
+    recorder.close_all()
 
 
 def test_the_default_bound_leaves_room_for_k_running_episodes_and_k_in_their_grace_period(tmp_path):
@@ -130,11 +148,11 @@ def test_the_default_bound_leaves_room_for_k_running_episodes_and_k_in_their_gra
 
 
 def test_a_huge_episode_id_gets_a_short_safe_file_name(tmp_path):
-    recorder = EpisodeRecorder(tmp_path, grace_ns=0)
-    assert recorder.add_record("/step", step(2**64 - 1, 0, final=True), 1)
+    recorder = EpisodeRecorder(tmp_path, grace_ns=0)  # nothing seen yet: a recorder may start late, any id is a first
+    assert recorder.add_record("/step", step(2**64 - 1, 0), 1) and recorder.add_record("/step", step(2**64 - 1, 1, True), 1)
     [path] = recorder.close_ended(1)
     assert path.name == "episode_18446744073709551615.mcap" and len(path.name) < 40
-    assert [m.data.episode for m in read_episode(path)[1]] == [2**64 - 1]
+    assert [m.data.episode for m in read_episode(path)[1]] == [2**64 - 1] * 2
 
 
 def test_an_idle_episode_is_closed_as_incomplete_on_a_fake_clock_and_the_learner_skips_it(tmp_path):

@@ -25,11 +25,16 @@ validate every field.
 
 Files are written to ``<name>.tmp`` and renamed on close, so a crash never leaves a
 truncated file under the final name. Chunks are small (CHUNK_BYTES), so a recording
-killed mid-write loses at most its last chunk (see replay.read_partial).
+killed mid-write loses at most its last chunk (see replay.read_recording).
+
+``read_file`` checks every CRC, the footer and the layout (``check_layout``: the schema texts
+by SHA-256, the encodings, exactly the episode topics) and refuses a finished file that fails
+any check whole, in one line naming it; only a killed recording (no DataEnd) is read in part.
 """
 from __future__ import annotations
 
 import functools
+import hashlib
 import io
 import json
 import math
@@ -51,7 +56,14 @@ STEP, ACTION = "safeplan_interfaces/msg/Step", "safeplan_interfaces/msg/Action"
 INTERVENTION, POLICY_INFO = "safeplan_interfaces/msg/Intervention", "safeplan_interfaces/msg/PolicyInfo"
 TOPIC_TYPES = {"step": STEP, "proposed_action": ACTION, "executed_action": ACTION, "intervention": INTERVENTION,
                "policy_info": POLICY_INFO}
+EPISODE_TOPICS = {f"/{name}": type_name for name, type_name in TOPIC_TYPES.items()}  # the channels of a file, un-namespaced
 RECORDED_TYPES = frozenset(TOPIC_TYPES.values())
+SCHEMA_ENCODING, MESSAGE_ENCODING = "ros2msg", "cdr"
+# SHA-256 of schema texts the recorder wrote before the installed ones: Intervention.msg before
+# plan_id / plan_step (commits e09e772 and 1997b22); a file with any other text is refused.
+EARLIER_DEFINITIONS = {INTERVENTION: frozenset({
+    "b2ee29c1089a8812302fa6b5bd16d1131b3879ea9d842b774c41d34a2fb30e9b",
+    "a7f2697d3d63699dcaf7bdf4f286c85da9b3a4c57fa255b5717cd1f259e344ba"})}
 OLD_TYPES = frozenset({"std_msgs/msg/Float64MultiArray", "std_msgs/msg/String"})
 # Reliable, volatile, keep last QUEUE_DEPTH: the QoS every safeplan data topic offers.
 QOS = [{"history": "keep_last", "depth": QUEUE_DEPTH, "reliability": "reliable", "durability": "volatile",
@@ -121,6 +133,14 @@ def message_definition(type_name: str) -> str:
 
 
 @functools.lru_cache(maxsize=None)
+def known_definitions(type_name: str) -> frozenset:
+    """SHA-256 (hex) of every schema text a reader accepts for ``type_name``: what the recorder writes
+    now (``message_definition``) and EARLIER_DEFINITIONS."""
+    current = hashlib.sha256(message_definition(type_name).encode()).hexdigest()
+    return frozenset({current}) | EARLIER_DEFINITIONS.get(type_name, frozenset())
+
+
+@functools.lru_cache(maxsize=None)
 def type_hash(type_name: str) -> str:
     """The RIHS01 type hash of ``type_name`` from its installed type description (.json)."""
     description = json.loads(_share_file(type_name, ".json").read_text())
@@ -165,40 +185,6 @@ class _Out:
 
     def bytes(self) -> bytes:
         return b"".join(self.parts)
-
-
-class _In:
-    def __init__(self, data: bytes, kind: str):
-        if len(data) < 4 or bytes(data[:2]) != b"\x00\x01":
-            raise ValueError(f"{kind}: not little-endian CDR")
-        self.data, self.pos, self.kind = memoryview(data)[4:], 0, kind
-
-    def get(self, fmt: str, size: int):
-        self.pos += -self.pos % size
-        if self.pos + size > len(self.data):
-            raise ValueError(f"{self.kind}: message ends early")
-        value = struct.unpack_from("<" + fmt, self.data, self.pos)[0]
-        self.pos += size
-        return value
-
-    def skip_string(self) -> None:
-        length = self.get("I", 4)
-        if self.pos + length > len(self.data):
-            raise ValueError(f"{self.kind}: message ends early")
-        self.pos += length
-
-    def doubles(self, field: str) -> np.ndarray:
-        count = self.get("I", 4)
-        if not count:
-            return np.zeros(0)
-        self.pos += -self.pos % 8
-        if self.pos + 8 * count > len(self.data):
-            raise ValueError(f"{self.kind}: {field} claims {count} values past the end of the message")
-        values = np.frombuffer(self.data, "<f8", count, self.pos).astype(np.float64)
-        self.pos += 8 * count
-        if not np.all(np.isfinite(values)):
-            raise ValueError(f"{self.kind}: {field} must be finite, got NaN or Inf")
-        return values
 
 
 def _finite(value: float, kind: str, field: str) -> float:
@@ -270,6 +256,9 @@ _U32, _I32, _U64, _F64, _TIME = struct.Struct("<I"), struct.Struct("<i"), struct
 _COST_FLAGS = struct.Struct("<ddBB")
 
 
+_SMALL = [struct.Struct(f"<{n}d") for n in range(9)]  # short sequences (actions) read without NumPy's overhead
+
+
 def _doubles_at(body: memoryview, pos: int, kind: str, field: str) -> tuple[np.ndarray, int]:
     pos += -pos % 4
     if pos + 4 > len(body):
@@ -281,7 +270,12 @@ def _doubles_at(body: memoryview, pos: int, kind: str, field: str) -> tuple[np.n
     pos += -pos % 8
     if pos + 8 * count > len(body):
         raise ValueError(f"{kind}: {field} claims {count} values past the end of the message")
-    values = np.frombuffer(body, "<f8", count, pos).astype(np.float64)
+    if count < len(_SMALL):
+        small = _SMALL[count].unpack_from(body, pos)
+        if not all(map(math.isfinite, small)):
+            raise ValueError(f"{kind}: {field} must be finite, got NaN or Inf")
+        return np.array(small), pos + 8 * count
+    values = np.frombuffer(body, "<f8", count, pos).copy()
     if not np.isfinite(values).all():
         raise ValueError(f"{kind}: {field} must be finite, got NaN or Inf")
     return values, pos + 8 * count
@@ -325,9 +319,24 @@ def encode_action(a: ActionData) -> bytes:
     return out.bytes()
 
 
+# Fixed leading fields of Action, Intervention and PolicyInfo at their CDR offsets (copy, episode, step, ...)
+_ACTION_HEAD, _INTERVENTION_HEAD = struct.Struct("<I4xQI"), struct.Struct("<I4xQIB3xiI")
+_POLICY_INFO, _PLAN = struct.Struct("<I4xQI4xdddI"), struct.Struct("<ii")
+
+
+def _body(data: bytes, kind: str) -> memoryview:
+    if len(data) < 4 or bytes(data[:2]) != b"\x00\x01":
+        raise ValueError(f"{kind}: not little-endian CDR")
+    return memoryview(data)[4:]
+
+
 def decode_action(data: bytes) -> ActionData:
-    cdr = _In(data, "action")
-    return ActionData(cdr.get("I", 4), cdr.get("Q", 8), cdr.get("I", 4), cdr.doubles("action"))
+    body = _body(data, "action")
+    try:
+        copy, episode, step = _ACTION_HEAD.unpack_from(body, 0)
+    except struct.error:
+        raise ValueError("action: message ends early") from None
+    return ActionData(copy, episode, step, _doubles_at(body, _ACTION_HEAD.size, "action", "action")[0])
 
 
 def encode_intervention(i: InterventionData) -> bytes:
@@ -342,17 +351,23 @@ def encode_intervention(i: InterventionData) -> bytes:
 def decode_intervention(data: bytes, plan_fields: bool = True) -> InterventionData:
     """``plan_fields`` False: a message of the schema recorded before plan_id / plan_step (both -1 then;
     the bytes after ``executed`` are serialiser padding, which rclpy leaves uninitialised)."""
-    cdr = _In(data, "intervention")
-    copy, episode, step, reason = cdr.get("I", 4), cdr.get("Q", 8), cdr.get("I", 4), cdr.get("B", 1)
+    body = _body(data, "intervention")
+    try:
+        copy, episode, step, reason, cluster, candidates = _INTERVENTION_HEAD.unpack_from(body, 0)
+    except struct.error:
+        raise ValueError("intervention: message ends early") from None
     if reason >= len(REASON_NAMES):
         raise ValueError(f"intervention: reason must be 0..{len(REASON_NAMES) - 1}, got {reason}")
-    cluster, candidates = cdr.get("i", 4), cdr.get("I", 4)
     if cluster < -1:
         raise ValueError(f"intervention: cluster must be >= -1, got {cluster}")
-    proposed, executed = cdr.doubles("proposed"), cdr.doubles("executed")
+    proposed, pos = _doubles_at(body, _INTERVENTION_HEAD.size, "intervention", "proposed")
+    executed, pos = _doubles_at(body, pos, "intervention", "executed")
     plan_id = plan_step = -1
     if plan_fields:
-        plan_id, plan_step = cdr.get("i", 4), cdr.get("i", 4)
+        pos += -pos % 4
+        if pos + _PLAN.size > len(body):
+            raise ValueError("intervention: message ends early")
+        plan_id, plan_step = _PLAN.unpack_from(body, pos)
         if plan_id < -1 or plan_step < -1 or (plan_id == -1) != (plan_step == -1):
             raise ValueError(f"intervention: plan_id and plan_step must both be -1 or both >= 0, got {plan_id}, {plan_step}")
     return InterventionData(copy, episode, step, reason, cluster, candidates, proposed, executed, plan_id, plan_step)
@@ -366,10 +381,14 @@ def encode_policy_info(p: PolicyInfoData) -> bytes:
 
 
 def decode_policy_info(data: bytes) -> PolicyInfoData:
-    cdr = _In(data, "policy_info")
-    copy, episode, step = cdr.get("I", 4), cdr.get("Q", 8), cdr.get("I", 4)
-    values = [_finite(cdr.get("d", 8), "policy_info", f) for f in ("log_prob", "value", "cost_value")]
-    return PolicyInfoData(copy, episode, step, *values, cdr.get("I", 4))
+    body = _body(data, "policy_info")
+    try:
+        copy, episode, step, log_prob, value, cost_value, version = _POLICY_INFO.unpack_from(body, 0)
+    except struct.error:
+        raise ValueError("policy_info: message ends early") from None
+    for field, number in (("log_prob", log_prob), ("value", value), ("cost_value", cost_value)):
+        _finite(number, "policy_info", field)
+    return PolicyInfoData(copy, episode, step, log_prob, value, cost_value, version)
 
 
 DECODERS = {STEP: decode_step, ACTION: decode_action, INTERVENTION: decode_intervention, POLICY_INFO: decode_policy_info}
@@ -415,10 +434,10 @@ class EpisodeWriter:
         self._channels, self._counts, self._types, schemas = {}, {}, dict(topics), {}
         for topic, type_name in topics.items():
             if type_name not in schemas:  # one schema per type, shared by every channel of that type (rosbag2)
-                schemas[type_name] = self._writer.register_schema(type_name, "ros2msg",
+                schemas[type_name] = self._writer.register_schema(type_name, SCHEMA_ENCODING,
                                                                   message_definition(type_name).encode())
             self._channels[topic] = self._writer.register_channel(
-                topic, "cdr", schemas[type_name],
+                topic, MESSAGE_ENCODING, schemas[type_name],
                 metadata={"offered_qos_profiles": QOS_TEXT, "topic_type_hash": type_hash(type_name)})
             self._counts[topic] = 0
         self._first, self._last = None, None
@@ -525,12 +544,59 @@ def _reason(error: BaseException) -> str:
 
 
 def has_end(data: bytes) -> bool:
-    """Whether the bytes end as a finished MCAP file does (footer record + magic): a file without that end
-    was cut off (a killed recording) and is read up to where it breaks; one with it must be intact."""
-    if len(data) < 2 * len(MAGIC) + _FOOTER.size or data[-len(MAGIC):] != MAGIC:
+    """Whether the bytes end as a finished MCAP file does: the closing magic, or a footer record (opcode
+    0x02, length 20) where it belongs. A killed recording ends inside a record and has neither; a file
+    with either was finished and must pass every check (so a damaged footer length or closing magic
+    cannot make a finished file pass for a cut-off one, read in part)."""
+    if len(data) < 2 * len(MAGIC) + _FOOTER.size:
         return False
     opcode, length = _FOOTER.unpack_from(data, len(data) - len(MAGIC) - _FOOTER.size)[:2]
-    return opcode == 0x02 and length == 20
+    return data[-len(MAGIC):] == MAGIC or (opcode == 0x02 and length == 20)
+
+
+class LayoutError(ValueError):
+    """A file whose schemas or channels are not the ones the recorder writes (one line, naming the file)."""
+
+
+def check_layout(path, schemas, channels) -> None:
+    """Refuse a file unless its schemas and channels are exactly what EpisodeWriter writes: the schema
+    encoding ``ros2msg`` and a definition text in ``known_definitions`` (the full text with its
+    dependencies, compared by SHA-256), one schema per type used; channels with message encoding
+    ``cdr``, exactly one per episode topic (``TOPIC_TYPES``, by the last name component, so namespaces
+    and remaps that keep it are fine), each of its topic's type. OldLayoutError for a
+    pre-safeplan_interfaces file; LayoutError otherwise: ``<file>: not a readable MCAP episode (wrong
+    layout: <cause>)``. ``schemas``, ``channels``: mcap Schema / Channel records by id."""
+    check_types(path, {s.name for s in schemas.values()})
+
+    def refuse(cause: str):
+        raise LayoutError(f"{path}: not a readable MCAP episode (wrong layout: {cause})")
+    for schema in schemas.values():
+        if schema.encoding != SCHEMA_ENCODING:
+            refuse(f"schema {schema.name} has encoding {schema.encoding[:40]!r}, expected {SCHEMA_ENCODING!r}")
+        digest = hashlib.sha256(schema.data).hexdigest()
+        if digest not in known_definitions(schema.name):
+            refuse(f"schema {schema.name}: its definition text (sha256 {digest[:16]}) is not the one the "
+                   "recorder writes")
+    names: dict[str, str] = {}
+    for channel in sorted(channels.values(), key=lambda c: c.id):
+        topic, schema = channel.topic, schemas[channel.schema_id]
+        name = topic.rsplit("/", 1)[-1]
+        if name not in TOPIC_TYPES:
+            refuse(f"channel {topic[:80]!r} is not an episode topic ({', '.join(TOPIC_TYPES)})")
+        if schema.name != TOPIC_TYPES[name]:
+            refuse(f"channel {topic!r} has type {schema.name}, expected {TOPIC_TYPES[name]}")
+        if channel.message_encoding != MESSAGE_ENCODING:
+            refuse(f"channel {topic!r} has message encoding {channel.message_encoding[:40]!r}, "
+                   f"expected {MESSAGE_ENCODING!r}")
+        if name in names:
+            refuse(f"two {name} channels, {names[name]!r} and {topic!r}")
+        names[name] = topic
+    missing = [name for name in TOPIC_TYPES if name not in names]
+    if missing:
+        refuse(f"no {', '.join(missing)} channel")
+    unused = sorted({s.name for s in schemas.values()} - {TOPIC_TYPES[name] for name in names})
+    if unused or len(schemas) != len({s.name for s in schemas.values()}):
+        refuse(f"schemas used by no channel or repeated: {', '.join(unused) or 'a repeated type'}")
 
 
 def _chunk_records(chunk) -> list:
@@ -613,7 +679,11 @@ def _read_complete(path: Path, data: bytes) -> EpisodeFile:
     from mcap.stream_reader import StreamReader
     if not data.startswith(MAGIC):
         raise ValueError("no MCAP magic at the start")
-    _, _, summary_start, _, summary_crc = _FOOTER.unpack_from(data, len(data) - len(MAGIC) - _FOOTER.size)
+    if data[-len(MAGIC):] != MAGIC:
+        raise ValueError("no MCAP magic at the end")
+    opcode, length, summary_start, _, summary_crc = _FOOTER.unpack_from(data, len(data) - len(MAGIC) - _FOOTER.size)
+    if opcode != 0x02 or length != 20:
+        raise ValueError(f"footer record opcode {opcode:#04x} length {length}, expected 0x02 and 20")
     if not 0 < summary_start < len(data) - len(MAGIC) - _FOOTER.size:
         raise ValueError("no summary section (unfinished recording?)")
     crc = zlib.crc32(data[summary_start:len(data) - len(MAGIC) - 4])
@@ -644,7 +714,7 @@ def _read_complete(path: Path, data: bytes) -> EpisodeFile:
             break
     if data_end is None:
         raise ValueError("no DataEnd record")
-    check_types(path, {s.name for s in records.schemas.values()})
+    check_layout(path, records.schemas, records.channels)
     # A data-section CRC of 0 (files recorded before it was written): the metadata records outside the
     # chunks are then checked by redundancy instead (the safeplan record against the rosbag2 one, the
     # counts of the rosbag2 record and of the CRC-checked summary against the data).
@@ -667,6 +737,11 @@ def _read_complete(path: Path, data: bytes) -> EpisodeFile:
     if bag.get("message_count") != len(records.messages):
         raise ValueError(f"rosbag2 metadata counts {bag.get('message_count')!r} messages, the file holds "
                          f"{len(records.messages)}")
+    listed = bag.get("topics_with_message_count")
+    names = sorted(str((t.get("topic_metadata") or {}).get("name")) for t in listed if isinstance(t, dict)) \
+        if isinstance(listed, list) else None
+    if names != sorted(c.topic for c in records.channels.values()):
+        raise ValueError("the rosbag2 metadata's topics differ from the file's channels")
     if "safeplan" in metadata:
         custom = dict(metadata["safeplan"].metadata)
         if CUSTOM_CRC in custom:  # older files have no CRC of their own: the comparison below checks them
@@ -680,13 +755,19 @@ def _read_complete(path: Path, data: bytes) -> EpisodeFile:
     return EpisodeFile(path, bag, messages, None, tuple(sorted({s.name for s in records.schemas.values()})))
 
 
+class _Finished(Exception):
+    """A file without the MCAP end that holds a DataEnd record: it was finished, then damaged."""
+
+
 def _read_partial(path: Path, data: bytes) -> EpisodeFile:
     """A file without its end (a killed recording): every CRC-checked chunk before the first record that
-    is incomplete or corrupt. The up-front safeplan metadata is kept only when its own CRC matches."""
+    is incomplete or corrupt. The up-front safeplan metadata is kept only when its own CRC matches.
+    Reaching a DataEnd record means the file was finished (the writer writes it in ``finish``): its end
+    is damaged, and it is refused whole (``_Finished``), never read in part."""
     from mcap.records import Channel, Chunk, DataEnd, Metadata, Schema
     from mcap.stream_reader import StreamReader
     buffered = io.BufferedReader(io.BytesIO(data))  # so tell() is the record boundary StreamReader reached
-    records, custom, bag, pending, offset, problem = _Records(), None, None, None, 0, None
+    records, custom, offset, problem = _Records(), None, 0, None
     try:
         for record in StreamReader(buffered, emit_chunks=True, validate_crcs=True,
                                    record_size_limit=len(data)).records:
@@ -694,15 +775,13 @@ def _read_partial(path: Path, data: bytes) -> EpisodeFile:
                 records.take_chunk(record)
             elif isinstance(record, Metadata) and record.name == "safeplan" and custom is None:
                 custom = _checked_custom(record)
-            elif isinstance(record, Metadata) and record.name == "rosbag2" and pending is None:
-                pending = record  # trusted only once DataEnd's CRC has checked it
             elif isinstance(record, DataEnd):
-                if record.data_section_crc != 0 and pending is not None:
-                    bag = _bag_metadata(pending)
-                break  # past here the summary only repeats what the data held
+                raise _Finished(f"a DataEnd record at byte {offset} (a finished file) but no valid MCAP end")
             elif isinstance(record, (Schema, Channel)) or type(record).__name__ == "Message":
                 raise ValueError(f"a {type(record).__name__} record outside a chunk")
             offset = buffered.tell()
+    except _Finished:
+        raise
     except Exception as error:  # the first incomplete or corrupt record
         problem = f"{path}: breaks at byte {offset} of {len(data)} ({_reason(error)}); " \
                   f"{len(records.messages)} messages before it are complete"
@@ -710,17 +789,21 @@ def _read_partial(path: Path, data: bytes) -> EpisodeFile:
         problem = f"{path}: has no MCAP footer (unfinished recording); {len(records.messages)} messages read"
     if not records.messages:
         raise ValueError(problem)
-    metadata = bag if bag is not None else ({"custom_data": custom} if custom is not None else {})
+    check_layout(path, records.schemas, records.channels)
+    metadata = {"custom_data": custom} if custom is not None else {}
     messages = sorted(records.messages, key=lambda m: m.log_time_ns)
     return EpisodeFile(path, metadata, messages, problem, tuple(sorted({s.name for s in records.schemas.values()})))
 
 
 def read_file(path, partial: bool = False) -> EpisodeFile:
-    """Read one episode file, checking every CRC (chunks, data section, summary) and that the summary,
-    the rosbag2 metadata and the data agree. A file with the MCAP end that fails any check is a
-    ValueError (one line: ``<file>: not a readable MCAP episode (corrupt: <cause>)``). A file without
-    that end (a recorder killed mid-write) is read up to where it breaks when ``partial`` (the result's
-    ``problem`` says where, in one line), else refused. Never returns data that a CRC did not check."""
+    """Read one episode file, checking every CRC (chunks, data section, summary), the footer, that the
+    summary, the rosbag2 metadata and the data agree, and the layout (``check_layout``: schema texts and
+    encodings, exactly the episode topics). A finished file (``has_end``) that fails any check is a
+    ValueError of one line, ``<file>: not a readable MCAP episode (corrupt: <cause>)`` or ``(wrong
+    layout: <cause>)``, and is never read in part. A file without that end (a recorder killed mid-write)
+    is read up to where it breaks when ``partial`` (the result's ``problem`` says where, in one line),
+    else refused; one holding a DataEnd record was finished and is refused as corrupt. Never returns
+    data that a CRC did not check."""
     path = Path(path)
     try:
         data = path.read_bytes()
@@ -728,21 +811,22 @@ def read_file(path, partial: bool = False) -> EpisodeFile:
         raise ValueError(f"{path}: cannot read ({error.strerror or error})") from None
     if has_end(data):
         try:
-            file = _read_complete(path, data)
-        except OldLayoutError:
+            return _read_complete(path, data)
+        except (OldLayoutError, LayoutError):
             raise
         except Exception as error:
             raise ValueError(f"{path}: not a readable MCAP episode (corrupt: {_reason(error)})") from None
-    elif partial:
-        try:
-            file = _read_partial(path, data)
-        except ValueError as error:
-            raise ValueError(str(error).splitlines()[0]) from None
-    else:
+    if not partial:
         raise ValueError(f"{path}: not a readable MCAP episode (truncated or unfinished: no MCAP footer; "
                          "`safeplan replay` reads what a killed recording holds)")
-    check_types(path, file.schemas)
-    return file
+    try:
+        return _read_partial(path, data)
+    except (OldLayoutError, LayoutError):
+        raise
+    except _Finished as error:
+        raise ValueError(f"{path}: not a readable MCAP episode (corrupt: {error})") from None
+    except ValueError as error:
+        raise ValueError(str(error).splitlines()[0]) from None
 
 
 class Message(NamedTuple):

@@ -8,11 +8,12 @@ ActionData, InterventionData or PolicyInfoData) or raises ``RecordRefused`` with
 1. the CDR bytes are decoded by mcap_io's decoders, the readers' own (finite values, cost in
    [0, 1], flags 0 or 1, a known reason, cluster >= -1, plan_id / plan_step, every length
    inside the message);
-2. the decoded record goes through the nodes' decoders, safeplan_shield.messages
-   (``step_record`` with the task's feature and observation sizes, ``action_record`` with its
-   action size, ``intervention_record``, ``policy_info_record``): the same rules the shield,
-   policy and sim nodes apply to the live messages;
-3. then the learner's (recorded.episodes): |reward|, |observation| and |action| up to
+2. the nodes' rules of safeplan_shield.messages that the bytes alone cannot tell: the task's
+   sizes (``step_record``: feature and observation; ``action_record``: the action) and the
+   reason codes (``messages.REASONS``), with the same texts. tests/test_record_trust.py
+   checks that a message is refused here exactly when those decoders refuse it; they are
+   not called per message, since they would repeat every finiteness check (2x the cost);
+3. the learner's (recorded.episodes): |reward|, |observation| and |action| up to
    MAX_MAGNITUDE, and an action inside the task's action space (discrete: one integer index
    below n), for proposed and executed actions alike (the sim refuses any other).
 
@@ -33,7 +34,7 @@ import numpy as np
 
 from safeplan_shield import messages
 
-from .mcap_io import ACTION, DECODERS, INTERVENTION, POLICY_INFO, STEP, decode_intervention
+from .mcap_io import ACTION, DECODERS, INTERVENTION, STEP, decode_intervention
 
 MAX_MAGNITUDE = 1e6  # |observation|, |reward| and |action| above this are refused (finite, but no task makes them)
 RECORD_CAUSES = ("malformed", "non_finite", "wrong_size", "out_of_range")
@@ -67,73 +68,49 @@ class MessageLimits(NamedTuple):
             env.close()
 
 
-class _StepView(NamedTuple):  # a decoded Step with the message's field names, for messages.step_record
-    copy: int
-    episode: int
-    step: int
-    reward: float
-    cost: float
-    terminated: bool
-    truncated: bool
-    feature: np.ndarray
-    observation: np.ndarray
-
-
-class _PolicyInfoView(NamedTuple):  # ... and for messages.policy_info_record
-    copy: int
-    episode: int
-    step: int
-    log_prob: float
-    value: float
-    cost_value: float
-    policy_version: int
-
-
-def _cause(error: Exception, decoding: bool) -> str:
+def _cause(error: Exception) -> str:
     text = str(error)
     if "finite" in text:
         return "non_finite"
-    if decoding and (not isinstance(error, ValueError) or any(part in text for part in _STRUCTURE)):
+    if not isinstance(error, ValueError) or any(part in text for part in _STRUCTURE):
         return "malformed"
-    if not decoding and "values, got" in text:
-        return "wrong_size"
     return "out_of_range"
 
 
-def _check_action(kind: str, action: np.ndarray, limits: MessageLimits) -> None:
-    if limits.n_actions is not None:
-        if not (action.size == 1 and float(action[0]).is_integer() and 0 <= action[0] < limits.n_actions):
-            raise RecordRefused("out_of_range", f"{kind}: {action.tolist()[:4]} is not one of the "
-                                                f"{limits.n_actions} discrete actions")
-    elif np.max(np.abs(action), initial=0.0) > MAX_MAGNITUDE:
-        raise RecordRefused("out_of_range", f"{kind}: action magnitude above {MAX_MAGNITUDE:g}")
+def _size(kind: str, field: str, values: np.ndarray, size: int | None) -> None:
+    if size is not None and values.size != size:  # messages._vector's rule and text
+        raise RecordRefused("wrong_size", f"{kind}: {field} must have {size} values, got {values.size}")
+
+
+def _magnitude(values: np.ndarray) -> float:
+    return float(np.abs(values).max()) if values.size else 0.0
 
 
 def check_message(type_name: str, cdr: bytes, limits: MessageLimits = MessageLimits(), plan_fields: bool = True):
     """The decoded record of one serialised message, or RecordRefused (cause, one line naming the field)."""
-    kind = type_name.rsplit("/", 1)[-1]
+    decoder = DECODERS.get(type_name)
+    if decoder is None:
+        raise RecordRefused("malformed", f"unsupported message type {str(type_name)[:80]!r}")
     try:
-        record = decode_intervention(cdr, plan_fields) if type_name == INTERVENTION else DECODERS[type_name](cdr)
-    except KeyError:
-        raise RecordRefused("malformed", f"unsupported message type {type_name!r}") from None
+        record = decode_intervention(cdr, plan_fields) if type_name == INTERVENTION else decoder(cdr)
     except Exception as error:  # noqa: BLE001 - whatever the bytes make a decoder raise is a refusal
-        raise RecordRefused(_cause(error, True), str(error).splitlines()[0] if str(error) else type(error).__name__) from None
-    try:
-        if type_name == STEP:
-            messages.step_record(_StepView(record.copy, record.episode, record.step, record.reward, record.cost,
-                                           record.terminated, record.truncated, record.feature, record.obs),
-                                 limits.feature_dim, limits.obs_dim)
-        elif type_name == ACTION:
-            messages.action_record(record, limits.action_dim)
-        elif type_name == INTERVENTION:
-            messages.intervention_record(record)
-        elif type_name == POLICY_INFO:
-            messages.policy_info_record(_PolicyInfoView(*record))
-    except ValueError as error:
-        raise RecordRefused(_cause(error, False), f"{kind}: {error}".splitlines()[0]) from None
+        text = str(error).strip()
+        raise RecordRefused(_cause(error), text.splitlines()[0] if text else type(error).__name__) from None
     if type_name == STEP:
-        if abs(record.reward) > MAX_MAGNITUDE or np.max(np.abs(record.obs), initial=0.0) > MAX_MAGNITUDE:
+        _size("step", "feature", record.feature, limits.feature_dim)
+        _size("step", "observation", record.obs, limits.obs_dim)
+        if abs(record.reward) > MAX_MAGNITUDE or _magnitude(record.obs) > MAX_MAGNITUDE:
             raise RecordRefused("out_of_range", f"step: reward or observation magnitude above {MAX_MAGNITUDE:g}")
     elif type_name == ACTION:
-        _check_action("action", record.action, limits)
+        _size("action", "action", record.action, limits.action_dim)
+        action = record.action
+        if limits.n_actions is not None:
+            if not (action.size == 1 and float(action[0]).is_integer() and 0 <= action[0] < limits.n_actions):
+                raise RecordRefused("out_of_range", f"action: {action.tolist()[:4]} is not one of the "
+                                                    f"{limits.n_actions} discrete actions")
+        elif _magnitude(action) > MAX_MAGNITUDE:
+            raise RecordRefused("out_of_range", f"action: magnitude above {MAX_MAGNITUDE:g}")
+    elif type_name == INTERVENTION and record.reason not in messages.REASONS:
+        raise RecordRefused("out_of_range", f"intervention: reason must be one of {sorted(messages.REASONS)}, "
+                                            f"got {record.reason}")
     return record

@@ -2,28 +2,66 @@
 
 The recorder node splits every StepBatch / ActionBatch / InterventionBatch / PolicyInfoBatch
 by copy, serialises each copy's own message (Step, Action, Intervention, PolicyInfo) and
-hands ``add(topic, copy, episode, step, cdr, log_time_ns, final)`` the bytes and ids; this
-core never decodes them. Episode ids are unique per run, so a message goes to the file of
-its episode; a file holds one copy (a message naming another copy is refused and counted).
+hands ``add(topic, copy, episode, step, cdr, log_time_ns, final)`` the bytes and ids. A file
+holds one copy's episode; a message goes to the file of its episode.
 
-A step record with terminated or truncated set (``final``) ends its episode. Messages on
-other topics can still overtake it on the way (the last executed action, its
-intervention), so the file is closed ``grace_ns`` later by ``close_ended(now)`` (the node
-calls it on a timer) and anything arriving after that is refused and counted. At most
-``close_budget`` files are closed per call, so a burst of K episodes ending at once never
-holds the node's executor for K file closes in one callback. ``close_all`` finishes
-whatever is still open (on shutdown), so every file is complete and readable.
+Every message is validated before it is stored (record_checks.check_message: the readers'
+decoders, the nodes' rules of safeplan_shield.messages with the task's feature, observation
+and action sizes, the learner's magnitudes and action space), so one bad message is dropped
+and counted by cause (``malformed``, ``non_finite``, ``wrong_size``, ``out_of_range``) and the
+episode it came in stays recorded, complete and trainable. The ids given must be the
+message's (``bad_id``); ``final`` is read from the message itself. The sizes come from
+``limits`` (default: the ``task`` of custom_data; with none, each episode's first step and
+action fix its sizes).
 
-Bounded, whatever arrives (no message can make it crash or grow without bound):
+Files open only in the sim's sequence (lockstep.LockstepSim: copy k of K runs episodes k,
+k + K, k + 2K, ...; an id off that scheme is ``off_scheme``). Only a step record opens a
+file, and only a step 0 that is not final, for
 
-* at most ``max_open_episodes`` files are open (0 = max(64, 4 * copies); a run has at most
-  2K open: K running and K in their grace period); a message that would open one more is
-  refused (``too_many_open``) -- nothing already open is ever closed early for it;
-* with ``copies`` known (custom_data), an episode id that does not fit the run's scheme
-  (copy k runs episodes k, k + K, k + 2K, ...; lockstep.LockstepSim) is refused
-  (``off_scheme``); ids outside uint64 / copies outside uint32 are ``bad_id``;
-* an episode that went ``idle_timeout_ns`` without a message and without its final step is
-  closed by ``close_idle(now)`` as incomplete; so are those still open at ``close_all``.
+* the copy's next episode (the copy's latest episode + K) while the copy has at most one
+  episode open without its final step (the sim's ``~/reset`` starts the next episode before
+  the current one ended; a forged step 0 cannot open a chain of files), or
+* the copy's first one, which after the recorder has opened any episode must be at most
+  FIRST_AHEAD strides (FIRST_AHEAD * K) past the highest id opened; before that any id on
+  the scheme is taken (a recorder may start late), or
+* when every episode of the copy is closed (its next step 0 was lost, or the sim paused),
+  any later episode of the copy up to FIRST_AHEAD strides past its latest, so one lost
+  delivery never locks a copy out.
+
+Any other message for an episode that is not open is dropped (``out_of_sequence``) and
+creates no file: junk ids, future episodes, a forged final step (a file never opens on a
+final step), another topic's message ahead of its step record. Inside an open episode, step
+records follow each other (``replayed_step``: the same step again; ``out_of_order_step``: a
+step that is not the previous one + 1, or after the final step; a skipped-ahead one also
+counts, once per episode, in ``gaps`` (``last_gap`` names it), so lost deliveries show up
+live, and is not stored: stored, it would make the file untrainable); a message on
+another topic must not be ahead of the episode's step records (by more than one: the
+action can be handled before its step record) and comes once per step and topic, in order.
+So nothing out of sequence can make a real episode be refused as ``closed``: only episodes
+this recorder opened in sequence are ever closed.
+
+A step record with terminated or truncated set ends its episode. Messages on other topics
+can still overtake it on the way (the last executed action, its intervention), so the file
+is closed ``grace_ns`` later by ``close_ended(now)`` (the node calls it on a timer) and
+anything arriving after that is refused (``closed``). At most ``close_budget`` files are
+closed per call. ``close_all`` finishes whatever is still open (on shutdown).
+
+An episode without its final step is closed as incomplete by ``close_idle(now)`` once it
+went ``idle_timeout_ns`` without a message, and, when it is its copy's latest episode, its
+copy went that long without a stored message too (so a forged next episode cannot time out
+while the real one is still running). A copy whose episodes all closed that way has no
+position any more: its next episode is taken as a first one (a restarted or stalled sim
+is picked up again).
+
+A restarted sim (episode ids again from k) is recorded from where its ids are in sequence:
+the copy's next id once it reaches it, or, when the old run's last episode ended without
+its final step, from the first step 0 after that episode timed out whose id has no file yet
+(ids this recorder has closed stay ``closed``, files already there stay ``exists``); before
+that its messages are ``out_of_sequence`` or ``closed``. Episode files are never overwritten.
+
+Bounded, whatever arrives: at most ``max_open_episodes`` files are open (0 = max(64, 4 *
+copies)); a message that would open one more is refused (``too_many_open``) and nothing
+already open is closed for it.
 
 An episode closed without its final step is written as ``episode_NNNNNN_incomplete.mcap``
 (custom_data ``incomplete``: the reason, starting "no final step"), never under the complete
@@ -36,21 +74,24 @@ File names are ``episode_%06d.mcap`` of the uint64 id (at most 20 digits). An ep
 file already exists is refused (``exists``) and never overwritten. Every refusal is counted
 by cause in ``refused`` (``dropped`` is their sum; ``last_refusal`` describes the latest).
 
-Step indices are checked on arrival: a step that is not the previous one + 1 counts in
-``gaps`` (and ``last_gap`` names it), so lost deliveries show up live, not only when the
-file is read.
+What the recorder cannot tell apart: a valid record forged for exactly the (copy, episode,
+step) the sim's next one will have, arriving first, is stored and the real one refused as
+``replayed_step`` (DDS here has no authentication; docs/security.md).
 """
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
-from .mcap_io import TOPIC_TYPES, EpisodeWriter, StepData, encode
+from .mcap_io import ACTION, EPISODE_TOPICS, STEP, TOPIC_TYPES, EpisodeWriter, StepData, encode
+from .record_checks import RECORD_CAUSES, MessageLimits, RecordRefused, check_message
 
-__all__ = ["TOPIC_TYPES", "EpisodeRecorder", "REFUSALS", "episode_path", "incomplete_path", "recover_stale"]
+__all__ = ["TOPIC_TYPES", "EpisodeRecorder", "REFUSALS", "FIRST_AHEAD", "episode_path", "incomplete_path",
+           "recover_stale"]
 
-REFUSALS = ("closed", "unknown_topic", "wrong_copy", "bad_id", "off_scheme", "too_many_open", "exists", "write_error")
-UINT64, UINT32 = 2**64, 2**32
+REFUSALS = ("unknown_topic", *RECORD_CAUSES, "bad_id", "off_scheme", "out_of_sequence", "replayed_step",
+            "out_of_order_step", "closed", "too_many_open", "exists", "write_error")
+FIRST_AHEAD = 4  # a copy's first episode may be at most this many strides (x K) past the highest id opened
 
 
 def episode_path(folder, episode: int) -> Path:
@@ -87,27 +128,41 @@ def _number(value) -> int:
 class EpisodeRecorder:
     def __init__(self, folder, topics: dict[str, str] | None = None, custom_data: dict | None = None,
                  grace_ns: int = 500_000_000, close_budget: int = 4, max_open_episodes: int = 0,
-                 idle_timeout_ns: int = 30_000_000_000):
+                 idle_timeout_ns: int = 30_000_000_000, limits: MessageLimits | None = None):
         self.folder = Path(folder)
-        self.topics = dict(topics or {f"/{name}": t for name, t in TOPIC_TYPES.items()})
-        self.step_topics = {t for t, type_name in self.topics.items() if type_name.endswith("/Step")}
+        self.topics = dict(topics or EPISODE_TOPICS)
+        if sorted((t.rsplit("/", 1)[-1], k) for t, k in self.topics.items()) != sorted(TOPIC_TYPES.items()):
+            raise ValueError(f"the recorder records exactly the episode topics ({', '.join(TOPIC_TYPES)}, one each, "
+                             f"any namespace); got {', '.join(self.topics)}")
         self.custom_data = dict(custom_data or {})
-        self.copies = max(0, _number(self.custom_data.get("copies")))  # 0: unknown, no scheme check
+        self.copies = max(1, _number(self.custom_data.get("copies")))  # K (1 when not given)
+        task = str(self.custom_data.get("task") or "")
+        self.limits = limits if limits is not None else MessageLimits.of_task(task) if task else MessageLimits()
         self.max_open = int(max_open_episodes) if max_open_episodes else max(64, 4 * self.copies)
         self.idle_timeout_ns = int(idle_timeout_ns)  # 0: never close an idle episode
+        self.grace_ns = int(grace_ns)
+        self.close_budget = max(1, int(close_budget))
+        # per open episode
         self.writers: dict[int, EpisodeWriter] = {}
         self.copy_of: dict[int, int] = {}
-        self.last_step: dict[int, int] = {}
+        self.last_step: dict[int, int] = {}  # the latest step record stored
+        self.topic_step: dict[int, dict[str, int]] = {}  # other topics: the latest step stored per topic
+        self.sizes: dict[int, dict[str, int]] = {}  # episode -> sizes its first records fixed (no limits given)
         self.last_active: dict[int, int] = {}  # episode -> log time of its latest message
+        self.ending: dict[int, int] = {}  # episode -> log time of its final step
+        # per copy
+        self.position: dict[int, int] = {}  # copy -> its latest episode taken in sequence
+        self.open_of: dict[int, set[int]] = {}  # copy -> its open episodes
+        self.copy_active: dict[int, int] = {}  # copy -> log time of its latest stored message
+        self.unopened: dict[int, tuple[int, str, str]] = {}  # copy -> (episode in sequence whose file did not
+        # open, cause, why)
+        self.highest: int | None = None  # the highest episode id taken in sequence
         self.finished: list[Path] = []  # every file closed, complete or not
         self.incomplete: list[Path] = []  # those closed without their final step
         self.closed_episodes: set[int] = set()
-        self.ending: dict[int, int] = {}  # episode -> log time of its final step
-        self.grace_ns = int(grace_ns)
-        self.close_budget = max(1, int(close_budget))
         self.refused = dict.fromkeys(REFUSALS, 0)
         self.last_refusal = ""
-        self.gaps, self.last_gap = 0, ""
+        self.gaps, self.last_gap, self.gapped = 0, "", set()  # episodes with a skipped-ahead step record
         self.folder.mkdir(parents=True, exist_ok=True)
         self.recovered = recover_stale(self.folder)
 
@@ -121,61 +176,148 @@ class EpisodeRecorder:
         self.last_refusal = f"{cause}: {text}"
         return False
 
-    def _open(self, copy: int, episode: int) -> EpisodeWriter | None:
-        path = episode_path(self.folder, episode)
-        if path.exists():
-            self._refuse("exists", f"{path} already exists (never overwritten; record into an empty folder)")
-            return None
-        try:
-            writer = EpisodeWriter(path, self.topics, {**self.custom_data, "episode": episode, "copy": copy})
-        except OSError as error:
-            self._refuse("write_error", f"cannot open {path}: {error}")
-            return None
-        self.writers[episode], self.copy_of[episode] = writer, copy
-        return writer
+    # -- which episode may open ---------------------------------------------------------------------
+    def unended(self, copy: int) -> list[int]:
+        """The copy's open episodes without their final step."""
+        return sorted(e for e in self.open_of.get(copy, ()) if e not in self.ending)
 
+    def _out_of_sequence(self, copy: int, episode: int, record) -> str | None:
+        """Why a step record may not open ``episode``'s file, or None when it is in sequence."""
+        final = record.terminated or record.truncated
+        if record.step != 0 or final:
+            return (f"step {record.step}{' (final)' if final else ''} for episode {episode} of copy {copy}, which "
+                    "is not open: a file opens only on a step 0 that is not final")
+        position = self.position.get(copy)
+        if position is None:
+            if self.highest is not None and episode > self.highest + FIRST_AHEAD * self.copies:
+                return (f"episode {episode}, the first of copy {copy}, is more than {FIRST_AHEAD} x {self.copies} "
+                        f"past the highest episode opened ({self.highest})")
+            return None
+        if episode != position + self.copies:
+            if not self.open_of.get(copy) and position < episode <= position + FIRST_AHEAD * self.copies:
+                return None  # every episode of the copy is closed: its next step 0 was lost, pick up again
+            return f"episode {episode} for copy {copy}, whose next episode is {position + self.copies}"
+        unended = self.unended(copy)
+        if len(unended) > 1:
+            return (f"episode {episode} for copy {copy}, which already has {len(unended)} episodes open without "
+                    f"their final step ({', '.join(map(str, unended))})")
+        return None
+
+    def _open(self, copy: int, episode: int) -> EpisodeWriter | None:
+        self.position[copy] = episode  # in sequence, whether or not its file opens
+        self.highest = episode if self.highest is None else max(self.highest, episode)
+        self.unopened.pop(copy, None)
+        path = episode_path(self.folder, episode)
+        if len(self.writers) >= self.max_open:
+            cause, text = "too_many_open", (f"episode {episode}: {len(self.writers)} files open "
+                                            f"(max_open_episodes {self.max_open})")
+        elif path.exists():
+            cause, text = "exists", f"{path} already exists (never overwritten; record into an empty folder)"
+        else:
+            try:
+                writer = EpisodeWriter(path, self.topics, {**self.custom_data, "episode": episode, "copy": copy})
+            except OSError as error:
+                cause, text = "write_error", f"cannot open {path}: {error}"
+            else:
+                self.writers[episode], self.copy_of[episode] = writer, copy
+                self.open_of.setdefault(copy, set()).add(episode)
+                self.last_step[episode], self.topic_step[episode] = -1, {}
+                return writer
+        self.unopened[copy] = (episode, cause, text)
+        self._refuse(cause, text)
+        return None
+
+    # -- storing ------------------------------------------------------------------------------------
     def add(self, topic: str, copy: int, episode: int, step: int, cdr: bytes, log_time_ns: int,
             final: bool = False) -> bool:
-        """One copy's serialised message; False (counted by cause in ``refused``) when it is not stored."""
-        if topic not in self.topics:
+        """One copy's serialised message; False (counted by cause in ``refused``) when it is not stored.
+        ``final`` is read from the step record itself (the argument is the node's view of it)."""
+        type_name = self.topics.get(topic)
+        if type_name is None:
             return self._refuse("unknown_topic", f"{topic!r}")
-        if not (type(episode) is int and 0 <= episode < UINT64 and type(copy) is int and 0 <= copy < UINT32):
-            return self._refuse("bad_id", f"episode {episode!r} copy {copy!r}")
+        try:
+            record = check_message(type_name, cdr, self.limits)
+        except RecordRefused as error:
+            return self._refuse(error.cause, f"{topic}: {error}")
+        if (record.copy, record.episode, record.step) != (copy, episode, step):
+            return self._refuse("bad_id", f"{topic}: copy {copy!r} episode {episode!r} step {step!r} given for a "
+                                          f"message of copy {record.copy} episode {record.episode} step {record.step}")
+        copy, episode = record.copy, record.episode
+        if copy >= self.copies or episode % self.copies != copy:
+            return self._refuse("off_scheme", f"{topic}: episode {episode} of copy {copy} with {self.copies} copies "
+                                              "(copy k runs episodes k, k + K, ...)")
         writer = self.writers.get(episode)
         if writer is None:
             if episode in self.closed_episodes:
                 return self._refuse("closed", f"{topic} for episode {episode}, whose file is closed")
-            if self.copies and (copy >= self.copies or episode % self.copies != copy):
-                return self._refuse("off_scheme", f"episode {episode} of copy {copy} with {self.copies} copies")
-            if len(self.writers) >= self.max_open:
-                return self._refuse("too_many_open", f"episode {episode}: {len(self.writers)} files open "
-                                                     f"(max_open_episodes {self.max_open})")
+            unopened = self.unopened.get(copy)
+            if unopened is not None and unopened[0] == episode:
+                return self._refuse(unopened[1], f"{topic} for episode {episode}: {unopened[2]}")
+            if type_name != STEP:
+                return self._refuse("out_of_sequence", f"{topic} step {record.step} for episode {episode} of copy "
+                                                       f"{copy}, which is not open (only its step 0 opens it)")
+            why = self._out_of_sequence(copy, episode, record)
+            if why is not None:
+                return self._refuse("out_of_sequence", why)
             writer = self._open(copy, episode)
             if writer is None:
                 return False
-        elif self.copy_of[episode] != copy:
-            return self._refuse("wrong_copy", f"{topic} for episode {episode} names copy {copy}, "
-                                              f"its file's is {self.copy_of[episode]}")
+        refusal = self._follows(topic, type_name, record)
+        if refusal is not None:
+            return self._refuse(*refusal)
         try:
             writer.write_cdr(topic, cdr, log_time_ns)
         except Exception as error:  # noqa: BLE001 - a full disk or a bad value: counted, never a crash
             return self._refuse("write_error", f"episode {episode}: {type(error).__name__}: {error}")
-        self.last_active[episode] = log_time_ns
-        if topic in self.step_topics:
-            previous = self.last_step.get(episode, -1)
-            if step != previous + 1:
-                self.gaps += 1
-                self.last_gap = f"episode {episode} (copy {copy}): step {step} after step {previous}"
-            self.last_step[episode] = step
-            if final:
+        self.last_active[episode] = self.copy_active[copy] = log_time_ns
+        if type_name == STEP:
+            self.last_step[episode] = record.step
+            if record.terminated or record.truncated:
                 self.ending[episode] = log_time_ns
+        else:
+            self.topic_step[episode][topic] = record.step
         return True
+
+    def _follows(self, topic: str, type_name: str, record) -> tuple[str, str] | None:
+        """(cause, text) when the record does not follow what its open episode holds, else None."""
+        episode, step = record.episode, record.step
+        last = self.last_step[episode]
+        if type_name == STEP:
+            if step == last:
+                return "replayed_step", f"{topic}: episode {episode} step {step} again"
+            if episode in self.ending or step != last + 1:
+                if step > last + 1 and episode not in self.ending and episode not in self.gapped:
+                    self.gaps += 1  # once per episode: every later record skips ahead too
+                    self.gapped.add(episode)
+                    self.last_gap = f"episode {episode} (copy {record.copy}): step {step} after step {last}"
+                return "out_of_order_step", (f"{topic}: episode {episode} step {step} after step {last}"
+                                             f"{' (final)' if episode in self.ending else ''}")
+            sizes = self.limits.feature_dim is None or self.limits.obs_dim is None
+            shape = {"feature": record.feature.size, "observation": record.obs.size}
+        else:
+            if step > last + 1:
+                return "out_of_order_step", (f"{topic}: episode {episode} step {step} is ahead of its step records "
+                                             f"(latest {last})")
+            previous = self.topic_step[episode].get(topic, -1)
+            if step <= previous:
+                return ("replayed_step" if step == previous else "out_of_order_step",
+                        f"{topic}: episode {episode} step {step} after step {previous}")
+            sizes = type_name == ACTION and self.limits.action_dim is None
+            shape = {"action": record.action.size} if type_name == ACTION else {}
+        if sizes:  # no task sizes: the episode's first records fix them
+            fixed = self.sizes.setdefault(episode, {})
+            for field, size in shape.items():
+                if fixed.setdefault(field, size) != size:
+                    return "wrong_size", (f"{topic}: episode {episode} step {step}: {field} has {size} values, its "
+                                          f"episode's {fixed[field]}")
+        return None
 
     def add_record(self, topic: str, record, log_time_ns: int) -> bool:
         """A StepData / ActionData / InterventionData / PolicyInfoData, encoded here (tests and tools)."""
         final = isinstance(record, StepData) and (record.terminated or record.truncated)
         return self.add(topic, record.copy, record.episode, record.step, encode(record), log_time_ns, final)
 
+    # -- closing ------------------------------------------------------------------------------------
     def close_ended(self, now_ns: int) -> list[Path]:
         """Close up to ``close_budget`` episodes whose final step came at least ``grace_ns`` before ``now_ns``."""
         done = sorted(episode for episode, stamp in self.ending.items() if now_ns - stamp >= self.grace_ns)
@@ -183,23 +325,32 @@ class EpisodeRecorder:
             self._close(episode)
         return self.finished
 
+    def _idle(self, episode: int, stamp: int, now_ns: int) -> bool:
+        if episode in self.ending or now_ns - stamp < self.idle_timeout_ns:
+            return False
+        copy = self.copy_of[episode]
+        return self.position.get(copy) != episode or now_ns - self.copy_active.get(copy, stamp) >= self.idle_timeout_ns
+
     def close_idle(self, now_ns: int) -> list[Path]:
-        """Close as incomplete up to ``close_budget`` episodes without a final step and without a message
-        for ``idle_timeout_ns``; returns the incomplete files."""
+        """Close as incomplete up to ``close_budget`` episodes without a final step that went
+        ``idle_timeout_ns`` without a message (a copy's latest episode: and its copy too); returns the
+        incomplete files."""
         if self.idle_timeout_ns > 0:
-            idle = sorted(e for e, stamp in self.last_active.items()
-                          if e not in self.ending and now_ns - stamp >= self.idle_timeout_ns)
+            idle = sorted(e for e, stamp in self.last_active.items() if self._idle(e, stamp, now_ns))
             for episode in idle[:self.close_budget]:
+                copy = self.copy_of[episode]
                 self._close(episode, f"no final step: idle for {self.idle_timeout_ns / 1e9:g} s")
+                if not self.open_of.get(copy):  # the copy stalled or its sim restarted: take its next as a first
+                    self.position.pop(copy, None)
         return self.incomplete
 
     def _close(self, episode: int, incomplete: str = "") -> None:
         if episode not in self.ending and not incomplete:
             incomplete = "no final step: the recorder stopped mid-episode"
-        self.ending.pop(episode, None)
-        self.last_step.pop(episode, None)
-        self.last_active.pop(episode, None)
-        self.copy_of.pop(episode, None)
+        for state in (self.ending, self.last_step, self.topic_step, self.sizes, self.last_active):
+            state.pop(episode, None)
+        self.gapped.discard(episode)
+        self.open_of[self.copy_of.pop(episode)].discard(episode)
         writer = self.writers.pop(episode)
         self.closed_episodes.add(episode)
         try:

@@ -9,11 +9,15 @@ encoder), and the rclpy-free core stores those bytes in the copy's episode file.
 out of copy order (entries[k].copy != k) is dropped whole and counted. Files go to the
 ``folder`` parameter and are finished on shutdown.
 
-The core bounds what any input can do (``max_open_episodes``, ``idle_timeout_s``, the
-episode-id scheme of ``copies``; see recorder.py); every refused message is counted by
-cause, logged (throttled), reported on ``/diagnostics`` every ``diagnostics_period``
-seconds (WARN once anything was refused; header stamp, ``hardware_id``) and in the
-shutdown summary. No message, file or full disk makes the node exit.
+The core validates every message with the nodes' and readers' rules and the sizes of
+``task`` (record_checks.check_message: NaN, a 7-value feature, reason 99 ... are dropped
+and counted, the episode they came in stays recorded and trainable), opens files only for
+episode ids in the sim's sequence of ``copies`` (junk or future ids create no file), and
+bounds what any input can do (``max_open_episodes``, ``idle_timeout_s``; see recorder.py).
+Every refused message is counted by cause, logged (throttled), reported on ``/diagnostics``
+every ``diagnostics_period`` seconds (WARN once anything was refused; ``refused_<cause>``
+for every cause; header stamp, ``hardware_id``) and in the shutdown summary. No message,
+file or full disk makes the node exit.
 """
 from __future__ import annotations
 
@@ -42,7 +46,8 @@ class RecorderNode(Node):
     def __init__(self, **node_options):
         super().__init__("recorder_node", **node_options)
         declare(self, "folder", "episodes", "output folder", True)
-        for name, default, text, limits in (("task", "", "task name stored in each file", None),
+        for name, default, text, limits in (("task", "", "task name stored in each file; its sizes validate every "
+                                             "message ('' = each episode's first records fix them)", None),
                                             ("seed", 0, "the sim's seed, stored so `safeplan replay --verify` can re-simulate", None),
                                             ("copies", 1, "the sim's copies K, stored with the seed", (1, None))):
             declare(self, name, default, text, True, limits)
@@ -67,8 +72,10 @@ class RecorderNode(Node):
         self.create_timer(0.1, self._close_due)
         self._diagnostics = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_DEPTH)
         self.create_timer(value("diagnostics_period"), self._report)
+        sizes = self.recorder.limits
         self.get_logger().info(f"recording {', '.join(topics.values())} into {self.recorder.folder} "
-                               f"(at most {self.recorder.max_open} episodes open)")
+                               f"(at most {self.recorder.max_open} episodes open; sizes feature {sizes.feature_dim}, "
+                               f"observation {sizes.obs_dim}, action {sizes.action_dim})")
 
     def _close_due(self) -> None:
         now, refused, incomplete = self._now(), self.recorder.dropped, len(self.recorder.incomplete)

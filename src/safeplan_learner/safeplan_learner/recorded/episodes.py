@@ -9,8 +9,9 @@ reasons; here: one episode and copy per file, step indices increasing and contig
 the task's sizes, the run's episode scheme, actions inside the action space, magnitudes up
 to MAX_MAGNITUDE) with a one-line ValueError naming the file; a file recorded in the old
 Float64MultiArray layout raises OldLayoutError (a ValueError), so callers that skip bad
-files skip it too. Every CRC of the file is checked first (mcap_io.read_file), so a
-damaged file is refused, never read as different data.
+files skip it too. Every CRC of the file, its footer and its layout (schema texts, exactly the
+episode topics) are checked first (mcap_io.read_file), so a damaged or foreign file is refused
+whole, never read as different data or in part.
 
 Incomplete recordings are never trained on: a file the recorder closed without its final
 step (``episode_*.incomplete.mcap``, custom_data ``incomplete``: idle timeout) or a killed
@@ -20,14 +21,15 @@ it; ``safeplan replay`` still reads what it holds. ``load_episodes`` never raise
 file: whatever goes wrong with one (unreadable, corrupt, invalid) is one warning line.
 
 Each episode is ingested once, by content, whatever its file name or folder: an episode's
-key is the SHA-256 of its step records (their CDR bytes in step order: the trajectory, with
-the sim's stamps), and ``load_episodes`` with an ``EpisodeIndex`` skips a file whose key was
+key is the SHA-256 of its step records (every field, in step order: the trajectory, with the
+sim's stamps; not their CDR bytes, whose padding rclpy leaves uninitialised), and ``load_episodes`` with an ``EpisodeIndex`` skips a file whose key was
 read before (one warning naming both files, counted in ``duplicates``): a copy under another
 name, in a second folder, or re-recorded from a replay.
 """
 from __future__ import annotations
 
 import hashlib
+import struct
 from pathlib import Path
 from typing import NamedTuple
 
@@ -53,7 +55,7 @@ class EpisodeRollout(NamedTuple):
     interventions: int  # shield replacements in this episode
     defaults: int  # steps that ran the sim's safe default (no executed action recorded)
     versions: np.ndarray  # (T,) policy version that proposed a_t, -1 when unknown
-    digest: str = ""  # SHA-256 (hex) of the step records' CDR bytes in step order: the episode's content key
+    digest: str = ""  # SHA-256 (hex) of the step records in step order (content_digest): the episode's key
 
     @property
     def length(self) -> int:
@@ -77,13 +79,13 @@ def load_episode(path, feature_dim: int, default_action: np.ndarray, obs_dim: in
     path = Path(path)
     default_action = np.atleast_1d(np.asarray(default_action, dtype=np.float64))
     file = read_file(path)  # every CRC, the footer and the layout checked; then every message decoded
-    messages = [(raw.cdr, decode_message(file.path, raw), raw.topic) for raw in file.messages]
+    messages = [(decode_message(file.path, raw), raw.topic) for raw in file.messages]
     custom = file.metadata.get("custom_data") or {}
     if custom.get(INCOMPLETE):
         raise ValueError(f"{path}: incomplete recording ({custom[INCOMPLETE]}); not trained on")
     copies = int(custom["copies"]) if str(custom.get("copies", "")).isdigit() else 0
-    steps, executed, versions, interventions, owner, last, step_bytes = {}, {}, {}, 0, None, -1, {}
-    for cdr, value, message_topic in messages:
+    steps, executed, versions, interventions, owner, last = {}, {}, {}, 0, None, -1
+    for value, message_topic in messages:
         if owner is None:
             owner = (value.episode, value.copy)
             for key in ("episode", "copy"):
@@ -106,7 +108,7 @@ def load_episode(path, feature_dim: int, default_action: np.ndarray, obs_dim: in
             if abs(value.reward) > MAX_MAGNITUDE or np.max(np.abs(value.obs), initial=0.0) > MAX_MAGNITUDE:
                 raise ValueError(f"{path}: step {value.step}: reward or observation magnitude above {MAX_MAGNITUDE:g}")
             last = value.step
-            steps[value.step], step_bytes[value.step] = value, cdr
+            steps[value.step] = value
         elif topic == "executed_action":
             if value.action.size != default_action.size:
                 raise ValueError(f"{path}: executed_action step {value.step}: {value.action.size} values, "
@@ -139,15 +141,21 @@ def load_episode(path, feature_dim: int, default_action: np.ndarray, obs_dim: in
         np.array([r.reward for r in records[1:]]), np.array([r.cost for r in records[1:]]), last.obs,
         last.terminated, last.truncated, bool(last.terminated and last.cost >= 1.0), int(interventions),
         sum(t not in executed for t in range(final)), np.array([versions.get(t, -1) for t in range(final)]),
-        content_digest(step_bytes[t] for t in range(final + 1)))
+        content_digest(records))
 
 
-def content_digest(step_records) -> str:
-    """SHA-256 (hex) of an episode's step records (CDR bytes, in step order), each length-prefixed."""
+_STEP_FIELDS = struct.Struct("<IQIddBBqII")
+
+
+def content_digest(steps) -> str:
+    """SHA-256 (hex) of an episode's step records (mcap_io.StepData, in step order): every field, the
+    arrays with their lengths."""
     digest = hashlib.sha256()
-    for cdr in step_records:
-        digest.update(len(cdr).to_bytes(8, "little"))
-        digest.update(cdr)
+    for s in steps:
+        digest.update(_STEP_FIELDS.pack(s.copy, s.episode, s.step, s.reward, s.cost, s.terminated, s.truncated,
+                                        s.stamp_ns, s.feature.size, s.obs.size))
+        digest.update(np.ascontiguousarray(s.feature, "<f8").tobytes())
+        digest.update(np.ascontiguousarray(s.obs, "<f8").tobytes())
     return digest.hexdigest()
 
 
