@@ -201,6 +201,35 @@ def test_stale_temporaries_are_removed_at_shield_start_up(tmp_path, ros_context)
         node.destroy_node()
 
 
+def test_the_continuous_box_holds_in_the_shield_the_fleet_plans_and_files(tmp_path):
+    from safeplan_shield import GridActions
+    from safeplan_shield.persistence import BufferFileError
+    box = GridActions((-1.0, -1.0), (1.0, 1.0))
+    session = ShieldSession(SafetyShield(2, box, ShieldConfig(plan_horizon=2)), copies=1)
+    first = [StepRecord(0, 0, 0.0, 0.9, False, False, np.zeros(2), np.zeros(0), 0)]
+    session.on_step_batch(step_batch_message(first))
+    for outside in ([1e300, 0.0], [0.0, -1.0 - 1e-12], [5.0, 5.0]):
+        assert session.on_action_batch(action_batch_message([ActionRecord(0, 0, np.array(outside), 0)])) is None
+        with pytest.raises(DroppedInput, match="fleet_out_of_bounds"):
+            session.on_fleet_data(recovery_message(RecoveryRecord(9, 1.0, np.zeros(2), np.array(outside))), own_source=1, now=0.0)
+        with pytest.raises(ValueError, match="plan actions must lie in"):
+            session.add_shared_plan(np.zeros(2), np.array([[0.0, 0.0], outside]), 1.0)
+    assert session.dropped["action_out_of_box"] == 3 and session.dropped["fleet_out_of_bounds"] == 3
+    assert len(session.shield.buffer) == 0 and len(session.shield.plans) == 0
+    edge = session.on_action_batch(action_batch_message([ActionRecord(0, 0, np.array([1.0, -1.0]), 0)]))
+    assert edge[0].action_row.tolist() == [1.0, -1.0]  # the box is closed: its edge is inside
+    shield = SafetyShield(2, box)  # the in-process trainer proposes raw Gaussian samples: D stores what ran (clipped)
+    shield.decide(np.array([3.0, -0.5]), np.zeros(2), 0.9)
+    shield.record(np.zeros(2), np.array([3.0, -0.5]), 1.0, 0.9, 0.1)
+    assert shield.buffer.view().actions.tolist() == [[1.0, -0.5]]
+    path = shield.save(tmp_path / "buffer.npz")
+    data = dict(np.load(path))
+    data["actions"] = np.array([[1.5, 0.0]])
+    np.savez(tmp_path / "outside.npz", **data)
+    with pytest.raises(BufferFileError, match="stores actions outside"):
+        SafetyShield(2, box).load(tmp_path / "outside.npz")
+
+
 # --- nodes ------------------------------------------------------------------------------------------
 rclpy = pytest.importorskip("rclpy")
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402

@@ -531,3 +531,22 @@ def test_two_plan_shields_share_their_plans_and_a_hostile_plan_is_counted(ros_co
         harness.executor.remove_node(b)
         b.destroy_node()
         harness.close()
+
+
+def test_a_batch_of_1e5_entries_is_refused_on_its_size_without_a_stall(ros_context):
+    harness = Harness(ros_context, make_node(ros_context))
+    try:
+        harness.send_step(0, 0, cost=0.9)
+        harness.send_action([0, 0, 1])
+        harness.spin_until(lambda: harness.executed)
+        bound = harness.shield.bound["step"]
+        huge = StepBatch(steps=[Step(copy=k % 2, feature=[0.0, 0.0]) for k in range(100_000)])
+        harness.step_pub.publish(huge)
+        harness.spin_until(lambda: bound.refused["oversized"] == 1, timeout=30.0)
+        start = time.monotonic()
+        harness.send_step(0, 1, cost=0.9)  # the next real step is answered at once
+        harness.send_action([0, 1, 2])
+        harness.spin_until(lambda: len(harness.executed) == 2)
+        assert time.monotonic() - start < 1.0 and harness.shield.session.dropped["malformed_step"] == 0
+    finally:
+        harness.close()

@@ -97,8 +97,9 @@ def plan_graph(task: str, algo: str, steps: int, seed: int, out: Path, robots: i
                 shield.update(action_kind="discrete", n_actions=int(space.n))
             else:
                 shield.update(action_kind="continuous", action_low=space.low.tolist(), action_high=space.high.tolist())
-            if robots > 1:
+            if robots > 1:  # the fleet is this graph's own shields, by node name (docs/security.md)
                 shield["fleet_topic"] = FLEET_TOPIC
+                shield["fleet_allowed_publishers"] = [f"/robot{j}/shield_node" for j in range(robots) if j != i]
             nodes.append(NodeProcess(f"robot{i}/shield_node", "safeplan_shield", "shield_node", ns, shield))
         nodes.append(NodeProcess(f"robot{i}/policy_node", "safeplan_learner", "policy_node", ns,
                                  {"task": task, "seed": sim_seed, "checkpoint": initial, "checkpoint_dir": str(checkpoints)},
