@@ -420,8 +420,17 @@ def test_recorder_node_reports_every_refusal_by_cause_on_diagnostics_and_keeps_t
         [path] = node.recorder.finished
         episode = load_episode(path, FEATURE, np.zeros(1), OBS)
         assert path.name == "episode_000000.mcap" and episode.length == 3 and episode.terminated
+        rogue = rclpy.create_node("rogue", context=context)  # a second step writer: refused on its identity
+        executor.add_node(rogue)
+        rogue_steps = rogue.create_publisher(StepBatch, "step", m.QUEUE_DEPTH)
+        spin_until(lambda: rogue_steps.get_subscription_count())
+        rogue_steps.publish(m.step_batch_message([step(0)._replace(episode=1)]))
+        spin_until(lambda: node.bound["step"].refused["foreign_publisher"] == 1)
+        assert node.summary()["refused_transport_foreign_publisher"] == 1 and len(node.recorder.finished) == 1
+        assert node.bound["step"].binding.bound.node == "/attacker"
         node.destroy_node()
         peer.destroy_node()
+        rogue.destroy_node()
     finally:
         executor.shutdown()
         rclpy.try_shutdown(context=context)

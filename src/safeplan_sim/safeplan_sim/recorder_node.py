@@ -29,7 +29,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.serialization import serialize_message
 from safeplan_interfaces.msg import ActionBatch, InterventionBatch, PolicyInfoBatch, StepBatch
 
-from safeplan_shield.messages import QUEUE_DEPTH
+from safeplan_shield.bound_topics import BOUND_CAUSES, BoundSubscription
+from safeplan_shield.messages import QUEUE_DEPTH, action_batch_max_bytes, step_batch_max_bytes
 from safeplan_shield.node_main import run_node
 from safeplan_shield.node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
 
@@ -67,8 +68,11 @@ class RecorderNode(Node):
             self.get_logger().warning(f"a killed recording was kept as {path} (incomplete; replay reads it, the "
                                       "learner skips it)")
         self.bad_batches = 0
-        for name, (kind, field) in BATCHES.items():
-            self.create_subscription(kind, name, self._on_batch(topics[name], field, name == "step"), QOS)
+        copies, most = value("copies"), 4096  # sizes per entry the byte bounds allow (the task's are checked after)
+        bounds = {"step": step_batch_max_bytes(copies, most, most)}
+        self.bound = {name: BoundSubscription(  # each bound to its first DDS writer: a second one is refused
+            self, kind, name, self._on_batch(topics[name], field, name == "step"), QOS,
+            bounds.get(name, action_batch_max_bytes(copies, most))) for name, (kind, field) in BATCHES.items()}
         self.create_timer(0.1, self._close_due)
         self._diagnostics = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_DEPTH)
         self.create_timer(value("diagnostics_period"), self._report)
@@ -87,13 +91,16 @@ class RecorderNode(Node):
             self.get_logger().error(f"closing a file failed: {self.recorder.last_refusal}", throttle_duration_sec=5.0)
 
     def summary(self) -> dict:
-        return {**self.recorder.report(), "bad_batches": self.bad_batches}
+        transport = {f"refused_transport_{c}": sum(b.refused[c] for b in self.bound.values()) for c in BOUND_CAUSES}
+        return {**self.recorder.report(), "bad_batches": self.bad_batches, **transport}
 
     def _report(self) -> None:
         counts = self.summary()
-        warn = bool(counts["refused"] or counts["bad_batches"])
+        transport = sum(counts[f"refused_transport_{c}"] for c in BOUND_CAUSES)
+        warn = bool(counts["refused"] or counts["bad_batches"] or transport)
         message = (f"{counts['refused']} messages refused (latest {self.recorder.last_refusal}), "
-                   f"{counts['bad_batches']} bad batches" if warn else f"{counts['files']} files, {counts['open']} open")
+                   f"{counts['bad_batches']} bad batches, {transport} refused by the publisher checks" if warn
+                   else f"{counts['files']} files, {counts['open']} open")
         self._diagnostics.publish(diagnostic_array(self, f"{self.get_fully_qualified_name()}: recorder", warn,
                                                    message, counts))
 
