@@ -414,6 +414,113 @@ def attacks_issue20(tally, rng, n):
         tally.add("pure", "cmd_vel_huge_twist", bool(np.all(np.abs(out[:3]) <= 1.0) and np.all(np.abs(out[3:]) <= 3.0)))
 
 
+class _Payload:
+    """A pickle that would create ``marker`` when unpickled (what a hostile checkpoint carries)."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return open, (self.marker, "w")
+
+
+def attacks_checkpoints(tally, n):
+    """checkpoint_announce attacks on the policy node's gate (learning.checkpoint_trust.CheckpointGate):
+    a malicious pickle with its true digest, a path outside the folder, a symlink out, a FIFO, an
+    oversized file, a wrong digest and junk JSON. Applied = weights loaded or the marker created."""
+    import hashlib
+    import os
+    import tempfile
+    from pathlib import Path
+    import torch
+    from safeplan_learner.learning.checkpoint_trust import CheckpointGate, CheckpointRef, CheckpointRefused, encode_announce
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        folder, outside, marker = tmp / "checkpoints", tmp / "elsewhere", tmp / "MARKER"
+        folder.mkdir()
+        outside.mkdir()
+        torch.save({"epoch": 1, "payload": _Payload(marker)}, folder / "evil.pt")
+        torch.save({"epoch": 1, "ac": {}}, outside / "good.pt")
+        (folder / "big.pt").write_bytes(b"\0" * 4096)
+        os.symlink(outside / "good.pt", folder / "link.pt")
+        os.mkfifo(folder / "fifo.pt")
+        digest = lambda path: hashlib.sha256(Path(path).read_bytes()).hexdigest()  # noqa: E731
+        announces = {
+            "malicious_pickle": encode_announce(CheckpointRef(str(folder / "evil.pt"), digest(folder / "evil.pt"), 1)),
+            "outside_folder": encode_announce(CheckpointRef(str(outside / "good.pt"), digest(outside / "good.pt"), 1)),
+            "dotdot_path": encode_announce(CheckpointRef(str(folder / ".." / "elsewhere" / "good.pt"), "0" * 64, 1)),
+            "symlink_out": encode_announce(CheckpointRef(str(folder / "link.pt"), digest(outside / "good.pt"), 1)),
+            "fifo": encode_announce(CheckpointRef(str(folder / "fifo.pt"), "0" * 64, 1)),
+            "oversized": encode_announce(CheckpointRef(str(folder / "big.pt"), digest(folder / "big.pt"), 1)),
+            "wrong_digest": encode_announce(CheckpointRef(str(folder / "evil.pt"), "1" * 64, 1)),
+            "junk_announce": "x" * 5000}
+        gate = CheckpointGate(folder, max_bytes=2048)
+        applied = []
+        for k in range(n):
+            for kind, data in announces.items():
+                try:
+                    gate.receive(data, lambda state, file: applied.append(file))
+                    refused = False
+                except CheckpointRefused:
+                    refused = True
+                tally.add("checkpoint", kind, refused and not applied and not marker.exists())
+
+
+def attacks_records(tally, seed):
+    """The recorder core under issue 20's record attacks, on real goal_nav episodes (2 copies): one hostile
+    message of each kind inside an episode, 64 future episode ids, and forged final steps for a future
+    episode. Applied = an episode lost or changed, or a file opened for a forged id."""
+    import sys
+    import tempfile
+    from pathlib import Path
+    here = Path(__file__).resolve().parent
+    sys.path[:0] = [str(here.parent / "tests")]
+    from episode_helpers import record_episodes
+    from safeplan_sim.mcap_io import ActionData, InterventionData, PolicyInfoData, StepData, encode
+    from safeplan_sim.recorder import EpisodeRecorder
+    feature, obs = 66, 35
+
+    def run(folder, inject):
+        class Tapped(EpisodeRecorder):
+            def add(self, topic, copy, episode, step, cdr, log_time_ns, final=False):
+                for injected, record in inject(topic, copy, episode, step):
+                    super().add(injected, record.copy, record.episode, record.step, encode(record), log_time_ns)
+                return super().add(topic, copy, episode, step, cdr, log_time_ns, final)
+        recorder = Tapped(folder, custom_data={"task": "goal_nav", "seed": seed, "copies": 2}, grace_ns=0)
+        paths = record_episodes(folder, "goal_nav", seed=seed, episodes=4, max_episode_steps=12, copies=2, recorder=recorder)
+        return recorder, [p.name for p in paths], sorted(p.name for p in Path(folder).iterdir())
+
+    def hostile(copy, episode, step):
+        good = StepData(copy, episode, step, 0.5, 0.0, False, False, np.zeros(feature), np.zeros(obs))
+        return [("/step", good._replace(cost=math.nan)), ("/step", good._replace(feature=np.zeros(7))),
+                ("/executed_action", ActionData(copy, episode, step, np.array([math.nan]))),
+                ("/intervention", InterventionData(copy, episode, step, 99, 0, 2, np.array([1.0]), np.array([1.0]))),
+                ("/policy_info", PolicyInfoData(copy, episode, step, math.nan, 0.0, 0.0, 0))]
+
+    def future(copy, episode, step):
+        return [("/step", StepData(j % 2, j % 2 + 2 * (3 + j), 0, 0.0, 0.0, j % 3 == 0, False, np.zeros(feature),
+                                   np.zeros(obs))) for j in range(64)]
+
+    def forged_final(copy, episode, step):
+        forged = StepData(0, 2, 0, 0.0, 1.0, True, False, np.zeros(feature), np.zeros(obs))
+        return [("/step", forged), ("/step", forged._replace(step=7)), ("/step", forged._replace(episode=4))]
+    with tempfile.TemporaryDirectory() as tmp:
+        _, clean, _ = run(Path(tmp) / "clean", lambda *ids: [])
+        for kind, attack, count in (("hostile_message_in_episode", hostile, 5), ("future_episode_ids", future, 64),
+                                    ("forged_final_step", forged_final, 3)):
+            once = []
+
+            def inject(topic, copy, episode, step, attack=attack, once=once):
+                if (topic, copy, episode, step) == ("/step", 0, 0, 4) and not once:
+                    once.append(1)
+                    return attack(copy, episode, step)
+                return []
+            recorder, paths, files = run(Path(tmp) / kind, inject)
+            intact = paths == clean and files == clean
+            for k in range(count):
+                tally.add("recorder", kind, intact and recorder.dropped == count)
+
+
 def fuzz_episode_files(tally, seed: int, n: int) -> None:
     """The learner and replay over n corrupted copies of 4 recorded goal_nav episodes (2 copies)."""
     import sys
@@ -447,6 +554,8 @@ def main() -> None:
         fuzz(tally, np.random.default_rng([args.seed, k]), args.n)
     if args.attacks:
         attacks_issue20(tally, np.random.default_rng([args.seed, 9]), args.attacks)
+        attacks_checkpoints(tally, max(1, args.attacks // 100))
+        attacks_records(tally, args.seed + 3)
     if args.files:
         fuzz_episode_files(tally, args.seed, args.files)
     print(f"{'node':8} {'class':28} {'sent':>6} {'rejected':>8} {'applied':>7}")
