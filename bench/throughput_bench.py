@@ -21,7 +21,7 @@ from concurrent.futures import ProcessPoolExecutor
 import torch
 
 import safeplan_sim
-from safeplan_learner.training import train
+from safeplan_learner.commands.train import train
 
 
 def ours(task: str, algo: str, steps: int, n_envs: int, per_env: int, seed: int) -> float:
