@@ -476,7 +476,7 @@ def attacks_records(tally, seed):
     here = Path(__file__).resolve().parent
     sys.path[:0] = [str(here.parent / "tests")]
     from episode_helpers import record_episodes
-    from safeplan_sim.mcap_io import ActionData, InterventionData, PolicyInfoData, StepData, encode
+    from safeplan_sim.mcap_io import ActionData, InterventionData, PolicyInfoData, StepRecord, encode
     from safeplan_sim.recorder import EpisodeRecorder
     feature, obs = 66, 35
 
@@ -491,18 +491,17 @@ def attacks_records(tally, seed):
         return recorder, [p.name for p in paths], sorted(p.name for p in Path(folder).iterdir())
 
     def hostile(copy, episode, step):
-        good = StepData(copy, episode, step, 0.5, 0.0, False, False, np.zeros(feature), np.zeros(obs))
+        good = StepRecord(episode, step, 0.5, 0.0, False, False, np.zeros(feature), np.zeros(obs), copy)
         return [("/step", good._replace(cost=math.nan)), ("/step", good._replace(feature=np.zeros(7))),
                 ("/executed_action", ActionData(copy, episode, step, np.array([math.nan]))),
                 ("/intervention", InterventionData(copy, episode, step, 99, 0, 2, np.array([1.0]), np.array([1.0]))),
                 ("/policy_info", PolicyInfoData(copy, episode, step, math.nan, 0.0, 0.0, 0))]
 
     def future(copy, episode, step):
-        return [("/step", StepData(j % 2, j % 2 + 2 * (3 + j), 0, 0.0, 0.0, j % 3 == 0, False, np.zeros(feature),
-                                   np.zeros(obs))) for j in range(64)]
+        return [("/step", StepRecord(j % 2 + 2 * (3 + j), 0, 0.0, 0.0, j % 3 == 0, False, np.zeros(feature), np.zeros(obs), j % 2)) for j in range(64)]
 
     def forged_final(copy, episode, step):
-        forged = StepData(0, 2, 0, 0.0, 1.0, True, False, np.zeros(feature), np.zeros(obs))
+        forged = StepRecord(2, 0, 0.0, 1.0, True, False, np.zeros(feature), np.zeros(obs), 0)
         return [("/step", forged), ("/step", forged._replace(step=7)), ("/step", forged._replace(episode=4))]
     with tempfile.TemporaryDirectory() as tmp:
         _, clean, _ = run(Path(tmp) / "clean", lambda *ids: [])

@@ -13,7 +13,7 @@ from safeplan_learner.commands.replay import main as replay
 from safeplan_learner.recorded.episodes import finished_episode_files, load_episode
 from safeplan_learner.recorded.rollout_learner import RolloutLearner
 from safeplan_sim import mcap_io
-from safeplan_sim.mcap_io import EPISODE_TOPICS, ActionData, EpisodeWriter, StepData
+from safeplan_sim.mcap_io import EPISODE_TOPICS, ActionData, EpisodeWriter, StepRecord
 from safeplan_sim.replay import read_recording, validate
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
@@ -58,7 +58,7 @@ def _uncompressed_episode(path, monkeypatch):
     monkeypatch.setattr(mcap_io, "Writer", lambda stream, **kw: Writer(stream, compression=CompressionType.NONE, **kw))
     with EpisodeWriter(path, EPISODE_TOPICS, {"task": "goal_nav", "seed": 1}) as writer:
         for t in range(3):
-            writer.write("/step", StepData(0, 0, t, 0.5, 0.0, t == 2, False, np.zeros(2), np.full(2, 0.25 * t)), t)
+            writer.write("/step", StepRecord(0, t, 0.5, 0.0, t == 2, False, np.zeros(2), np.full(2, 0.25 * t), 0), t)
             writer.write("/executed_action", ActionData(0, 0, t, np.array([1.0])), t)
     return path
 
@@ -96,7 +96,7 @@ def _write(path, actions=(1.0,), copy=0, episode=0, copies=1, reward=0.5, steps=
     custom = {"task": "goal_nav", "seed": 0, "copies": copies, "episode": episode, "copy": copy}
     with EpisodeWriter(path, EPISODE_TOPICS, custom) as writer:
         for t in range(steps + 1):
-            writer.write("/step", StepData(copy, episode, t, reward, 0.0, False, t == steps, np.zeros(66), np.zeros(35)), t)
+            writer.write("/step", StepRecord(episode, t, reward, 0.0, False, t == steps, np.zeros(66), np.zeros(35), copy), t)
             if t < steps:
                 writer.write("/executed_action", ActionData(copy, episode, t, np.array(actions)), t)
     return path

@@ -8,7 +8,7 @@ from safeplan_learner.algos.registry import resolve
 from safeplan_learner.recorded.episodes import finished_episode_files, load_episode
 from safeplan_learner.recorded.policy_runner import PolicyRunner
 from safeplan_learner.recorded.rollout_learner import RolloutLearner, take_epoch
-from safeplan_sim.mcap_io import EPISODE_TOPICS, EpisodeWriter, StepData, decode_step
+from safeplan_sim.mcap_io import EPISODE_TOPICS, EpisodeWriter, StepRecord, decode_step
 from safeplan_sim.replay import read_recording
 
 
@@ -30,7 +30,7 @@ def test_an_episode_file_becomes_aligned_training_arrays(tmp_path):
 
 
 def _step(t, final=False, episode=0):
-    return StepData(0, episode, t, 0.0, 0.0, final, False, np.zeros(64), np.zeros(1))
+    return StepRecord(episode, t, 0.0, 0.0, final, False, np.zeros(64), np.zeros(1), 0)
 
 
 def test_incomplete_or_gapped_episode_files_are_refused_by_name(tmp_path):

@@ -11,7 +11,7 @@ from mcap.writer import Writer
 
 from safeplan_sim import mcap_io
 from safeplan_sim.mcap_io import (ACTION, INTERVENTION, POLICY_INFO, STEP, ActionData, EpisodeWriter, OldLayoutError,
-                                  PolicyInfoData, StepData, read_episode)
+                                  PolicyInfoData, StepRecord, read_episode)
 
 TOPICS = {"/step": STEP, "/proposed_action": ACTION, "/executed_action": ACTION, "/intervention": INTERVENTION,
           "/policy_info": POLICY_INFO}
@@ -21,7 +21,7 @@ SHARE = Path(sys.prefix) / "share"
 def write_episode(path):
     with EpisodeWriter(path, TOPICS, {"task": "goal_nav", "seed": 3}) as writer:
         for t in range(3):
-            writer.write("/step", StepData(0, 0, t, 0.5, 0.1 * t, t == 2, False, np.arange(3.0), np.array([t, -t])), 1_000 + t)
+            writer.write("/step", StepRecord(0, t, 0.5, 0.1 * t, t == 2, False, np.arange(3.0), np.array([t, -t]), 0), 1_000 + t)
             writer.write("/proposed_action", ActionData(0, 0, t, np.array([1.0])), 1_000 + t)
             writer.write("/executed_action", ActionData(0, 0, t, np.array([4.0])), 1_000 + t)
     return path
@@ -118,7 +118,8 @@ def test_rclpy_bytes_decode_exactly():
     from safeplan_interfaces.msg import Intervention, PolicyInfo, Step
     s = Step(copy=3, episode=19, step=7, reward=0.25, cost=0.5, truncated=True, feature=[1.0, 2.0], observation=[3.0])
     s.header.stamp.sec, s.header.stamp.nanosec = 5, 7
-    assert mcap_io.decode_step(serialize(s))[:7] == (3, 19, 7, 0.25, 0.5, False, True)
+    decoded = mcap_io.decode_step(serialize(s))
+    assert decoded[:6] == (19, 7, 0.25, 0.5, False, True) and (decoded.copy, decoded.stamp_ns) == (3, 5_000_000_007)
     i = mcap_io.decode_intervention(serialize(Intervention(copy=1, episode=2, step=3, reason=2, cluster=-1, candidates=4,
                                                            proposed=[1.0], executed=[2.0])))
     assert i[:6] == (1, 2, 3, 2, -1, 4) and i.proposed.tolist() == [1.0] and i.executed.tolist() == [2.0]
@@ -157,7 +158,7 @@ def test_intervention_plan_fields_match_rclpy_bytes_exactly():
 
 
 def test_invalid_values_are_refused_by_field():
-    good = StepData(0, 0, 0, 0.0, 0.5, False, False, np.zeros(2), np.zeros(1))
+    good = StepRecord(0, 0, 0.0, 0.5, False, False, np.zeros(2), np.zeros(1), 0)
     for bad, field in ((good._replace(cost=1.5), "cost must be in"), (good._replace(reward=float("nan")), "finite"),
                        (good._replace(obs=np.array([np.inf])), "observation must be finite")):
         with pytest.raises(ValueError, match=field):

@@ -18,7 +18,7 @@ from safeplan_learner.commands.replay import main as replay
 from safeplan_learner.recorded.episodes import finished_episode_files, load_episode
 from safeplan_learner.recorded.rollout_learner import RolloutLearner
 from safeplan_sim import mcap_io
-from safeplan_sim.mcap_io import (EPISODE_TOPICS, ActionData, InterventionData, PolicyInfoData, StepData, encode,
+from safeplan_sim.mcap_io import (EPISODE_TOPICS, ActionData, InterventionData, PolicyInfoData, StepRecord, encode,
                                   read_episode)
 from safeplan_sim.record_checks import MessageLimits, RecordRefused, check_message
 from safeplan_sim.recorder import FIRST_AHEAD, REFUSALS, EpisodeRecorder
@@ -68,7 +68,7 @@ def same_rollout(a, b) -> bool:
 # --- the recorder: one bad message is dropped, its episode kept ---------------------------------------
 def hostile_messages(copy, episode, step):
     """One message of each hostile kind, with the ids of the real message about to come."""
-    good = StepData(copy, episode, step, 0.5, 0.0, False, False, np.zeros(FEATURE), np.zeros(OBS))
+    good = StepRecord(episode, step, 0.5, 0.0, False, False, np.zeros(FEATURE), np.zeros(OBS), copy)
     return [("/step", good._replace(cost=NAN)),  # NaN cost
             ("/step", good._replace(feature=np.zeros(7))),  # a 7-value feature
             ("/executed_action", ActionData(copy, episode, step, np.array([NAN]))),  # NaN action
@@ -106,7 +106,7 @@ def test_64_messages_with_future_episode_ids_create_no_file_and_the_real_episode
 
     def junk(j):  # copy j % 4's episodes 8 to 71 ahead in the scheme: never a copy's next one
         copy, episode = j % 4, j % 4 + 4 * (2 + j)
-        step = StepData(copy, episode, 0, 0.0, 0.0, j % 3 == 0, False, np.zeros(FEATURE), np.zeros(OBS))
+        step = StepRecord(episode, 0, 0.0, 0.0, j % 3 == 0, False, np.zeros(FEATURE), np.zeros(OBS), copy)
         other = {"/executed_action": ActionData(copy, episode, 0, np.array([1.0])),
                  "/proposed_action": ActionData(copy, episode, 0, np.array([2.0])),
                  "/intervention": InterventionData(copy, episode, 0, 0, -1, 0, np.array([1.0]), np.array([1.0])),
@@ -133,7 +133,7 @@ def test_a_forged_final_step_for_a_future_episode_claims_no_file(tmp_path):
     def inject(topic, copy, episode, step):
         if (topic, copy, episode, step) != ("/step", 0, 0, 4):
             return []
-        forged = StepData(0, 2, 0, 0.0, 1.0, True, False, np.zeros(FEATURE), np.zeros(OBS))  # copy 0's next
+        forged = StepRecord(2, 0, 0.0, 1.0, True, False, np.zeros(FEATURE), np.zeros(OBS), 0)  # copy 0's next
         return [("/step", forged), ("/step", forged._replace(step=7)), ("/step", forged._replace(terminated=False,
                 truncated=True, step=12)), ("/step", forged._replace(episode=4)), ("/step", forged._replace(episode=6))]
     recorder, paths = record(tmp_path / "hostile", episodes=4, steps=12, inject=inject)
@@ -149,7 +149,7 @@ def test_a_forged_next_episode_disturbs_neither_the_running_one_nor_the_real_nex
     """A valid forged step 0 for the copy's next episode opens that episode's file (the sim's ~/reset starts the
     next episode mid-episode, so it is in sequence), but the running episode goes on, no chain of files opens,
     and the real next episode fills the same file: nothing is refused as closed."""
-    step = lambda e, t, final=False: StepData(0, e, t, 0.5, 0.0, final, False, np.zeros(FEATURE), np.zeros(OBS))  # noqa: E731
+    step = lambda e, t, final=False: StepRecord(e, t, 0.5, 0.0, final, False, np.zeros(FEATURE), np.zeros(OBS), 0)  # noqa: E731
     recorder = EpisodeRecorder(tmp_path, custom_data={"task": TASK, "copies": 1}, grace_ns=0, idle_timeout_ns=100)
     assert all(recorder.add_record("/step", step(0, t), t) for t in range(3))
     assert recorder.add_record("/step", step(1, 0), 3)  # forged: copy 0's next episode
@@ -165,7 +165,7 @@ def test_a_forged_next_episode_disturbs_neither_the_running_one_nor_the_real_nex
 
 
 def test_the_sims_reset_mid_episode_is_recorded_and_the_abandoned_episode_closes_incomplete(tmp_path):
-    step = lambda e, t, final=False, c=0: StepData(c, e, t, 0.5, 0.0, final, False, np.zeros(FEATURE), np.zeros(OBS))  # noqa: E731
+    step = lambda e, t, final=False, c=0: StepRecord(e, t, 0.5, 0.0, final, False, np.zeros(FEATURE), np.zeros(OBS), c)  # noqa: E731
     recorder = EpisodeRecorder(tmp_path, custom_data={"task": TASK, "copies": 2}, grace_ns=0, idle_timeout_ns=100)
     for t in range(4):
         assert recorder.add_record("/step", step(0, t), t) and recorder.add_record("/step", step(1, t, c=1), t)
@@ -181,7 +181,7 @@ def test_the_sims_reset_mid_episode_is_recorded_and_the_abandoned_episode_closes
 def test_a_restarted_sim_is_recorded_from_where_its_ids_are_in_sequence(tmp_path):
     """Documented in recorder.py: ids this recorder closed stay closed; a copy whose last episode ended takes the
     restarted sim's episodes once they reach its next id; one that timed out mid-episode takes its next step 0."""
-    step = lambda e, t, final=False: StepData(0, e, t, 0.5, 0.0, final, False, np.zeros(FEATURE), np.zeros(OBS))  # noqa: E731
+    step = lambda e, t, final=False: StepRecord(e, t, 0.5, 0.0, final, False, np.zeros(FEATURE), np.zeros(OBS), 0)  # noqa: E731
     recorder = EpisodeRecorder(tmp_path, custom_data={"task": TASK, "copies": 1}, grace_ns=0, idle_timeout_ns=100)
     clock = iter(range(10**6))
     for episode in range(3):  # the first run: episodes 0, 1, 2
@@ -204,7 +204,7 @@ def test_a_restarted_sim_is_recorded_from_where_its_ids_are_in_sequence(tmp_path
 
 
 def test_a_lost_step_0_does_not_lock_the_copy_out(tmp_path):
-    step = lambda e, t, final=False: StepData(0, e, t, 0.5, 0.0, final, False, np.zeros(FEATURE), np.zeros(OBS))  # noqa: E731
+    step = lambda e, t, final=False: StepRecord(e, t, 0.5, 0.0, final, False, np.zeros(FEATURE), np.zeros(OBS), 0)  # noqa: E731
     recorder = EpisodeRecorder(tmp_path, custom_data={"task": TASK, "copies": 2}, grace_ns=10)
     assert recorder.add_record("/step", step(0, 0), 0) and recorder.add_record("/step", step(0, 1, True), 1)
     assert [recorder.add_record("/step", step(2, t, t == 2), 2 + t) for t in (1, 2)] == [False, False]  # 2's step 0 lost
@@ -217,7 +217,7 @@ def test_a_lost_step_0_does_not_lock_the_copy_out(tmp_path):
 
 
 def test_a_copys_first_episode_is_bounded_once_anything_was_opened(tmp_path):
-    step = lambda e, c: StepData(c, e, 0, 0.0, 0.0, False, False, np.zeros(FEATURE), np.zeros(OBS))  # noqa: E731
+    step = lambda e, c: StepRecord(e, 0, 0.0, 0.0, False, False, np.zeros(FEATURE), np.zeros(OBS), c)  # noqa: E731
     recorder = EpisodeRecorder(tmp_path, custom_data={"task": TASK, "copies": 4}, grace_ns=0)
     assert recorder.add_record("/step", step(0, 0), 1)
     assert recorder.add_record("/step", step(FIRST_AHEAD * 4 - 3, 1), 2)  # 13: within the highest opened (0) + 4 x 4
@@ -227,7 +227,7 @@ def test_a_copys_first_episode_is_bounded_once_anything_was_opened(tmp_path):
 
 
 def test_messages_on_other_topics_follow_the_episodes_step_records(tmp_path):
-    step = lambda t, final=False: StepData(0, 0, t, 0.5, 0.0, final, False, np.zeros(FEATURE), np.zeros(OBS))  # noqa: E731
+    step = lambda t, final=False: StepRecord(0, t, 0.5, 0.0, final, False, np.zeros(FEATURE), np.zeros(OBS), 0)  # noqa: E731
     action = lambda t, a=1.0: ActionData(0, 0, t, np.array([a]))  # noqa: E731
     recorder = EpisodeRecorder(tmp_path, custom_data={"task": TASK, "copies": 1}, grace_ns=0)
     assert not recorder.add_record("/executed_action", action(0), 1)  # no step record yet: no file opens

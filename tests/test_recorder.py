@@ -8,13 +8,13 @@ import pytest
 from episode_helpers import record_episodes
 from safeplan_learner.recorded.episodes import load_episode
 from safeplan_shield.messages import ActionRecord
-from safeplan_sim.mcap_io import ActionData, InterventionData, StepData, encode, read_episode
+from safeplan_sim.mcap_io import ActionData, InterventionData, StepRecord, encode, read_episode
 from safeplan_sim.recorder import REFUSALS, EpisodeRecorder
 from safeplan_sim.replay import episode_decisions, episode_steps, read_recording
 
 
 def step(episode, index, final=False, copy=0):
-    return StepData(copy, episode, index, 0.5, 0.1, final, False, np.array([0.0, 1.0]), np.array([2.0]))
+    return StepRecord(episode, index, 0.5, 0.1, final, False, np.array([0.0, 1.0]), np.array([2.0]), copy)
 
 
 def test_one_file_per_episode_closed_a_grace_period_after_its_final_step(tmp_path):

@@ -8,7 +8,7 @@ import pytest
 
 from episode_helpers import record_episodes
 from safeplan_learner.commands.replay import main as replay
-from safeplan_sim.mcap_io import ActionData, StepData, decode_action, decode_step, encode
+from safeplan_sim.mcap_io import ActionData, StepRecord, decode_action, decode_step, encode
 from safeplan_sim.replay import read_recording, validate, verify
 
 
@@ -41,7 +41,7 @@ def test_an_old_layout_file_gives_one_line_errors_from_replay_and_verify(tmp_pat
 def test_a_record_that_does_not_validate_is_refused_naming_the_file(tmp_path, capsys):
     [path] = record_episodes(tmp_path, max_episode_steps=5)
     recording = read_recording(path)
-    bad = encode(StepData(0, 0, 9, 0.0, 2.0, False, False, np.zeros(66), np.zeros(35)))  # cost 2 is outside [0, 1]
+    bad = encode(StepRecord(0, 9, 0.0, 2.0, False, False, np.zeros(66), np.zeros(35), 0))  # cost 2 is outside [0, 1]
     messages = [m._replace(cdr=bad) if m.topic == "/step" and decode_step(m.cdr).step == 2 else m for m in recording.messages]
     with pytest.raises(ValueError, match=rf"^{path}: /step at \d+ ns: step: cost must be in \[0, 1\], got 2.0$"):
         validate(recording._replace(messages=messages))

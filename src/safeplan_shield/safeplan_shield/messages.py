@@ -20,6 +20,7 @@ import numpy as np
 from safeplan_interfaces.msg import (Action, ActionBatch, Intervention, InterventionBatch, PolicyInfo,
                                      PolicyInfoBatch, Recovery, RecoveryPlan, Step, StepBatch)
 
+from .records import StepRecord
 from .shield import Reason
 
 # Every safeplan data topic is reliable, volatile, keep last QUEUE_DEPTH (publishers and
@@ -48,18 +49,6 @@ def recovery_max_bytes(feature_dim: int, action_values: int) -> int:
 
 REASON_CODES = {reason: getattr(Intervention, reason.name) for reason in Reason}
 REASONS = {code: reason for reason, code in REASON_CODES.items()}
-
-
-class StepRecord(NamedTuple):
-    episode: int
-    step: int
-    reward: float  # r_{t-1}
-    cost: float  # c_t
-    terminated: bool
-    truncated: bool
-    feature: np.ndarray  # (feature_dim,) b_t
-    obs: np.ndarray  # (obs_dim,)
-    copy: int = 0
 
 
 class ActionRecord(NamedTuple):

@@ -48,6 +48,7 @@ from typing import Iterator, NamedTuple
 
 import numpy as np
 import yaml
+from safeplan_shield.records import StepRecord
 from mcap.writer import Writer
 
 # Every safeplan data topic is reliable, volatile, keep last QUEUE_DEPTH (safeplan_shield.messages).
@@ -193,19 +194,6 @@ def _finite(value: float, kind: str, field: str) -> float:
     return value
 
 
-class StepData(NamedTuple):
-    copy: int
-    episode: int
-    step: int
-    reward: float  # r_{t-1}
-    cost: float  # c_t
-    terminated: bool
-    truncated: bool
-    feature: np.ndarray
-    obs: np.ndarray
-    stamp_ns: int = 0
-
-
 class ActionData(NamedTuple):
     copy: int
     episode: int
@@ -240,7 +228,7 @@ REASON_NAMES = ("not_in_danger", "proposed_kept", "replaced", "no_candidate", "r
                 "plan_step")  # Intervention.msg codes
 
 
-def encode_step(s: StepData) -> bytes:
+def encode_step(s: StepRecord) -> bytes:
     out = _Out()
     out.put("i", int(s.stamp_ns // 1_000_000_000), 4)
     out.put("I", int(s.stamp_ns % 1_000_000_000), 4)
@@ -281,7 +269,7 @@ def _doubles_at(body: memoryview, pos: int, kind: str, field: str) -> tuple[np.n
     return values, pos + 8 * count
 
 
-def decode_step(data: bytes) -> StepData:
+def decode_step(data: bytes) -> StepRecord:
     """The fixed Step layout read with precomputed offsets (about 3x faster than the generic reader)."""
     if len(data) < 4 or bytes(data[:2]) != b"\x00\x01":
         raise ValueError("step: not little-endian CDR")
@@ -308,8 +296,7 @@ def decode_step(data: bytes) -> StepData:
         raise ValueError("step: terminated / truncated must be 0 or 1")
     feature, pos = _doubles_at(body, pos + 18, "step", "feature")
     obs, _ = _doubles_at(body, pos, "step", "observation")
-    return StepData(copy, episode, step, reward, cost, bool(terminated), bool(truncated), feature, obs,
-                    sec * 1_000_000_000 + nanosec)
+    return StepRecord(episode, step, reward, cost, bool(terminated), bool(truncated), feature, obs, copy, sec * 1_000_000_000 + nanosec)
 
 
 def encode_action(a: ActionData) -> bytes:
@@ -392,12 +379,12 @@ def decode_policy_info(data: bytes) -> PolicyInfoData:
 
 
 DECODERS = {STEP: decode_step, ACTION: decode_action, INTERVENTION: decode_intervention, POLICY_INFO: decode_policy_info}
-ENCODERS = {StepData: encode_step, ActionData: encode_action, InterventionData: encode_intervention,
+ENCODERS = {StepRecord: encode_step, ActionData: encode_action, InterventionData: encode_intervention,
             PolicyInfoData: encode_policy_info}
 
 
 def encode(record) -> bytes:
-    """A StepData / ActionData / InterventionData / PolicyInfoData as the CDR bytes rclpy would write."""
+    """A StepRecord / ActionData / InterventionData / PolicyInfoData as the CDR bytes rclpy would write."""
     return ENCODERS[type(record)](record)
 
 
@@ -443,7 +430,7 @@ class EpisodeWriter:
         self._first, self._last = None, None
 
     def write(self, topic: str, record, log_time_ns: int) -> None:
-        """A StepData / ActionData / InterventionData / PolicyInfoData, encoded here."""
+        """A StepRecord / ActionData / InterventionData / PolicyInfoData, encoded here."""
         self.write_cdr(topic, encode(record), log_time_ns)
 
     def write_cdr(self, topic: str, data: bytes, log_time_ns: int) -> None:
@@ -833,7 +820,7 @@ class Message(NamedTuple):
     topic: str
     type: str
     log_time_ns: int
-    data: object  # decoded: StepData / ActionData / InterventionData / PolicyInfoData
+    data: object  # decoded: StepRecord / ActionData / InterventionData / PolicyInfoData
 
 
 def decode_raw(message: RawMessage):

@@ -2,7 +2,7 @@
 
 What the recorder stores must be what every reader accepts, so that one bad message is
 refused on arrival instead of spoiling the file of the episode it lands in.
-``check_message(type_name, cdr, limits)`` returns the decoded record (mcap_io's StepData,
+``check_message(type_name, cdr, limits)`` returns the decoded record (mcap_io's StepRecord,
 ActionData, InterventionData or PolicyInfoData) or raises ``RecordRefused`` with a cause:
 
 1. the CDR bytes are decoded by mcap_io's decoders, the readers' own (finite values, cost in

@@ -83,7 +83,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from .mcap_io import ACTION, EPISODE_TOPICS, STEP, TOPIC_TYPES, EpisodeWriter, StepData, encode
+from .mcap_io import ACTION, EPISODE_TOPICS, STEP, TOPIC_TYPES, EpisodeWriter, StepRecord, encode
 from .record_checks import RECORD_CAUSES, MessageLimits, RecordRefused, check_message
 
 __all__ = ["TOPIC_TYPES", "EpisodeRecorder", "REFUSALS", "FIRST_AHEAD", "episode_path", "incomplete_path",
@@ -313,8 +313,8 @@ class EpisodeRecorder:
         return None
 
     def add_record(self, topic: str, record, log_time_ns: int) -> bool:
-        """A StepData / ActionData / InterventionData / PolicyInfoData, encoded here (tests and tools)."""
-        final = isinstance(record, StepData) and (record.terminated or record.truncated)
+        """A StepRecord / ActionData / InterventionData / PolicyInfoData, encoded here (tests and tools)."""
+        final = isinstance(record, StepRecord) and (record.terminated or record.truncated)
         return self.add(topic, record.copy, record.episode, record.step, encode(record), log_time_ns, final)
 
     # -- closing ------------------------------------------------------------------------------------

@@ -45,7 +45,7 @@ def read_recording(path) -> Recording:
 
 
 def decoded(recording: Recording, message: RecordedMessage):
-    """The message's StepData / ActionData / InterventionData / PolicyInfoData; ValueError naming the file."""
+    """The message's StepRecord / ActionData / InterventionData / PolicyInfoData; ValueError naming the file."""
     try:
         return decode_raw(message)
     except Exception as error:  # noqa: BLE001 - a record that does not decode is a bad file, never a crash
@@ -89,7 +89,7 @@ def _custom(recording: Recording, key: str) -> str:
 
 
 def episode_steps(recording: Recording, feature_dim: int):
-    """(StepData by index, first executed action row by step index) of the episode; ValueError (one line,
+    """(StepRecord by index, first executed action row by step index) of the episode; ValueError (one line,
     naming the file) when a record is malformed, of another episode, or the step indices do not increase."""
     steps, executed, check, last = {}, {}, _episode_checker(recording), -1
     for message in recording.messages:

@@ -148,7 +148,7 @@ _STEP_FIELDS = struct.Struct("<IQIddBBqII")
 
 
 def content_digest(steps) -> str:
-    """SHA-256 (hex) of an episode's step records (mcap_io.StepData, in step order): every field, the
+    """SHA-256 (hex) of an episode's step records (mcap_io.StepRecord, in step order): every field, the
     arrays with their lengths."""
     digest = hashlib.sha256()
     for s in steps:

@@ -1,0 +1,22 @@
+"""The step record every path shares (no rclpy, no message types): the live topics (messages.py),
+the shield session, the sim, and the episode files (safeplan_sim.mcap_io)."""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+
+class StepRecord(NamedTuple):
+    """One copy's s_t (Algorithm 1): what the sim publishes and what an episode file stores."""
+
+    episode: int
+    step: int
+    reward: float  # r_{t-1}
+    cost: float  # c_t
+    terminated: bool
+    truncated: bool
+    feature: np.ndarray  # (feature_dim,) b_t
+    obs: np.ndarray  # (obs_dim,)
+    copy: int = 0
+    stamp_ns: int = 0  # when the sim produced s_t (the Step header's stamp; 0 when unknown)
