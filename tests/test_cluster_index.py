@@ -4,7 +4,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from safeplan_shield import DiscreteActions, GridActions, RecoveryClusters, SafetyShield, ShieldConfig, center_groups
+from safeplan_shield import DiscreteActions, GridActions, RecoveryClusters, SafetyShield, ShieldConfig, center_groups, n_clusters_for
 from safeplan_shield.center_groups import CenterGroups
 from safeplan_shield.cluster_index import ClusterIndexer, Relabelled, build_cluster_index
 from safeplan_shield.clustering import nearest_centers
@@ -193,3 +193,108 @@ def test_unstructured_data_falls_back_to_the_full_product(monkeypatch):
         clusters.rebuild(X[:stop])
         used.append(clusters._groups is not None)
     assert used[:4] == [True, False, False, True]
+
+
+# -- issue 21, item 1: no crash at any size ---------------------------------------------
+def five_features_and_copies(dim, seed=0):
+    """5 distinct features and 256 centres: the 5, then 251 copies of the last (as a fit pads them)."""
+    points = np.random.default_rng(seed).normal(size=(5, dim)).astype(np.float32)
+    return points, np.concatenate([points, np.repeat(points[-1:], 251, axis=0)])
+
+
+@pytest.mark.parametrize("dim", [1, 8, 64])
+def test_groups_over_duplicate_centres_have_members_and_search_like_the_full_product(dim):
+    """k = 256 centres with 5 distinct values: the grouping's k-means++ seeds repeat centres, so
+    before the fix 11 of its 16 groups had no centre, and a row whose float32 distances ranked
+    an empty group first crashed nearest() ("attempt to get argmin of an empty sequence")."""
+    points, centers = five_features_and_copies(dim)
+    X = points[np.arange(2000) % 5]
+    norms = np.einsum("ij,ij->i", centers, centers)
+    groups = CenterGroups(centers, norms, rng=np.random.default_rng(0))
+    assert all(ids.size > 0 for ids in groups.members) and len(groups.members) == len(groups.centroids) <= 5
+    labels = groups.nearest(X)
+    assert np.array_equal(labels, np.arange(2000) % 5)  # each row's own feature, the lowest of its copies
+    assert np.array_equal(labels, nearest_centers(X, centers, norms))
+
+
+def test_incremental_rebuild_over_duplicate_centres_succeeds_with_exact_labels():
+    """The same crash through RecoveryClusters: 256 restored centres (5 distinct), then an
+    incremental rebuild at k >= MIN_CENTERS (N^(8/10) = 605 clusters for 3,000 rows)."""
+    points, centers = five_features_and_copies(8)
+    X = points[np.arange(3000) % 5]
+    clusters = RecoveryClusters("pow_8_10", refit_rows=16).restore(X[:2900], centers)
+    clusters.rebuild(X)
+    assert clusters._groups is not None and clusters.n_clusters_ == 605
+    assert np.array_equal(clusters.labels_, np.arange(3000) % 5)
+    assert sorted(clusters._live_ids.tolist()) == [0, 1, 2, 3, 4]
+    assert clusters.nearest(points[3]) == 3
+
+
+def test_a_warm_started_grouping_drops_groups_its_lloyd_step_empties():
+    """Centres that moved since the last grouping can leave a group without members: it is dropped."""
+    rng = np.random.default_rng(7)
+    centers = blob_rows(rng, 320, 6, 20)
+    first = CenterGroups(centers, np.einsum("ij,ij->i", centers, centers), rng=rng)
+    moved = np.repeat(centers[:1], 320, axis=0) + rng.normal(scale=1e-3, size=(320, 6)).astype(np.float32)
+    norms = np.einsum("ij,ij->i", moved, moved)
+    groups = CenterGroups(moved, norms, previous=first)  # all centres collapse near one old centroid
+    assert all(ids.size > 0 for ids in groups.members) and len(groups.members) < len(first.members)
+    X = blob_rows(rng, 500, 6, 20)
+    assert np.array_equal(groups.nearest(X), nearest_centers(X, moved, norms))
+
+
+def rows_for(kind, n, dim, rng):
+    if kind == "blobs":
+        return blob_rows(rng, n, dim, int(rng.integers(1, 40)), float(rng.choice([0.5, 3.0, 30.0])))
+    if kind == "duplicates":  # a handful of distinct features, each stored many times
+        points = blob_rows(rng, int(rng.integers(1, 12)), dim, 4)
+        return points[rng.integers(0, points.shape[0], n)]
+    rows = blob_rows(rng, n, dim, int(rng.integers(2, 20)))  # blobs, half of the rows copies of a few
+    copies = rng.random(n) < 0.5
+    rows[copies] = rows[rng.integers(0, 8, int(copies.sum()))]
+    return rows
+
+
+MAX_ROWS = {"pow_1_10": 100_000, "cbrt": 100_000, "sqrt": 100_000, "pow_8_10": 12_000}  # N * k <= ~3e7 distances
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.sampled_from(sorted(MAX_ROWS)), st.floats(0.0, 1.0), st.sampled_from(["blobs", "duplicates", "mixed"]),
+       st.sampled_from([2, 8, 33]), st.sampled_from([16, 256]), st.sampled_from([64, 16384]), st.integers(0, 2**32 - 1))
+def test_every_rebuild_and_query_succeeds_with_the_unpruned_labels(rule, size, kind, dim, min_centers, refresh_rows, seed):
+    """Rules, N up to 1e5 (log-uniform), blobs, heavy duplication or both: every rebuild and query
+    succeeds, and every row a rebuild assigned (all of them while the sweep covers the buffer)
+    carries the label of the unpruned E-step (nearest_centers, the full product) for the centres
+    in use. Starts from restored centres (rows of X) so that large N needs no full fit."""
+    from unittest import mock
+    rng = np.random.default_rng(seed)
+    n = int(round(np.exp(np.log(300) + size * (np.log(MAX_ROWS[rule]) - np.log(300)))))
+    X = rows_for(kind, n, dim, rng)
+    start = int(n * 0.9)
+    k = n_clusters_for(start, rule)
+    with mock.patch.object(center_groups, "MIN_CENTERS", min_centers):
+        clusters = RecoveryClusters(rule, refit_rows=64, refresh_rows=refresh_rows, max_iter=20, random_state=seed % 7)
+        clusters.restore(X[:start], X[rng.choice(start, k, replace=False)])
+        for end in np.linspace(start, n, 4).astype(int)[1:]:
+            cursor, n_old = clusters._sweep_cursor, clusters.n_seen_
+            clusters.rebuild(X[:end])
+            if end <= refresh_rows:
+                rows = np.arange(end)
+            else:
+                rows = np.concatenate([(cursor + np.arange(min(refresh_rows, n_old))) % n_old, np.arange(n_old, end)])
+            want = nearest_centers(X[rows], clusters.cluster_centers_, clusters._sq_norms)
+            assert np.array_equal(clusters.labels_[rows], want)
+            counts = np.bincount(clusters.labels_, minlength=clusters.n_clusters_)
+            assert np.array_equal(clusters._counts, counts) and clusters.n_clusters_ == n_clusters_for(end, rule)
+            for feature in X[rng.integers(0, end, 5)]:
+                assert counts[clusters.nearest(feature)] > 0
+
+
+def test_distinct_centers_keeps_the_lowest_id_of_each_copy_set():
+    rng = np.random.default_rng(4)
+    points = rng.normal(size=(6, 5)).astype(np.float32)
+    centers = points[[0, 1, 0, 2, 1, 1, 3, 4, 5, 0]]
+    keep, twins = center_groups.distinct_centers(centers, with_twins=True)
+    assert np.flatnonzero(keep).tolist() == [0, 1, 3, 6, 7, 8]
+    assert np.flatnonzero(twins).tolist() == [0, 1, 2, 4, 5, 9]
+    assert center_groups.distinct_centers(points).all()

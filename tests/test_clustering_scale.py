@@ -4,7 +4,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from safeplan_shield import RecoveryClusters, clustering
+from safeplan_shield import RecoveryClusters, center_groups, clustering
+from safeplan_shield.center_groups import tie_window
 from safeplan_shield.clustering import build_cluster_index, member_sums, nearest_centers
 
 
@@ -57,19 +58,29 @@ def test_packed_index_at_scale_with_signed_and_hashed_keys():
 
 @pytest.mark.parametrize("chunk", [1, 7, 8192])
 def test_nearest_centers_matches_the_unfolded_formula_bit_for_bit(monkeypatch, chunk):
-    """Folding -2 into the centres scales every partial sum by a power of two: same distances, same labels."""
-    monkeypatch.setattr(clustering, "_ASSIGN_CHUNK_ROWS", chunk)
+    """Folding -2 into the centres scales every partial sum by a power of two: same distances, same
+    labels, except at near ties (a runner-up within the tie window), which are settled exactly."""
+    monkeypatch.setattr(center_groups, "_ASSIGN_CHUNK_ROWS", chunk)
     rng = np.random.default_rng(1)
     X = (rng.normal(size=(500, 33)) * 4).astype(np.float32)
-    centers = np.concatenate([X[:40], X[:3]])  # duplicate centres: ties go to the lowest index
+    centers = np.concatenate([X[:40], X[:3]])  # duplicate centres: the lower id is the nearest
     sq_norms = np.einsum("ij,ij->i", centers, centers)
     distances = np.concatenate([X[start:start + chunk] @ centers.T for start in range(0, 500, chunk)])
     distances *= -2.0  # the pre-issue-14 formula, same chunks (a product's rounding depends on its shape)
     distances += sq_norms
+    distances[:, 40:] = np.inf  # duplicates of centres 0-2 never win
     labels, nearest = nearest_centers(X, centers, sq_norms, with_distances=True)
-    assert np.array_equal(labels, distances.argmin(axis=1))
-    assert np.array_equal(nearest, np.maximum(distances.min(axis=1) + np.einsum("ij,ij->i", X, X), 0.0))
+    row_sq = np.einsum("ij,ij->i", X, X)
+    window = tie_window(row_sq, float(sq_norms.max()), 33)
+    ordered = np.sort(distances, axis=1)
+    clear = ordered[:, 1] > ordered[:, 0] + window
+    assert clear.sum() >= 450  # most rows are clear of a near tie
+    assert np.array_equal(labels[clear], distances.argmin(axis=1)[clear])
+    assert np.array_equal(nearest[clear], np.maximum(distances.min(axis=1) + row_sq, 0.0)[clear])
+    exact = ((X[:, None, :].astype(np.float64) - centers[None, :40, :]) ** 2).sum(axis=2)
+    assert np.array_equal(labels[~clear], exact.argmin(axis=1)[~clear])  # the first of the exact minima
     assert np.array_equal(nearest_centers(X, centers, sq_norms), labels)
+    assert labels[:3].tolist() == [0, 1, 2]  # rows on a duplicated centre: the lower id
 
 
 def test_running_sums_and_swept_labels_stay_exact_over_many_incremental_rebuilds():
@@ -90,3 +101,19 @@ def test_running_sums_and_swept_labels_stay_exact_over_many_incremental_rebuilds
         assert np.array_equal(clusters._counts, counts)
         np.testing.assert_allclose(clusters._sums, sums, rtol=1e-9, atol=1e-6)
     assert clusters.n_clusters_ == 77
+
+
+@pytest.mark.parametrize("k", [1, 2, 5, 16, 17, 40])
+def test_nearest_centers_is_the_exact_nearest_lowest_id_first_for_few_and_many_centres(k):
+    """Up to 16 centres the distances are laid out by centre (a loop over them), above by row: either
+    way each label is the exactly nearest centre, the lowest id among identical ones."""
+    rng = np.random.default_rng(k)
+    centers = (rng.normal(size=(k, 6)) * 3).astype(np.float32)
+    centers[k // 2:] = centers[:k - k // 2]  # copies of the first half
+    X = np.concatenate([(rng.normal(size=(3000, 6)) * 3).astype(np.float32), centers])
+    labels, distances, runner_up = nearest_centers(X, centers, np.einsum("ij,ij->i", centers, centers), with_second=True)
+    exact = ((X[:, None, :].astype(np.float64) - centers[None, :, :]) ** 2).sum(axis=2)
+    assert np.array_equal(labels, exact.argmin(axis=1))
+    np.testing.assert_allclose(distances, exact.min(axis=1), rtol=1e-4, atol=1e-3)
+    others = np.where(np.arange(k)[None, :] == labels[:, None], np.inf, exact).min(axis=1)  # copies count
+    assert (runner_up <= others * (1 + 1e-4) + 1e-3).all()

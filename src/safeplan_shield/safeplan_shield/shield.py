@@ -8,6 +8,9 @@ copies ("streams", numbered 0..K-1; stream 0 when there is one), all sharing D::
     shield.record(feature, decision.action, reward, cost, next_cost, stream=k)  # lines 12-13
     if episode_over: shield.end_episode(k)                             # line 17
 
+``decide_batch(actions, features, costs, streams)`` decides the K copies of one step at once
+and returns exactly what K ``decide`` calls in that order return (issue 21).
+
 ``release_after``, ``rank_horizon``, ``release_prob`` and ``plan_horizon`` go beyond the
 paper; their defaults (0, 1, 0 and 1) are the paper's Algorithms 1 and 2 exactly.
 
@@ -44,17 +47,20 @@ A ``plan_step`` decision reports the plan cluster in ``cluster`` and its plan co
 from __future__ import annotations
 
 import hashlib
+import math
 import warnings
 from collections import deque
 from dataclasses import asdict, dataclass
 from enum import Enum
+from functools import cache
 from pathlib import Path
 from typing import ClassVar, NamedTuple
 
 import numpy as np
+from threadpoolctl import ThreadpoolController
 
 from .actions import ActionSpace, DiscreteActions
-from .buffer import SafetyBuffer, finite_feature, finite_scalar, is_dangerous, is_recovery
+from .buffer import SafetyBuffer, _widened, finite_feature, finite_scalar, is_dangerous, is_recovery
 from .persistence import read_buffer_file, save_shield
 from .cluster_index import ClusterIndex, ClusterIndexer, Relabelled
 from .clustering import CLUSTER_RULES, RecoveryClusters
@@ -218,6 +224,126 @@ def _stream_id(stream) -> int:
     raise ValueError(f"stream must be an integer >= 0, got {stream!r}")
 
 
+_ROUNDING = float(np.finfo(np.float32).eps) / 2.0  # u: float32 unit roundoff
+_SUBNORMAL = float(np.finfo(np.float32).smallest_subnormal)
+_ARANGE: dict[int, np.ndarray] = {}  # np.arange(M), read-only, per batch size M <= 1024 seen
+_INTEGERS = (int, np.int64, np.int32)  # exact types (bool is not int here) that DiscreteActions.validate takes as is
+
+
+def _batch_actions(space: ActionSpace, proposals, count: int) -> tuple[np.ndarray | None, bool]:
+    """(count, action_dim) float64 rows, and whether they are, row for row, what ``space.validate``
+    returns for the entries (False: some entry must go through ``validate``, which may refuse it)."""
+    discrete = isinstance(space, DiscreteActions)
+    if discrete and not isinstance(proposals, np.ndarray):
+        if not all(type(action) in _INTEGERS for action in proposals):
+            return None, False  # (a list's bools would become integers in an array; validate refuses them)
+        values = list(proposals)
+        good = not values or (min(values) >= 0 and max(values) < space.n)
+        return np.array(values, dtype=np.float64).reshape(count, 1), good
+    try:
+        array = np.asarray(proposals)
+    except (TypeError, ValueError):
+        return None, False
+    if discrete:
+        kind = array.dtype.kind
+        if array.shape not in ((count,), (count, 1)) or kind not in "iuf":
+            return None, False  # (bool, complex, object, ...: one by one)
+        rows = array.reshape(count, 1).astype(np.float64)
+        if kind != "f":
+            values = array.reshape(count).tolist()
+            return rows, not values or (min(values) >= 0 and max(values) < space.n)
+        values = rows[:, 0].tolist()
+        return rows, all(v.is_integer() and 0 <= v < space.n for v in values)  # validate's rule (NaN and inf fail)
+    if array.dtype == object or array.shape != (count, space.dim):
+        return None, False
+    try:
+        rows = array.astype(np.float64)
+    except (TypeError, ValueError):
+        return None, False
+    return rows, bool(np.isfinite(rows).all())
+
+
+def _batch_costs(costs, count: int) -> tuple[list | None, bool]:
+    """The costs as ``count`` Python floats, and whether ``finite_scalar`` takes each as it is."""
+    try:
+        array = np.asarray(costs, dtype=np.float64)
+    except (TypeError, ValueError):
+        return None, False
+    if array.shape != (count,):
+        return None, False
+    values = array.tolist()
+    return values, math.isfinite(sum(values))  # (a sum past the float range only sends them one by one)
+
+
+def _stream_ids_good(ids: list) -> bool:
+    """Whether every id is what ``_stream_id`` accepts as it is: a Python int >= 0."""
+    return all(type(stream) is int for stream in ids) and (not ids or min(ids) >= 0)
+
+
+@cache
+def _blas_libraries() -> tuple:
+    """threadpoolctl's controllers of the BLAS libraries loaded (found once)."""
+    return tuple(ThreadpoolController().select(user_api="blas").lib_controllers)
+
+
+def single_thread_product(block: np.ndarray, scaled: np.ndarray) -> np.ndarray:
+    """``block @ scaled.T`` (M, k) with BLAS on one thread. A product this small gains nothing
+    from a second thread, and on a loaded machine waiting for one is what its tail is made
+    of: (16, 64) x (64, 1000) on two OpenBLAS threads took 43 us p50 but 16 ms p99 with
+    another process running, on one thread 57 us and 98 us (docs/benchmarks.md, issue 21)."""
+    libraries = _blas_libraries()
+    threads = [library.get_num_threads() for library in libraries]
+    try:
+        for library, count in zip(libraries, threads):
+            if count != 1:
+                library.set_num_threads(1)
+        return block @ scaled.T
+    finally:
+        for library, count in zip(libraries, threads):
+            if count != 1:
+                library.set_num_threads(count)
+
+
+def _nearest_clusters(clusters: RecoveryClusters, block: np.ndarray) -> list[int]:
+    """``[clusters.nearest(row) for row in block]`` for (M, d) float32 rows, with one product.
+
+    ``nearest`` computes v_j = fl(fl(s_j . x) + q_j) with the cached s_j = -2 c_j and q_j =
+    ||c_j||^2; the (M, d) x (d, k) product sums s_j . x in another order. Whatever the order,
+    |v_j - (s_j . x + q_j)| <= E = gamma (2 max sqrt(q) ||x|| + max q), gamma = (d + 2) u /
+    (1 - (d + 2) u) (float32 u = 2^-24; |s_j . x| <= ||s_j|| ||x||). So where a row's smallest
+    and second smallest batched v differ by more than 4 E, the single product's argmin is the
+    same unique centre. Rows within 6 E (a margin over 4 E for the rounding of this test
+    itself), and a batch of one, are looked up by ``nearest`` itself.
+    """
+    scaled = getattr(clusters, "_live_scaled", None)
+    if block.shape[0] < 2 or scaled is None or scaled.shape[0] < 2:
+        return [clusters.nearest(row) for row in block]
+    sq_norms, ids = clusters._live_sq_norms, clusters._live_ids
+    size = block.shape[1] + 2
+    gamma = size * _ROUNDING / (1.0 - size * _ROUNDING)
+    largest = float(sq_norms.max()) * (1.0 + 2.0 * gamma)  # max q, and so max ||c||^2 despite q's own rounding
+    distances = single_thread_product(block, scaled)
+    distances += sq_norms
+    rows = _ARANGE.get(block.shape[0])
+    if rows is None:
+        rows = np.arange(block.shape[0])
+        rows.flags.writeable = False
+        if block.shape[0] <= 1024:
+            _ARANGE[block.shape[0]] = rows
+    best = distances.argmin(axis=1)
+    first = distances[rows, best]
+    distances[rows, best] = np.inf
+    gap = distances.min(axis=1) - first  # float32: rounded by at most u of itself
+    # ||x|| <= sqrt(x.x (1 + 2 gamma)): x.x summed in float32 is within gamma of itself.
+    slope = 6.0 * gamma * 2.0 * math.sqrt(largest * (1.0 + 2.0 * gamma))
+    sure = gap > slope * np.sqrt(np.einsum("ij,ij->i", block, block)) + 6.0 * (gamma * largest + size * _SUBNORMAL)
+    found = ids[best].tolist()
+    if not sure.all():
+        for row in np.flatnonzero(~sure).tolist():
+            found[row] = clusters.nearest(block[row])
+    return found
+
+
 class SafetyShield:
     """Owns the safety buffer D and its clusters, and filters proposed actions.
 
@@ -235,6 +361,7 @@ class SafetyShield:
         self.counts = {reason.value: 0 for reason in Reason if self._planning or reason is not Reason.PLAN_STEP}
         self.last_stored: list[tuple[np.ndarray, np.ndarray, float]] = []
         self._streams: dict[int, _Stream] = {}
+        self._bounds_key = self._widened_bounds = None  # (feature_low, feature_high) -> finite_feature's widened bounds
         self._reset_clusters()
         # plan_horizon > 1 (beyond the paper): plans, their clusters, and why running plans stopped
         self.plans = PlanBuffer(self.feature_dim, action_space, self.config.plan_horizon)
@@ -251,19 +378,195 @@ class SafetyShield:
         reason RELEASED, and the run starts again from 0. Any other decision ends the run.
         """
         stream = _stream_id(stream)
-        proposed = self.action_space.validate(action)
-        feature = finite_feature(feature, self.feature_dim, self.config.feature_bounds)
-        cost = finite_scalar(cost, "cost")
+        if self._discrete and type(action) in _INTEGERS and 0 <= action < self.action_space.n:
+            proposed, index = None, int(action)  # valid as it is: validate's array is built only if needed
+        else:
+            proposed = self.action_space.validate(action)
+            index = int(proposed[0]) if self._discrete else None
+        feature = self._feature(feature)
+        if type(cost) is not float or not math.isfinite(cost):  # (a finite Python float is finite_scalar's own fast case)
+            cost = float(cost) if type(cost) is np.float64 and math.isfinite(cost) else finite_scalar(cost, "cost")
+        config = self.config
+        if self._lookup is not None and not (config.release_after or config.release_prob):
+            return self._decide_discrete(index, feature, cost)
+        if proposed is None:
+            proposed = np.array([float(index)])  # what validate returns
         if self._planning:
             decision = self._decide_with_plans(proposed, feature, cost, self._stream(stream))
-        elif not is_dangerous(cost, self.config.danger_threshold):
+        elif not is_dangerous(cost, config.danger_threshold):
             decision = ShieldDecision(self._natural(proposed), Reason.NOT_IN_DANGER, -1, 0)
         else:
             decision = self.query_recovery_action(proposed, feature)
-        if self.config.release_after or self.config.release_prob:
+        if config.release_after or config.release_prob:
             decision = self._release(decision, proposed, feature, self._stream(stream))
         self.counts[decision.reason.value] += 1
         return decision
+
+    def _decide_discrete(self, action: int, feature: np.ndarray, cost: float) -> ShieldDecision:
+        """decide() of a discrete k-means shield without plans or release (the paper's case), as
+        query_recovery_action decides, from the per-cluster tables built with the index."""
+        if not is_dangerous(cost, self.config.danger_threshold):
+            self.counts["not_in_danger"] += 1
+            return tuple.__new__(ShieldDecision, (action, Reason.NOT_IN_DANGER, -1, 0) + _NO_PLAN)
+        cluster = self._clusters.nearest(feature)
+        candidates, best = self._lookup
+        if candidates[cluster] == 0:  # (nearest never returns an empty cluster; kept as query_recovery_action has it)
+            self.counts["no_candidate"] += 1
+            return tuple.__new__(ShieldDecision, (action, Reason.NO_CANDIDATE, cluster, 0) + _NO_PLAN)
+        if self._presence[cluster, action]:
+            self.counts["proposed_kept"] += 1
+            return tuple.__new__(ShieldDecision, (action, Reason.PROPOSED_KEPT, cluster, candidates[cluster]) + _NO_PLAN)
+        self.counts["replaced"] += 1
+        return tuple.__new__(ShieldDecision, (best[cluster], Reason.REPLACED, cluster, candidates[cluster]) + _NO_PLAN)
+
+    def decide_batch(self, proposals, features, costs, streams=None) -> list[ShieldDecision]:
+        """decide() for K entries at once, e.g. the copies of one vectorised step that are in danger.
+
+        Returns exactly what ``[decide(proposals[i], features[i], costs[i], streams[i]) for i in
+        range(K)]`` returns, and leaves the shield as those calls do, in that order (counts, each
+        stream's run of replacements, running plans and ``plan_abandoned``; a stream may appear
+        more than once). ``proposals``: K actions ((K,) or (K, 1) for discrete spaces, (K,
+        action_dim) otherwise, or any sequence of K actions); ``features`` (K, d); ``costs``
+        (K,); ``streams`` K stream ids (default 0..K-1).
+
+        One difference from K calls: every entry is validated before any is decided, and a
+        batch with a bad entry raises ValueError ("entry i: " and decide's message for the
+        first bad entry) and changes nothing, where the calls would have decided the entries
+        before it.
+
+        What is batched: the validation and, with a k-means rule and no plans, the cluster
+        lookup of the dangerous entries: one (M, d) x (d, k) float32 product instead of M
+        matrix-vector products. Its sums run in another order than a single lookup's, so any
+        row whose two nearest centres lie within the product's rounding bound of each other is
+        looked up again alone (``RecoveryClusters.nearest``): every cluster is the one
+        decide() finds.
+        """
+        rows, block, values, ids = self._batch_inputs(proposals, features, costs, streams)
+        threshold = self.config.danger_threshold
+        dangerous = [i for i, cost in enumerate(values) if is_dangerous(cost, threshold)]
+        release = self.config.release_after or self.config.release_prob
+        tallies = None
+        if self._planning or self._clusters is None or not self._n_indexed or not dangerous:
+            decisions = [None] * len(ids)  # plans, brute force, an empty index or no danger: entry by entry
+        elif self._lookup is not None:
+            decisions, tallies = self._discrete_batch(rows, block, dangerous)
+        else:
+            decisions = [None] * len(ids)
+            offsets = self._index.offsets
+            for i, cluster in zip(dangerous, _nearest_clusters(self._clusters, block[dangerous])):
+                decisions[i] = self._recovery_in(rows[i], cluster, int(offsets[cluster]), int(offsets[cluster + 1]))
+        if tallies is not None and not release:  # every entry decided: the counts in one go
+            for reason, count in tallies.items():
+                self.counts[reason] += count
+            return decisions
+        for i, stream in enumerate(ids):
+            decision = decisions[i]
+            if decision is None:
+                proposed, feature, cost = rows[i], block[i], values[i]
+                if self._planning:
+                    decision = self._decide_with_plans(proposed, feature, cost, self._stream(stream))
+                elif not is_dangerous(cost, threshold):
+                    decision = ShieldDecision(self._natural(proposed), Reason.NOT_IN_DANGER, -1, 0)
+                else:
+                    decision = self.query_recovery_action(proposed, feature)
+            if release:
+                decision = self._release(decision, rows[i], block[i], self._stream(stream))
+            decisions[i] = decision
+            self.counts[decision.reason.value] += 1
+        return decisions
+
+    def _discrete_batch(self, rows: np.ndarray, block: np.ndarray, dangerous: list) -> tuple[list, dict]:
+        """Algorithm 2 for a discrete k-means shield, deciding each entry as ``_decide_discrete``
+        does: the dangerous entries' clusters from one product, whether each proposal is among
+        its cluster's candidates from one lookup; the others are NOT_IN_DANGER. Returns the
+        decisions and how many there are of each reason."""
+        proposals = rows[:, 0].astype(np.int64)
+        everyone = len(dangerous) == len(proposals)
+        clusters = _nearest_clusters(self._clusters, block if everyone else block[dangerous])
+        asked = proposals if everyone else proposals[dangerous]
+        kept = self._presence[clusters, asked].tolist()
+        asked = asked.tolist()
+        candidates, best = self._lookup
+        counts = [candidates[cluster] for cluster in clusters]
+        new, keep, replace = tuple.__new__, Reason.PROPOSED_KEPT, Reason.REPLACED
+        chosen = [new(ShieldDecision, (action if k else best[cluster], keep if k else replace, cluster, count, -1, -1, False))
+                  for action, k, cluster, count in zip(asked, kept, clusters, counts)]
+        n_kept = sum(kept)
+        tallies = {"proposed_kept": n_kept, "replaced": len(chosen) - n_kept, "no_candidate": 0, "not_in_danger": 0}
+        if 0 in counts:  # an empty cluster (nearest never returns one; kept as _decide_discrete has it)
+            chosen = [decision if count else new(ShieldDecision, (action, Reason.NO_CANDIDATE, decision.cluster, 0) + _NO_PLAN)
+                      for decision, action, count in zip(chosen, asked, counts)]
+            tallies["no_candidate"] = counts.count(0)
+            tallies["proposed_kept"] = sum(k for k, count in zip(kept, counts) if count)
+            tallies["replaced"] = len(chosen) - tallies["proposed_kept"] - tallies["no_candidate"]
+        if everyone:
+            return chosen, tallies
+        proposals = proposals.tolist()
+        decisions = [new(ShieldDecision, (action, Reason.NOT_IN_DANGER, -1, 0) + _NO_PLAN) for action in proposals]
+        for i, decision in zip(dangerous, chosen):
+            decisions[i] = decision
+        tallies["not_in_danger"] = len(proposals) - len(dangerous)
+        return decisions, tallies
+
+    def _batch_inputs(self, proposals, features, costs, streams):
+        """Validate a batch as decide() validates each entry: (actions (K, action_dim) float64,
+        features (K, d) float32, costs as K floats, stream ids as K ints). The checks run on
+        whole arrays; an entry they refuse (or inputs of another form) goes through decide()'s
+        own validators, so the accepted values and the messages are decide()'s."""
+        dim, bounds = self.feature_dim, self.config.feature_bounds
+        try:
+            block = np.asarray(features, dtype=np.float32)
+        except (TypeError, ValueError):
+            block = None
+        count = block.shape[0] if block is not None and block.ndim >= 1 else len(features)
+        if streams is None:
+            ids = list(range(count))
+        else:
+            ids = streams.tolist() if isinstance(streams, np.ndarray) and streams.dtype.kind in "iu" else list(streams)
+        if len(ids) != count or len(proposals) != count or len(costs) != count:
+            raise ValueError(f"a batch needs as many proposals, costs and streams as features ({count}), got "
+                             f"{len(proposals)}, {len(costs)} and {len(ids)}")
+        rows, rows_good = _batch_actions(self.action_space, proposals, count)
+        values, costs_good = _batch_costs(costs, count)
+        features_good = block is not None and block.shape == (count, dim) and count > 0 and dim > 0
+        if features_good:
+            low, high = _widened(bounds)
+            flat = block.reshape(-1)
+            features_good = bool(low <= flat[flat.argmin()] and flat[flat.argmax()] <= high)  # (NaN: found, and fails)
+        if rows_good and costs_good and features_good and _stream_ids_good(ids):
+            return rows, block, values, ids
+        actions, checked, cost_values = [], [], []
+        for i in range(count):  # decide()'s validators, entry by entry, for the first bad entry's message
+            try:
+                stream = _stream_id(i if streams is None else streams[i])
+                action = self.action_space.validate(proposals[i])
+                feature = finite_feature(features[i], dim, bounds)
+                cost = finite_scalar(costs[i], "cost")
+            except ValueError as error:
+                raise ValueError(f"entry {i}: {error}") from None
+            ids[i] = stream
+            actions.append(action)
+            checked.append(feature)
+            cost_values.append(cost)
+        block = np.stack(checked) if count else np.empty((0, dim), dtype=np.float32)
+        rows = np.stack(actions) if count else np.empty((0, self.action_space.dim))
+        return rows, block, cost_values, ids
+
+    def _feature(self, value) -> np.ndarray:
+        """``finite_feature(value, d, bounds)``: the common case (a finite (d,) row in bounds) checked
+        on its smallest and largest entry, found by argmin/argmax (a quarter of the cost of a
+        min/max reduction; both return the first NaN, which fails the comparisons); anything
+        else goes to finite_feature, which accepts or refuses it with its message."""
+        array = np.asarray(value, dtype=np.float32)
+        config = self.config
+        if array.shape == (self.feature_dim,) and self.feature_dim:
+            bounds = (config.feature_low, config.feature_high)
+            if bounds != self._bounds_key:
+                self._bounds_key, self._widened_bounds = bounds, _widened((float(bounds[0]), float(bounds[1])))
+            low, high = self._widened_bounds
+            if low <= array[array.argmin()] and array[array.argmax()] <= high:  # (a NaN is found by both and fails)
+                return array
+        return finite_feature(value, self.feature_dim, config.feature_bounds)
 
     def _decide_with_plans(self, proposed: np.ndarray, feature: np.ndarray, cost: float, state: _Stream) -> ShieldDecision:
         """decide() with plan_horizon > 1 (module docstring: "Multi-step recovery plans")."""
@@ -459,7 +762,10 @@ class SafetyShield:
         """queryRecoveryAction(a_t, b_t, D) for a validated (action_dim,) action and (d,) feature."""
         if self._n_indexed == 0:
             return ShieldDecision(self._natural(proposed), Reason.NO_CANDIDATE, -1, 0)
-        cluster, start, stop = self._locate(feature)
+        return self._recovery_in(proposed, *self._locate(feature))
+
+    def _recovery_in(self, proposed: np.ndarray, cluster: int, start: int, stop: int) -> ShieldDecision:
+        """Algorithm 2 once b_t's cluster (and its member range, ``_locate``) is known."""
         candidates = stop - start if self._clusters is not None else len(self._ties)
         if candidates == 0:
             return ShieldDecision(self._natural(proposed), Reason.NO_CANDIDATE, cluster, 0)
@@ -553,6 +859,7 @@ class SafetyShield:
                 self._swap_plans(plans)
         except BaseException:
             self.buffer, self._clusters, self._n_indexed = previous
+            self._lookup = None  # decide() takes the general path on whatever index is left
             raise
         return data["dropped"]
 
@@ -616,6 +923,7 @@ class SafetyShield:
             rule, self.config.refit_rows, self.config.refresh_rows, self.config.max_iter, self.config.seed)
         self._indexer = ClusterIndexer()
         self._n_indexed = 0
+        self._lookup = None  # discrete k-means: (candidates per cluster, best action per cluster) as lists
 
     def _index_tuples(self, stored, relabelled: Relabelled | None = None) -> None:
         """Index D for queries; ``relabelled`` (rows changed by an incremental rebuild since the last
@@ -633,6 +941,10 @@ class SafetyShield:
             if self._discrete:
                 self._count_presence(labels, n_clusters, relabelled if n_old else None)
         self._n_indexed = len(self.buffer)
+        self._lookup = None
+        if self._clusters is not None and self._discrete and self._n_indexed and not self._planning:
+            best = self._index.best  # -1 for an empty cluster: its entry is never used (no candidates)
+            self._lookup = (np.diff(self._index.offsets).tolist(), self._actions[best, 0].astype(np.int64).tolist())
 
     def _count_presence(self, labels: np.ndarray, n_clusters: int, relabelled: Relabelled | None) -> None:
         """(k, n) member counts per cluster and discrete action; ``_presence`` = counts > 0 (a_t in A)."""
