@@ -50,7 +50,7 @@ from sklearn.exceptions import ConvergenceWarning
 
 from . import CLUSTER_RULES, DiscreteActions, SafetyShield, ShieldConfig, n_clusters_for
 from .clustering import nearest_centers
-from .shield import single_thread_product
+from .batching import single_thread_product
 
 
 def synthetic_tuples(n: int, dim: int, rng: np.random.Generator):

@@ -84,22 +84,64 @@ def features_in_bounds(features: np.ndarray, bounds: tuple[float, float]) -> np.
     return np.all((features >= low - slack) & (features <= high + slack), axis=1)
 
 
+class GrowingRows:
+    """Preallocated rows that double when full (amortised O(1) appends): the one owner of
+    growth for D's columns and the shield's per-tuple index arrays. ``view()`` is the filled
+    prefix, (len, *row_shape), without a copy. With ``row_shape=None`` the row shape and dtype
+    follow whatever is written from row 0; otherwise rows are cast to ``dtype`` and must fit."""
+
+    def __init__(self, row_shape: tuple | None = (), dtype=np.float64, capacity: int = 1024):
+        self._adopts = row_shape is None
+        self._store = np.empty((max(1, int(capacity)),) + tuple(row_shape or ()), dtype=dtype)
+        self._size = 0
+
+    def __len__(self) -> int:
+        return self._size
+
+    def view(self) -> np.ndarray:
+        return self._store[: self._size]
+
+    def keep_and_append(self, keep: int, rows: np.ndarray) -> np.ndarray:
+        """Keep the first ``keep`` rows, write ``rows`` (M, *row_shape) after them; the filled view."""
+        if not 0 <= keep <= self._size:
+            raise ValueError(f"keep must be in [0, {self._size}], got {keep}")
+        if not self._adopts:
+            rows = np.asarray(rows, dtype=self._store.dtype)
+        if rows.shape[1:] != self._store.shape[1:] or rows.dtype != self._store.dtype:
+            if keep or not self._adopts:
+                raise ValueError(f"rows of shape {rows.shape[1:]} {rows.dtype} cannot follow stored "
+                                 f"{self._store.shape[1:]} {self._store.dtype}")
+            self._store = np.empty((max(1, self._store.shape[0]),) + rows.shape[1:], dtype=rows.dtype)
+        end = keep + rows.shape[0]
+        if end > self._store.shape[0]:
+            capacity = self._store.shape[0]
+            while capacity < end:
+                capacity *= 2
+            grown = np.empty((capacity,) + self._store.shape[1:], dtype=self._store.dtype)
+            grown[:keep] = self._store[:keep]
+            self._store = grown
+        self._store[keep:end] = rows
+        self._size = end
+        return self._store[:end]
+
+    def append(self, rows: np.ndarray) -> np.ndarray:
+        return self.keep_and_append(self._size, rows)
+
+
 class SafetyBuffer:
-    """Append-only store of recovery tuples with preallocated, doubling arrays."""
+    """Append-only store of recovery tuples: three ``GrowingRows`` columns of equal length."""
 
     def __init__(self, feature_dim: int, action_space: ActionSpace, initial_capacity: int = 1024):
         if feature_dim < 1:
             raise ValueError(f"feature_dim must be >= 1, got {feature_dim}")
         self.feature_dim = int(feature_dim)
         self.action_space = action_space
-        capacity = max(1, int(initial_capacity))
-        self._features = np.empty((capacity, self.feature_dim), dtype=np.float32)
-        self._actions = np.empty((capacity, action_space.dim), dtype=np.float64)
-        self._rewards = np.empty(capacity, dtype=np.float64)
-        self._size = 0
+        self._features = GrowingRows((self.feature_dim,), np.float32, initial_capacity)
+        self._actions = GrowingRows((action_space.dim,), np.float64, initial_capacity)
+        self._rewards = GrowingRows((), np.float64, initial_capacity)
 
     def __len__(self) -> int:
-        return self._size
+        return len(self._rewards)
 
     def add(self, feature, action, reward) -> None:
         """Store one tuple (Algorithm 1, line 13). Validates everything before writing."""
@@ -120,25 +162,10 @@ class SafetyBuffer:
         count = features.shape[0]
         if not (actions.shape[0] == rewards.shape[0] == count):
             raise ValueError(f"extend needs equal row counts, got {count}, {actions.shape[0]}, {rewards.shape[0]}")
-        end = self._size + count
-        if end > self._rewards.shape[0]:
-            self._grow(end)
-        self._features[self._size:end] = features
-        self._actions[self._size:end] = actions
-        self._rewards[self._size:end] = rewards
-        self._size = end
-
-    def _grow(self, needed: int) -> None:
-        capacity = self._rewards.shape[0]
-        while capacity < needed:
-            capacity *= 2
-        for name in ("_features", "_actions", "_rewards"):
-            old = getattr(self, name)
-            new = np.empty((capacity,) + old.shape[1:], dtype=old.dtype)
-            new[: self._size] = old[: self._size]
-            setattr(self, name, new)
+        self._features.append(features)
+        self._actions.append(actions)
+        self._rewards.append(rewards)
 
     def view(self) -> RecoveryTuples:
         """The stored tuples, as views (no copy). Do not write into them."""
-        n = self._size
-        return RecoveryTuples(self._features[:n], self._actions[:n], self._rewards[:n])
+        return RecoveryTuples(self._features.view(), self._actions.view(), self._rewards.view())

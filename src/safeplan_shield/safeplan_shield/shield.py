@@ -52,15 +52,14 @@ import warnings
 from collections import deque
 from dataclasses import asdict, dataclass
 from enum import Enum
-from functools import cache
 from pathlib import Path
 from typing import ClassVar, NamedTuple
 
 import numpy as np
-from threadpoolctl import ThreadpoolController
 
 from .actions import ActionSpace, DiscreteActions
-from .buffer import SafetyBuffer, _widened, finite_feature, finite_scalar, is_dangerous, is_recovery
+from .batching import INTEGER_TYPES, batch_actions, batch_costs, nearest_clusters, stream_ids_good
+from .buffer import GrowingRows, SafetyBuffer, _widened, finite_feature, finite_scalar, is_dangerous, is_recovery
 from .persistence import read_buffer_file, save_shield
 from .cluster_index import ClusterIndex, ClusterIndexer, Relabelled
 from .clustering import CLUSTER_RULES, RecoveryClusters
@@ -204,144 +203,12 @@ class _Stream:
         self.plan_next = 0  # the running plan's next step
 
 
-def _appended(store: np.ndarray | None, n_old: int, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Keep ``store[:n_old]``, append ``rows`` (doubling the store when full): (store, view of the filled part)."""
-    n = n_old + rows.shape[0]
-    if store is None or store.shape[0] < n or store.shape[1:] != rows.shape[1:] or store.dtype != rows.dtype:
-        grown = np.empty((max(n, 2 * (store.shape[0] if store is not None else 0)),) + rows.shape[1:], dtype=rows.dtype)
-        if n_old:
-            grown[:n_old] = store[:n_old]
-        store = grown
-    store[n_old:n] = rows
-    return store, store[:n]
-
-
 def _stream_id(stream) -> int:
     if type(stream) is int and stream >= 0:  # the per-step case, checked first
         return stream
     if isinstance(stream, np.integer) and stream >= 0:
         return int(stream)
     raise ValueError(f"stream must be an integer >= 0, got {stream!r}")
-
-
-_ROUNDING = float(np.finfo(np.float32).eps) / 2.0  # u: float32 unit roundoff
-_SUBNORMAL = float(np.finfo(np.float32).smallest_subnormal)
-_ARANGE: dict[int, np.ndarray] = {}  # np.arange(M), read-only, per batch size M <= 1024 seen
-_INTEGERS = (int, np.int64, np.int32)  # exact types (bool is not int here) that DiscreteActions.validate takes as is
-
-
-def _batch_actions(space: ActionSpace, proposals, count: int) -> tuple[np.ndarray | None, bool]:
-    """(count, action_dim) float64 rows, and whether they are, row for row, what ``space.validate``
-    returns for the entries (False: some entry must go through ``validate``, which may refuse it)."""
-    discrete = isinstance(space, DiscreteActions)
-    if discrete and not isinstance(proposals, np.ndarray):
-        if not all(type(action) in _INTEGERS for action in proposals):
-            return None, False  # (a list's bools would become integers in an array; validate refuses them)
-        values = list(proposals)
-        good = not values or (min(values) >= 0 and max(values) < space.n)
-        return np.array(values, dtype=np.float64).reshape(count, 1), good
-    try:
-        array = np.asarray(proposals)
-    except (TypeError, ValueError):
-        return None, False
-    if discrete:
-        kind = array.dtype.kind
-        if array.shape not in ((count,), (count, 1)) or kind not in "iuf":
-            return None, False  # (bool, complex, object, ...: one by one)
-        rows = array.reshape(count, 1).astype(np.float64)
-        if kind != "f":
-            values = array.reshape(count).tolist()
-            return rows, not values or (min(values) >= 0 and max(values) < space.n)
-        values = rows[:, 0].tolist()
-        return rows, all(v.is_integer() and 0 <= v < space.n for v in values)  # validate's rule (NaN and inf fail)
-    if array.dtype == object or array.shape != (count, space.dim):
-        return None, False
-    try:
-        rows = array.astype(np.float64)
-    except (TypeError, ValueError):
-        return None, False
-    return rows, bool(np.isfinite(rows).all())
-
-
-def _batch_costs(costs, count: int) -> tuple[list | None, bool]:
-    """The costs as ``count`` Python floats, and whether ``finite_scalar`` takes each as it is."""
-    try:
-        array = np.asarray(costs, dtype=np.float64)
-    except (TypeError, ValueError):
-        return None, False
-    if array.shape != (count,):
-        return None, False
-    values = array.tolist()
-    return values, math.isfinite(sum(values))  # (a sum past the float range only sends them one by one)
-
-
-def _stream_ids_good(ids: list) -> bool:
-    """Whether every id is what ``_stream_id`` accepts as it is: a Python int >= 0."""
-    return all(type(stream) is int for stream in ids) and (not ids or min(ids) >= 0)
-
-
-@cache
-def _blas_libraries() -> tuple:
-    """threadpoolctl's controllers of the BLAS libraries loaded (found once)."""
-    return tuple(ThreadpoolController().select(user_api="blas").lib_controllers)
-
-
-def single_thread_product(block: np.ndarray, scaled: np.ndarray) -> np.ndarray:
-    """``block @ scaled.T`` (M, k) with BLAS on one thread. A product this small gains nothing
-    from a second thread, and on a loaded machine waiting for one is what its tail is made
-    of: (16, 64) x (64, 1000) on two OpenBLAS threads took 43 us p50 but 16 ms p99 with
-    another process running, on one thread 57 us and 98 us (docs/benchmarks.md, issue 21)."""
-    libraries = _blas_libraries()
-    threads = [library.get_num_threads() for library in libraries]
-    try:
-        for library, count in zip(libraries, threads):
-            if count != 1:
-                library.set_num_threads(1)
-        return block @ scaled.T
-    finally:
-        for library, count in zip(libraries, threads):
-            if count != 1:
-                library.set_num_threads(count)
-
-
-def _nearest_clusters(clusters: RecoveryClusters, block: np.ndarray) -> list[int]:
-    """``[clusters.nearest(row) for row in block]`` for (M, d) float32 rows, with one product.
-
-    ``nearest`` computes v_j = fl(fl(s_j . x) + q_j) with the cached s_j = -2 c_j and q_j =
-    ||c_j||^2; the (M, d) x (d, k) product sums s_j . x in another order. Whatever the order,
-    |v_j - (s_j . x + q_j)| <= E = gamma (2 max sqrt(q) ||x|| + max q), gamma = (d + 2) u /
-    (1 - (d + 2) u) (float32 u = 2^-24; |s_j . x| <= ||s_j|| ||x||). So where a row's smallest
-    and second smallest batched v differ by more than 4 E, the single product's argmin is the
-    same unique centre. Rows within 6 E (a margin over 4 E for the rounding of this test
-    itself), and a batch of one, are looked up by ``nearest`` itself.
-    """
-    scaled = getattr(clusters, "_live_scaled", None)
-    if block.shape[0] < 2 or scaled is None or scaled.shape[0] < 2:
-        return [clusters.nearest(row) for row in block]
-    sq_norms, ids = clusters._live_sq_norms, clusters._live_ids
-    size = block.shape[1] + 2
-    gamma = size * _ROUNDING / (1.0 - size * _ROUNDING)
-    largest = float(sq_norms.max()) * (1.0 + 2.0 * gamma)  # max q, and so max ||c||^2 despite q's own rounding
-    distances = single_thread_product(block, scaled)
-    distances += sq_norms
-    rows = _ARANGE.get(block.shape[0])
-    if rows is None:
-        rows = np.arange(block.shape[0])
-        rows.flags.writeable = False
-        if block.shape[0] <= 1024:
-            _ARANGE[block.shape[0]] = rows
-    best = distances.argmin(axis=1)
-    first = distances[rows, best]
-    distances[rows, best] = np.inf
-    gap = distances.min(axis=1) - first  # float32: rounded by at most u of itself
-    # ||x|| <= sqrt(x.x (1 + 2 gamma)): x.x summed in float32 is within gamma of itself.
-    slope = 6.0 * gamma * 2.0 * math.sqrt(largest * (1.0 + 2.0 * gamma))
-    sure = gap > slope * np.sqrt(np.einsum("ij,ij->i", block, block)) + 6.0 * (gamma * largest + size * _SUBNORMAL)
-    found = ids[best].tolist()
-    if not sure.all():
-        for row in np.flatnonzero(~sure).tolist():
-            found[row] = clusters.nearest(block[row])
-    return found
 
 
 class SafetyShield:
@@ -362,6 +229,7 @@ class SafetyShield:
         self.last_stored: list[tuple[np.ndarray, np.ndarray, float]] = []
         self._streams: dict[int, _Stream] = {}
         self._bounds_key = self._widened_bounds = None  # (feature_low, feature_high) -> finite_feature's widened bounds
+        self._bucket_rows, self._key_rows = GrowingRows(None), GrowingRows(None)  # per tuple of D: action bucket, key
         self._reset_clusters()
         # plan_horizon > 1 (beyond the paper): plans, their clusters, and why running plans stopped
         self.plans = PlanBuffer(self.feature_dim, action_space, self.config.plan_horizon)
@@ -378,7 +246,7 @@ class SafetyShield:
         reason RELEASED, and the run starts again from 0. Any other decision ends the run.
         """
         stream = _stream_id(stream)
-        if self._discrete and type(action) in _INTEGERS and 0 <= action < self.action_space.n:
+        if self._discrete and type(action) in INTEGER_TYPES and 0 <= action < self.action_space.n:
             proposed, index = None, int(action)  # valid as it is: validate's array is built only if needed
         else:
             proposed = self.action_space.validate(action)
@@ -453,7 +321,7 @@ class SafetyShield:
         else:
             decisions = [None] * len(ids)
             offsets = self._index.offsets
-            for i, cluster in zip(dangerous, _nearest_clusters(self._clusters, block[dangerous])):
+            for i, cluster in zip(dangerous, nearest_clusters(self._clusters, block[dangerous])):
                 decisions[i] = self._recovery_in(rows[i], cluster, int(offsets[cluster]), int(offsets[cluster + 1]))
         if tallies is not None and not release:  # every entry decided: the counts in one go
             for reason, count in tallies.items():
@@ -482,7 +350,7 @@ class SafetyShield:
         decisions and how many there are of each reason."""
         proposals = rows[:, 0].astype(np.int64)
         everyone = len(dangerous) == len(proposals)
-        clusters = _nearest_clusters(self._clusters, block if everyone else block[dangerous])
+        clusters = nearest_clusters(self._clusters, block if everyone else block[dangerous])
         asked = proposals if everyone else proposals[dangerous]
         kept = self._presence[clusters, asked].tolist()
         asked = asked.tolist()
@@ -526,14 +394,14 @@ class SafetyShield:
         if len(ids) != count or len(proposals) != count or len(costs) != count:
             raise ValueError(f"a batch needs as many proposals, costs and streams as features ({count}), got "
                              f"{len(proposals)}, {len(costs)} and {len(ids)}")
-        rows, rows_good = _batch_actions(self.action_space, proposals, count)
-        values, costs_good = _batch_costs(costs, count)
+        rows, rows_good = batch_actions(self.action_space, proposals, count)
+        values, costs_good = batch_costs(costs, count)
         features_good = block is not None and block.shape == (count, dim) and count > 0 and dim > 0
         if features_good:
             low, high = _widened(bounds)
             flat = block.reshape(-1)
             features_good = bool(low <= flat[flat.argmin()] and flat[flat.argmax()] <= high)  # (NaN: found, and fails)
-        if rows_good and costs_good and features_good and _stream_ids_good(ids):
+        if rows_good and costs_good and features_good and stream_ids_good(ids):
             return rows, block, values, ids
         actions, checked, cost_values = [], [], []
         for i in range(count):  # decide()'s validators, entry by entry, for the first bad entry's message
@@ -933,8 +801,8 @@ class SafetyShield:
             relabelled = None  # the clusters' last rebuild is not this index's: build it whole
         n_old = self._n_indexed if relabelled is not None else 0
         new_buckets = self.action_space.buckets(stored.actions[n_old:])
-        self._bucket_store, self._buckets = _appended(getattr(self, "_bucket_store", None), n_old, new_buckets)
-        self._key_store, self._keys = _appended(getattr(self, "_key_store", None), n_old, self.action_space.keys(new_buckets))
+        self._buckets = self._bucket_rows.keep_and_append(n_old, new_buckets)
+        self._keys = self._key_rows.keep_and_append(n_old, self.action_space.keys(new_buckets))
         if self._clusters is not None:
             labels, n_clusters = self._clusters.labels_, self._clusters.n_clusters_
             self._index: ClusterIndex = self._indexer.update(labels, n_clusters, self._keys, stored.rewards, relabelled)
