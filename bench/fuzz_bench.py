@@ -29,9 +29,9 @@ import numpy as np
 
 from safeplan_interfaces.msg import Action, ActionBatch, Recovery, Step, StepBatch
 from safeplan_shield import DiscreteActions, SafetyShield, ShieldConfig
-from safeplan_shield.messages import (ActionRecord, RecoveryRecord, StepRecord, action_batch_message,
+from safeplan_shield.messaging.messages import (ActionRecord, RecoveryRecord, StepRecord, action_batch_message,
                                       action_batch_records, recovery_message, step_batch_message)
-from safeplan_shield.session import ShieldSession
+from safeplan_shield.messaging.session import ShieldSession
 
 HUGE = (1e12, 1e308, -1e308)
 NONFINITE = (math.nan, math.inf, -math.inf)
@@ -241,7 +241,7 @@ def fuzz_policy(tally, rng, n):
 
 
 def fuzz_cmd_vel(tally, rng, n):
-    from safeplan_shield.twist_filter import TableMapping, TwistFilter
+    from safeplan_shield.messaging.twist_filter import TableMapping, TwistFilter
     mapping = TableMapping.navigation()
     filt = TwistFilter(SafetyShield(4, mapping.action_space, ShieldConfig(feature_low=-1.0, feature_high=1.0)), mapping, 1e6)
     current = StepRecord(0, 0, 0.0, 0.9, False, False, np.zeros(4), np.zeros(3), 0)
@@ -283,10 +283,10 @@ def attacks_issue20(tally, rng, n):
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
-    from safeplan_shield.actions import GridActions
-    from safeplan_shield.shield_node import ShieldNode
-    from safeplan_shield.step_order import RESYNC_AFTER, StepOrder
-    from safeplan_shield.twist_filter import TableMapping, TwistFilter
+    from safeplan_shield.core.actions import GridActions
+    from safeplan_shield.nodes.shield_node import ShieldNode
+    from safeplan_shield.core.step_order import RESYNC_AFTER, StepOrder
+    from safeplan_shield.messaging.twist_filter import TableMapping, TwistFilter
     context = rclpy.Context()
     rclpy.init(context=context)
     shield = ShieldNode(context=context, namespace="robot0", parameter_overrides=[Parameter(k, value=v) for k, v in {

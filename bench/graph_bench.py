@@ -35,7 +35,7 @@ from safeplan_learner.commands.graph import GraphRunner, plan_graph
 from safeplan_learner.learning.trainer import Trainer
 from safeplan_learner.recorded.episodes import finished_episode_files, load_episode
 from safeplan_learner.recorded.rollout_learner import RolloutLearner
-from safeplan_shield.ros_env import keep_dds_local
+from safeplan_shield.nodes.ros_env import keep_dds_local
 
 HERE = Path(__file__).resolve().parent
 

@@ -14,7 +14,7 @@ import rclpy
 from rclpy.node import Node
 from safeplan_interfaces.msg import Step, StepBatch
 
-from safeplan_shield.ros_env import keep_dds_local
+from safeplan_shield.nodes.ros_env import keep_dds_local
 
 
 def main() -> None:
@@ -32,7 +32,7 @@ def main() -> None:
     publisher = node.create_publisher(StepBatch, args.outbound, 10)
     laps = [0]
     node.create_subscription(StepBatch, args.inbound, lambda m: (laps.__setitem__(0, laps[0] + 1), publisher.publish(m)), 10)
-    from safeplan_shield.node_main import make_executor
+    from safeplan_shield.nodes.node_main import make_executor
     executor = make_executor()
     executor.add_node(node)
     if not args.start:

@@ -1,5 +1,5 @@
 # Parameters of the shield node (ros2 run safeplan_shield shield_node --ros-args --params-file ...).
-# Defaults mirror safeplan_shield.shield.ShieldConfig; docs/interfaces.md explains each.
+# Defaults mirror safeplan_shield.core.shield.ShieldConfig; docs/interfaces.md explains each.
 # "/**" matches the node in any namespace (e.g. /robot0/shield_node); a "shield_node:" key
 # would only match the node at the root namespace and be silently ignored under /robot0.
 /**:

@@ -1,15 +1,15 @@
 """Record episodes the way the node graph does, without a ROS graph: LockstepSim -> batches -> EpisodeRecorder.
 
 Each vectorised step becomes the batches the live topics carry (StepBatch, ActionBatch,
-InterventionBatch, PolicyInfoBatch, built with safeplan_shield.messages); each batch is
+InterventionBatch, PolicyInfoBatch, built with safeplan_shield.messaging.messages); each batch is
 split by copy and each copy's message serialised with rclpy, exactly as the recorder node
 does, then handed to the core with its (copy, episode, step).
 """
 import numpy as np
 from rclpy.serialization import serialize_message
 
-from safeplan_shield import messages as m
-from safeplan_shield.shield import Reason
+from safeplan_shield.messaging import messages as m
+from safeplan_shield.core.shield import Reason
 from safeplan_sim.lockstep import LockstepSim, is_final
 from safeplan_sim.recorder import EpisodeRecorder
 

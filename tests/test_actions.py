@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from safeplan_shield import DiscreteActions, GridActions
-from safeplan_shield.actions import action_space_from_dict
+from safeplan_shield.core.actions import action_space_from_dict
 
 
 def test_grid_buckets_at_bin_edges():

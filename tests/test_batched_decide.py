@@ -360,7 +360,7 @@ EDGES = [0.0, -0.0, 1.0, -1.0, np.nan, np.inf, -np.inf, 1.0 + 1e-7, 1.0 + 2e-6, 
 @settings(max_examples=300, deadline=None)
 @given(st.lists(st.sampled_from(EDGES) | st.floats(-1.5, 1.5), min_size=0, max_size=5), st.sampled_from([np.float64, np.float32, list]))
 def test_the_feature_fast_path_accepts_and_refuses_exactly_what_finite_feature_does(values, kind):
-    from safeplan_shield.buffer import finite_feature
+    from safeplan_shield.core.buffer import finite_feature
     shield = SafetyShield(3, DiscreteActions(2), ShieldConfig(feature_low=-1.0, feature_high=1.0))
     with np.errstate(over="ignore"):
         value = values if kind is list else np.array(values, dtype=kind)
@@ -370,7 +370,7 @@ def test_the_feature_fast_path_accepts_and_refuses_exactly_what_finite_feature_d
 @pytest.mark.parametrize("action", [2, np.int64(2), np.int32(0), np.int64(5), np.int64(-1), True, np.True_, 2.0, np.uint8(1)])
 @pytest.mark.parametrize("cost", [0.9, np.float64(0.9), np.float64(0.1), np.float64(np.nan), np.float32(0.9), float("inf"), 1])
 def test_decides_integer_and_cost_fast_paths_give_what_the_validators_give(action, cost):
-    from safeplan_shield.buffer import finite_scalar
+    from safeplan_shield.core.buffer import finite_scalar
 
     def validated():  # decide as it was: the validators on every input, then Algorithm 2
         proposed = reference.action_space.validate(action)

@@ -3,11 +3,11 @@ import subprocess
 import sys
 
 from safeplan_learner.commands.cli import main
-from safeplan_shield.ros_env import keep_dds_local
+from safeplan_shield.nodes.ros_env import keep_dds_local
 
-CORE_MODULES = ["safeplan_shield", "safeplan_shield.actions", "safeplan_shield.buffer", "safeplan_shield.clustering",
-                "safeplan_shield.shield", "safeplan_shield.persistence", "safeplan_shield.session",
-                "safeplan_shield.benchmark", "safeplan_shield.messages", "safeplan_shield.twist_filter",
+CORE_MODULES = ["safeplan_shield", "safeplan_shield.core.actions", "safeplan_shield.core.buffer", "safeplan_shield.core.clustering",
+                "safeplan_shield.core.shield", "safeplan_shield.core.persistence", "safeplan_shield.messaging.session",
+                "safeplan_shield.core.benchmark", "safeplan_shield.messaging.messages", "safeplan_shield.messaging.twist_filter",
                 "safeplan_sim", "safeplan_sim.mcap_io", "safeplan_sim.recorder", "safeplan_sim.replay", "safeplan_sim.lockstep",
                 "safeplan_sim.nav_tasks", "safeplan_sim.manipulation", "safeplan_learner", "safeplan_learner.learning.trainer",
                 "safeplan_learner.commands.train"]

@@ -4,10 +4,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from safeplan_shield import DiscreteActions, GridActions, RecoveryClusters, SafetyShield, ShieldConfig, center_groups, n_clusters_for
-from safeplan_shield.center_groups import CenterGroups
-from safeplan_shield.cluster_index import ClusterIndexer, Relabelled, build_cluster_index
-from safeplan_shield.clustering import nearest_centers
+from safeplan_shield import DiscreteActions, GridActions, RecoveryClusters, SafetyShield, ShieldConfig, n_clusters_for
+
+from safeplan_shield.core import center_groups
+from safeplan_shield.core.center_groups import CenterGroups
+from safeplan_shield.core.cluster_index import ClusterIndexer, Relabelled, build_cluster_index
+from safeplan_shield.core.clustering import nearest_centers
 
 
 def assert_same_index(got, want):
@@ -168,7 +170,7 @@ def test_two_threads_give_the_one_thread_result(monkeypatch):
 @given(st.integers(1, 50), st.integers(0, 60), st.integers(0, 49), st.integers(0, 20))
 def test_pool_rows_copied_as_slices_equal_fancy_indexing(n_old, sweep, cursor, new):
     """The sweep (wrapping around the old rows) then the new rows, as _incremental builds them."""
-    from safeplan_shield.clustering import _rows_of
+    from safeplan_shield.core.clustering import _rows_of
     X = np.arange((n_old + new) * 2, dtype=np.float32).reshape(-1, 2)
     count = min(sweep, n_old)
     rows = np.concatenate([(cursor + np.arange(count)) % n_old, np.arange(n_old, n_old + new)]).astype(np.int64)

@@ -1,8 +1,10 @@
 import numpy as np
 import pytest
 
-from safeplan_shield import DiscreteActions, Reason, RecoveryClusters, SafetyShield, clustering, n_clusters_for
-from safeplan_shield.clustering import build_cluster_index, member_sums, nearest_centers
+from safeplan_shield import DiscreteActions, Reason, RecoveryClusters, SafetyShield, n_clusters_for
+
+from safeplan_shield.core import clustering
+from safeplan_shield.core.clustering import build_cluster_index, member_sums, nearest_centers
 
 
 @pytest.mark.parametrize("n, rule, expected", [

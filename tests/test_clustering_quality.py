@@ -15,8 +15,10 @@ import numpy as np
 import pytest
 from sklearn.cluster import KMeans
 
-from safeplan_shield import RecoveryClusters, clustering, n_clusters_for
-from safeplan_shield.clustering import member_sums, nearest_centers
+from safeplan_shield import RecoveryClusters, n_clusters_for
+
+from safeplan_shield.core import clustering
+from safeplan_shield.core.clustering import member_sums, nearest_centers
 
 DATA = Path(__file__).parent / "data"
 BUFFERS = sorted(DATA.glob("shield_features_*.npz"))

@@ -4,9 +4,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from safeplan_shield import RecoveryClusters, center_groups, clustering
-from safeplan_shield.center_groups import tie_window
-from safeplan_shield.clustering import build_cluster_index, member_sums, nearest_centers
+from safeplan_shield import RecoveryClusters
+
+from safeplan_shield.core import center_groups, clustering
+from safeplan_shield.core.center_groups import tie_window
+from safeplan_shield.core.clustering import build_cluster_index, member_sums, nearest_centers
 
 
 def reference_index(labels, n_clusters, keys, rewards):

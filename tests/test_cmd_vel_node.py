@@ -13,9 +13,9 @@ from rclpy.parameter import Parameter  # noqa: E402
 from safeplan_interfaces.msg import InterventionBatch, StepBatch  # noqa: E402
 
 from safeplan_shield import DiscreteActions, SafetyShield  # noqa: E402
-from safeplan_shield.cmd_vel_node import SHIELD_PARAMETERS, STALE_MESSAGE, CmdVelShieldNode, main  # noqa: E402
-from safeplan_shield.shield import ShieldConfig  # noqa: E402
-from safeplan_shield.messages import StepRecord, intervention_record, step_batch_message  # noqa: E402
+from safeplan_shield.nodes.cmd_vel_node import SHIELD_PARAMETERS, STALE_MESSAGE, CmdVelShieldNode, main  # noqa: E402
+from safeplan_shield.core.shield import ShieldConfig  # noqa: E402
+from safeplan_shield.messaging.messages import StepRecord, intervention_record, step_batch_message  # noqa: E402
 
 FEATURE = [0.5, -0.5]
 BACKWARD = 2

@@ -9,8 +9,8 @@ import pytest
 
 import safeplan_sim
 from safeplan_shield import DiscreteActions, Reason, SafetyShield, ShieldConfig
-from safeplan_shield.buffer import finite_feature
-from safeplan_shield.persistence import remove_stale_temporaries
+from safeplan_shield.core.buffer import finite_feature
+from safeplan_shield.core.persistence import remove_stale_temporaries
 
 NAV = ShieldConfig(feature_low=-1.0, feature_high=1.0)
 

@@ -13,7 +13,7 @@ import pytest
 from safeplan_learner.commands.graph import plan_graph, run_graph
 from safeplan_learner.recorded.episodes import load_episode
 from safeplan_shield import DiscreteActions
-from safeplan_shield.persistence import read_buffer_file
+from safeplan_shield.core.persistence import read_buffer_file
 from safeplan_sim.replay import read_recording, verify
 
 
@@ -104,7 +104,7 @@ def test_a_k4_episode_on_batched_messages_through_sim_policy_and_shield_nodes():
     from safeplan_interfaces.msg import ActionBatch, InterventionBatch, StepBatch
 
     from safeplan_learner.nodes.policy_node import PolicyNode
-    from safeplan_shield.shield_node import ShieldNode
+    from safeplan_shield.nodes.shield_node import ShieldNode
     from safeplan_sim.sim_node import SimNode
     context = rclpy.Context()
     rclpy.init(context=context)

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from safeplan_shield.buffer import GrowingRows, SafetyBuffer
-from safeplan_shield.actions import DiscreteActions
+from safeplan_shield.core.buffer import GrowingRows, SafetyBuffer
+from safeplan_shield.core.actions import DiscreteActions
 
 
 @settings(max_examples=60, deadline=None)

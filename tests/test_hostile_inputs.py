@@ -13,10 +13,10 @@ import pytest
 
 from safeplan_interfaces.msg import Action, ActionBatch, Recovery, Step, StepBatch
 from safeplan_shield import DiscreteActions, SafetyShield, ShieldConfig
-from safeplan_shield.messages import (ActionRecord, RecoveryRecord, StepRecord, action_batch_message,
+from safeplan_shield.messaging.messages import (ActionRecord, RecoveryRecord, StepRecord, action_batch_message,
                                       recovery_message, step_batch_message, step_message, step_record)
-from safeplan_shield.session import DROP_CAUSES, DroppedInput, ShieldSession
-from safeplan_shield.step_order import StepOrder, TokenBucket
+from safeplan_shield.messaging.session import DROP_CAUSES, DroppedInput, ShieldSession
+from safeplan_shield.core.step_order import StepOrder, TokenBucket
 
 SEED = 1234
 
@@ -189,7 +189,7 @@ def test_a_poisoned_fleet_tuple_changes_no_decision():
 
 def test_stale_temporaries_are_removed_at_shield_start_up(tmp_path, ros_context):
     from rclpy.parameter import Parameter
-    from safeplan_shield.shield_node import ShieldNode
+    from safeplan_shield.nodes.shield_node import ShieldNode
     path = tmp_path / "shield_buffer.npz"
     for i in range(3):
         (tmp_path / f".shield_buffer.npz.{i}.tmp").write_bytes(b"killed save")
@@ -203,7 +203,7 @@ def test_stale_temporaries_are_removed_at_shield_start_up(tmp_path, ros_context)
 
 def test_the_continuous_box_holds_in_the_shield_the_fleet_plans_and_files(tmp_path):
     from safeplan_shield import GridActions
-    from safeplan_shield.persistence import BufferFileError
+    from safeplan_shield.core.persistence import BufferFileError
     box = GridActions((-1.0, -1.0), (1.0, 1.0))
     session = ShieldSession(SafetyShield(2, box, ShieldConfig(plan_horizon=2)), copies=1)
     first = [StepRecord(0, 0, 0.0, 0.9, False, False, np.zeros(2), np.zeros(0), 0)]
@@ -311,7 +311,7 @@ def hostile_step_batches(rng, base, feature_dim):
 def test_shield_node_fuzz(ros_context):
     rng = np.random.default_rng(SEED)
     from safeplan_interfaces.msg import InterventionBatch
-    from safeplan_shield.shield_node import ShieldNode
+    from safeplan_shield.nodes.shield_node import ShieldNode
     shield = ShieldNode(context=ros_context, parameter_overrides=params(
         feature_dim=2, n_actions=3, copies=2, fleet_topic="/fuzz/fleet", fleet_allowed_publishers=["/src5", "/src6"], fleet_burst=2,
         fleet_rate_limit=0.001, feature_low=-1.0, feature_high=1.0, diagnostics_period=0.0))
@@ -461,8 +461,8 @@ def test_policy_node_fuzz(ros_context):
 def test_cmd_vel_node_fuzz(ros_context):
     rng = np.random.default_rng(SEED)
     from geometry_msgs.msg import Twist
-    from safeplan_shield.cmd_vel_node import CmdVelShieldNode
-    from safeplan_shield.twist_filter import REFUSAL_CAUSES
+    from safeplan_shield.nodes.cmd_vel_node import CmdVelShieldNode
+    from safeplan_shield.messaging.twist_filter import REFUSAL_CAUSES
     node = CmdVelShieldNode(context=ros_context, parameter_overrides=params(feature_dim=2, state_timeout=30.0,
                                                                            feature_low=-1.0, feature_high=1.0))
     peer = Peer(ros_context, node)
@@ -510,8 +510,8 @@ def test_a_k4_graph_survives_one_hostile_message_on_every_topic(ros_context):
     from safeplan_interfaces.msg import InterventionBatch, PolicyInfoBatch, PolicyInfo, Intervention
     from geometry_msgs.msg import Twist
     from safeplan_learner.nodes.policy_node import PolicyNode
-    from safeplan_shield.cmd_vel_node import CmdVelShieldNode
-    from safeplan_shield.shield_node import ShieldNode
+    from safeplan_shield.nodes.cmd_vel_node import CmdVelShieldNode
+    from safeplan_shield.nodes.shield_node import ShieldNode
     from safeplan_sim.sim_node import SimNode
     sim_node = SimNode(context=ros_context, parameter_overrides=params(task="goal_nav", copies=4, action_timeout=2.0,
                                                                        min_subscribers=3))

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from safeplan_shield.messages import ActionRecord
+from safeplan_shield.messaging.messages import ActionRecord
 from safeplan_sim.lockstep import DROP_CAUSES, LockstepSim
 
 

@@ -7,7 +7,7 @@ from hypothesis import given, strategies as st
 
 from safeplan_interfaces.msg import Action, ActionBatch, Intervention, Recovery, Step, StepBatch
 from safeplan_shield import Reason
-from safeplan_shield.messages import (ActionRecord, InterventionRecord, PolicyInfoRecord, RecoveryRecord, StepRecord,
+from safeplan_shield.messaging.messages import (ActionRecord, InterventionRecord, PolicyInfoRecord, RecoveryRecord, StepRecord,
                                       action_batch_message, action_batch_records, intervention_batch_message,
                                       intervention_record, policy_info_batch_message, policy_info_record,
                                       recovery_message, recovery_record, step_batch_message, step_batch_records)
@@ -120,7 +120,7 @@ def test_interventions_carry_plan_id_and_plan_step_and_default_to_none():
 
 def test_recovery_plans_round_trip_and_refuse_malformed_ones():
     from safeplan_interfaces.msg import RecoveryPlan
-    from safeplan_shield.messages import RecoveryPlanRecord, recovery_plan_message, recovery_plan_record
+    from safeplan_shield.messaging.messages import RecoveryPlanRecord, recovery_plan_message, recovery_plan_record
     rec = RecoveryPlanRecord(2**48 - 1, -0.5, np.array([0.25, 0.75]), np.array([[1.0, -1.0], [0.5, 0.0], [0.0, 1.0]]))
     msg = recovery_plan_message(rec)
     assert (msg.source, msg.plan_return, msg.length) == (2**48 - 1, -0.5, 3)

@@ -6,7 +6,7 @@ import time
 import pytest
 import rclpy.node
 
-from safeplan_shield import node_main
+from safeplan_shield.nodes import node_main
 
 
 class ConversionFailingExecutor:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from safeplan_shield import BufferFileError, DiscreteActions, GridActions, SafetyShield, ShieldConfig
-from safeplan_shield.persistence import FORMAT_VERSION
+from safeplan_shield.core.persistence import FORMAT_VERSION
 
 
 def filled(rule="sqrt", n=30, seed=0):

@@ -5,8 +5,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from safeplan_shield import DiscreteActions, GridActions, Reason, SafetyShield, ShieldConfig
-from safeplan_shield.persistence import BufferFileError
-from safeplan_shield.shield import CONFIG_LIMITS
+from safeplan_shield.core.persistence import BufferFileError
+from safeplan_shield.core.shield import CONFIG_LIMITS
 
 DANGER, SAFE = 0.9, 0.1
 

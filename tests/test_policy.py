@@ -65,7 +65,7 @@ def test_the_policy_node_answers_a_step_batch_with_one_batch_of_each(monkeypatch
     from rclpy.parameter import Parameter
 
     from safeplan_learner.nodes.policy_node import PolicyNode
-    from safeplan_shield.messages import StepRecord, step_batch_message
+    from safeplan_shield.messaging.messages import StepRecord, step_batch_message
     context = rclpy.Context()
     rclpy.init(context=context)
     try:
@@ -109,7 +109,7 @@ def test_sim_shield_and_policy_nodes_run_a_closed_loop(tmp_path):
     from rclpy.parameter import Parameter
 
     from safeplan_learner.nodes.policy_node import PolicyNode
-    from safeplan_shield.shield_node import ShieldNode
+    from safeplan_shield.nodes.shield_node import ShieldNode
     from safeplan_sim.sim_node import SimNode
     context = rclpy.Context()
     rclpy.init(context=context)

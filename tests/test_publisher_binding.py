@@ -1,7 +1,7 @@
 """publisher_binding.StreamBinding: trust on first use, contested topics, sequence numbers (plain pytest)."""
 from hypothesis import given, strategies as st
 
-from safeplan_shield.publisher_binding import BINDING_CAUSES, StreamBinding, Writer, fully_qualified
+from safeplan_shield.core.publisher_binding import BINDING_CAUSES, StreamBinding, Writer, fully_qualified
 
 SIM, ROGUE, NEW_SIM = Writer("01" * 16, "/robot0/sim_node"), Writer("02" * 16, "/evil"), Writer("03" * 16, "/robot0/sim_node")
 

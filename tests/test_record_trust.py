@@ -246,10 +246,10 @@ def test_messages_on_other_topics_follow_the_episodes_step_records(tmp_path):
 
 
 def test_the_recorder_refuses_exactly_what_the_nodes_decoders_refuse():
-    """check_message applies safeplan_shield.messages' rules (sizes, reason codes, finite values) to the bytes."""
+    """check_message applies safeplan_shield.messaging.messages' rules (sizes, reason codes, finite values) to the bytes."""
     serialize = pytest.importorskip("rclpy.serialization").serialize_message
     from safeplan_interfaces.msg import Action, Intervention, PolicyInfo, Step
-    from safeplan_shield import messages
+    from safeplan_shield.messaging import messages
     limits = MessageLimits.of_task(TASK)
     assert limits == MessageLimits(FEATURE, OBS, 1, 5)
     steps = [Step(cost=0.5, feature=np.zeros(FEATURE), observation=np.zeros(OBS))]
@@ -375,7 +375,7 @@ def test_recorder_node_reports_every_refusal_by_cause_on_diagnostics_and_keeps_t
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
     from safeplan_interfaces.msg import ActionBatch, InterventionBatch, PolicyInfoBatch, StepBatch
-    from safeplan_shield import messages as m
+    from safeplan_shield.messaging import messages as m
     from safeplan_sim.recorder_node import RecorderNode
     context = rclpy.Context()
     rclpy.init(context=context)

@@ -7,7 +7,7 @@ import pytest
 
 from episode_helpers import record_episodes
 from safeplan_learner.recorded.episodes import load_episode
-from safeplan_shield.messages import ActionRecord
+from safeplan_shield.messaging.messages import ActionRecord
 from safeplan_sim.mcap_io import ActionData, InterventionData, StepRecord, encode, read_episode
 from safeplan_sim.recorder import REFUSALS, EpisodeRecorder
 from safeplan_sim.replay import episode_decisions, episode_steps, read_recording

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from safeplan_shield import DiscreteActions, Reason, SafetyShield, ShieldConfig
-from safeplan_shield.shield import release_draw
+from safeplan_shield.core.shield import release_draw
 
 
 def shield_with(prob, seed=0):

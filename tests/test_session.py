@@ -1,9 +1,9 @@
 import numpy as np
 
 from safeplan_shield import DiscreteActions, Reason, SafetyShield, ShieldConfig
-from safeplan_shield.session import DROP_CAUSES, ShieldSession
+from safeplan_shield.messaging.session import DROP_CAUSES, ShieldSession
 from safeplan_interfaces.msg import Action, ActionBatch, Recovery, Step
-from safeplan_shield.messages import (ActionRecord, RecoveryRecord, StepRecord, action_batch_message, action_message,
+from safeplan_shield.messaging.messages import (ActionRecord, RecoveryRecord, StepRecord, action_batch_message, action_message,
                                       recovery_message, step_batch_message, step_message)
 
 
@@ -360,8 +360,8 @@ def plan_session(**trust):
 def test_a_fleet_plan_round_trips_between_sessions_and_hostile_plans_are_refused_by_cause():
     import pytest
     from safeplan_interfaces.msg import RecoveryPlan
-    from safeplan_shield.messages import RecoveryPlanRecord, recovery_plan_message
-    from safeplan_shield.session import DroppedInput
+    from safeplan_shield.messaging.messages import RecoveryPlanRecord, recovery_plan_message
+    from safeplan_shield.messaging.session import DroppedInput
     a, b = plan_session(), plan_session(fleet_burst=8, fleet_allowed_sources=(7, 9))
     a.on_step(step(0, 0, cost=0.9, feature=(0.5, 0.5)))
     a.on_action(act(0, 0, 2))

@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from safeplan_shield.benchmark import main
+from safeplan_shield.core.benchmark import main
 
 
 def test_features_from_a_file_set_the_dimension_and_cap_the_sizes(tmp_path, capsys):
@@ -46,7 +46,7 @@ def test_rows_carry_the_query_floor_the_batched_decide_and_the_reference_used(ca
 
 
 def test_the_reference_falls_back_to_one_seeding_where_ten_cost_too_much(capsys, monkeypatch):
-    import safeplan_shield.benchmark as benchmark
+    import safeplan_shield.core.benchmark as benchmark
     monkeypatch.setattr(benchmark, "REFERENCE_BUDGET_FLOPS", 0.0)
     _, [row] = run_rows(capsys, ["--sizes", "300", "--dims", "4", "--rules", "sqrt", "--episodes", "2", "--queries", "20"])
     assert row["reference_used"] == "n_init=1 max_iter=20 (n_init=10 unaffordable at this size)"
@@ -57,5 +57,5 @@ def test_the_reference_falls_back_to_one_seeding_where_ten_cost_too_much(capsys,
 
 
 def test_the_default_budget_keeps_n_init_10_at_1e5_and_not_at_1e6():
-    from safeplan_shield.benchmark import REFERENCE_BUDGET_FLOPS, reference_flops
+    from safeplan_shield.core.benchmark import REFERENCE_BUDGET_FLOPS, reference_flops
     assert reference_flops(100_000, 316, 64, 100, 10) <= REFERENCE_BUDGET_FLOPS < reference_flops(1_000_000, 1000, 64, 20, 10)

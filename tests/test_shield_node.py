@@ -14,12 +14,12 @@ from rclpy.parameter import Parameter  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from safeplan_interfaces.msg import Action, ActionBatch, InterventionBatch, Recovery, Step, StepBatch  # noqa: E402
 
-from safeplan_shield.node_util import diagnostic_array  # noqa: E402
-from safeplan_shield.shield_node import ShieldNode  # noqa: E402
-from safeplan_shield.messages import (RecoveryRecord, StepRecord, intervention_record, recovery_message,  # noqa: E402
+from safeplan_shield.nodes.node_util import diagnostic_array  # noqa: E402
+from safeplan_shield.nodes.shield_node import ShieldNode  # noqa: E402
+from safeplan_shield.messaging.messages import (RecoveryRecord, StepRecord, intervention_record, recovery_message,  # noqa: E402
                                       step_batch_message)
 from std_srvs.srv import Trigger  # noqa: E402
-from safeplan_shield.bound_topics import BOUND_CAUSES  # noqa: E402
+from safeplan_shield.nodes.bound_topics import BOUND_CAUSES  # noqa: E402
 
 
 class Harness:
@@ -192,7 +192,7 @@ def test_buffer_survives_a_restart(ros_context, tmp_path):
 
 
 def test_an_unreadable_buffer_file_stops_start_up_with_one_line(tmp_path, capsys):
-    from safeplan_shield.shield_node import main
+    from safeplan_shield.nodes.shield_node import main
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"garbage")
     assert main(["shield_node", "--ros-args", "-p", "feature_dim:=2", "-p", f"buffer_path:={bad}"]) == 2
@@ -474,7 +474,7 @@ def learn_a_plan(harness):
 
 
 def test_a_plan_shield_saves_its_plans_on_shutdown_and_a_new_node_loads_and_follows_them(ros_context, tmp_path):
-    from safeplan_shield.shield_node import _shutdown
+    from safeplan_shield.nodes.shield_node import _shutdown
     path = str(tmp_path / "plans.npz")
     harness = Harness(ros_context, make_node(ros_context, buffer_path=path, plan_horizon=3, save_every_episodes=0))
     try:

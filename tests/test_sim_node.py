@@ -11,8 +11,8 @@ from rclpy.parameter import Parameter  # noqa: E402
 from safeplan_interfaces.msg import ActionBatch, StepBatch  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
-from safeplan_shield.messages import ActionRecord, action_batch_message, step_batch_records  # noqa: E402
-from safeplan_shield.bound_topics import BOUND_CAUSES  # noqa: E402
+from safeplan_shield.messaging.messages import ActionRecord, action_batch_message, step_batch_records  # noqa: E402
+from safeplan_shield.nodes.bound_topics import BOUND_CAUSES  # noqa: E402
 from safeplan_sim.sim_node import SimNode  # noqa: E402
 
 

@@ -5,10 +5,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from safeplan_shield import DiscreteActions, GridActions, Reason, SafetyShield, ShieldConfig
-from safeplan_shield.twist_filter import (DEFAULT_MAX_ANGULAR, DEFAULT_MAX_LINEAR, NAV_MOVE_NAMES, NAV_MOVES, REFUSAL_CAUSES,
+from safeplan_shield.messaging.twist_filter import (DEFAULT_MAX_ANGULAR, DEFAULT_MAX_LINEAR, NAV_MOVE_NAMES, NAV_MOVES, REFUSAL_CAUSES,
                                          GridMapping, TableMapping, TwistFilter, check_limits, limits_note, mapping_reach)
 from safeplan_interfaces.msg import Step, StepBatch
-from safeplan_shield.messages import StepRecord, step_message
+from safeplan_shield.messaging.messages import StepRecord, step_message
 
 STOP, FORWARD, BACKWARD, LEFT, RIGHT = range(5)
 FEATURE = np.array([0.5, -0.5])

@@ -22,7 +22,7 @@ setup(
     description="Safety shield of unsupervised action planning: clustered recovery buffer and action filter (Hsu, Huang, Ha).",
     license="Apache-2.0",
     entry_points={"console_scripts": [
-        "shield_node = safeplan_shield.shield_node:main",
-        "cmd_vel_shield = safeplan_shield.cmd_vel_node:main",
+        "shield_node = safeplan_shield.nodes.shield_node:main",
+        "cmd_vel_shield = safeplan_shield.nodes.cmd_vel_node:main",
     ]},
 )

@@ -30,7 +30,7 @@ from typing import Sequence
 
 import numpy as np
 
-from safeplan_shield.messages import ActionRecord, StepRecord
+from safeplan_shield.messaging.messages import ActionRecord, StepRecord
 
 from .registry import make_task
 

@@ -48,10 +48,10 @@ from typing import Iterator, NamedTuple
 
 import numpy as np
 import yaml
-from safeplan_shield.records import StepRecord
+from safeplan_shield.core.records import StepRecord
 from mcap.writer import Writer
 
-# Every safeplan data topic is reliable, volatile, keep last QUEUE_DEPTH (safeplan_shield.messages).
+# Every safeplan data topic is reliable, volatile, keep last QUEUE_DEPTH (safeplan_shield.messaging.messages).
 QUEUE_DEPTH = 1000
 STEP, ACTION = "safeplan_interfaces/msg/Step", "safeplan_interfaces/msg/Action"
 INTERVENTION, POLICY_INFO = "safeplan_interfaces/msg/Intervention", "safeplan_interfaces/msg/PolicyInfo"

@@ -8,7 +8,7 @@ ActionData, InterventionData or PolicyInfoData) or raises ``RecordRefused`` with
 1. the CDR bytes are decoded by mcap_io's decoders, the readers' own (finite values, cost in
    [0, 1], flags 0 or 1, a known reason, cluster >= -1, plan_id / plan_step, every length
    inside the message);
-2. the nodes' rules of safeplan_shield.messages that the bytes alone cannot tell: the task's
+2. the nodes' rules of safeplan_shield.messaging.messages that the bytes alone cannot tell: the task's
    sizes (``step_record``: feature and observation; ``action_record``: the action) and the
    reason codes (``messages.REASONS``), with the same texts. tests/test_record_trust.py
    checks that a message is refused here exactly when those decoders refuse it; they are
@@ -32,7 +32,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from safeplan_shield import messages
+from safeplan_shield.messaging import messages
 
 from .mcap_io import ACTION, DECODERS, INTERVENTION, STEP, decode_intervention
 

@@ -6,7 +6,7 @@ hands ``add(topic, copy, episode, step, cdr, log_time_ns, final)`` the bytes and
 holds one copy's episode; a message goes to the file of its episode.
 
 Every message is validated before it is stored (record_checks.check_message: the readers'
-decoders, the nodes' rules of safeplan_shield.messages with the task's feature, observation
+decoders, the nodes' rules of safeplan_shield.messaging.messages with the task's feature, observation
 and action sizes, the learner's magnitudes and action space), so one bad message is dropped
 and counted by cause (``malformed``, ``non_finite``, ``wrong_size``, ``out_of_range``) and the
 episode it came in stays recorded, complete and trainable. The ids given must be the

@@ -29,10 +29,10 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.serialization import serialize_message
 from safeplan_interfaces.msg import ActionBatch, InterventionBatch, PolicyInfoBatch, StepBatch
 
-from safeplan_shield.bound_topics import BOUND_CAUSES, BoundSubscription
-from safeplan_shield.messages import QUEUE_DEPTH, action_batch_max_bytes, step_batch_max_bytes
-from safeplan_shield.node_main import run_node
-from safeplan_shield.node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
+from safeplan_shield.nodes.bound_topics import BOUND_CAUSES, BoundSubscription
+from safeplan_shield.messaging.messages import QUEUE_DEPTH, action_batch_max_bytes, step_batch_max_bytes
+from safeplan_shield.nodes.node_main import run_node
+from safeplan_shield.nodes.node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
 
 from .recorder import TOPIC_TYPES, EpisodeRecorder
 

@@ -22,12 +22,12 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from std_srvs.srv import Trigger
 
-from safeplan_shield.node_main import run_node
-from safeplan_shield.node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
+from safeplan_shield.nodes.node_main import run_node
+from safeplan_shield.nodes.node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
 from safeplan_interfaces.msg import ActionBatch, StepBatch
 
-from safeplan_shield.bound_topics import BoundSubscription
-from safeplan_shield.messages import QUEUE_DEPTH, action_batch_max_bytes, action_batch_records, step_batch_message
+from safeplan_shield.nodes.bound_topics import BoundSubscription
+from safeplan_shield.messaging.messages import QUEUE_DEPTH, action_batch_max_bytes, action_batch_records, step_batch_message
 
 from .lockstep import LockstepSim
 

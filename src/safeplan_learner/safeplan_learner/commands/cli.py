@@ -117,7 +117,7 @@ def main(argv=None) -> int:
     if command == "evaluate":
         from .experiment import evaluate_main
         return evaluate_main(rest)
-    from safeplan_shield.benchmark import main as bench_main
+    from safeplan_shield.core.benchmark import main as bench_main
     return bench_main(rest, prog="safeplan bench-shield", default_sizes=(1000, 10000))
 
 

@@ -35,8 +35,8 @@ def publish(recording, fast: bool, ros_args: list[str], start_delay: float = 1.0
     import rclpy
     from safeplan_interfaces.msg import Action, Intervention, PolicyInfo, Step
 
-    from safeplan_shield.messages import QUEUE_DEPTH
-    from safeplan_shield.ros_env import keep_dds_local
+    from safeplan_shield.messaging.messages import QUEUE_DEPTH
+    from safeplan_shield.nodes.ros_env import keep_dds_local
     types = {f"safeplan_interfaces/msg/{t.__name__}": t for t in (Step, Action, Intervention, PolicyInfo)}
     keep_dds_local()
     rclpy.init(args=["safeplan_replay", *ros_args])

@@ -25,8 +25,8 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from std_msgs.msg import String
 
-from safeplan_shield.node_main import run_node
-from safeplan_shield.node_util import declare
+from safeplan_shield.nodes.node_main import run_node
+from safeplan_shield.nodes.node_util import declare
 
 from ..algos.registry import TrainConfig, resolve
 from ..learning.checkpoint_trust import encode_announce

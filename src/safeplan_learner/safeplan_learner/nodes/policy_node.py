@@ -7,7 +7,7 @@ version per copy, what training needs; the version is the checkpoint's epoch, so
 can tell which policy acted). A final record's entry is answered too (the batch must be
 complete; the sim does not apply it). A malformed batch (wrong order, wrong sizes,
 non-finite values) is counted in ``malformed`` and never answered; so is a batch whose
-records do not follow their copy's last one (``safeplan_shield.step_order.StepOrder``: a
+records do not follow their copy's last one (``safeplan_shield.core.step_order.StepOrder``: a
 re-sent step, ``replayed_step``, or an older / skipped-ahead one, ``out_of_order_step``),
 counted by cause in ``dropped``.
 
@@ -34,11 +34,11 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from safeplan_interfaces.msg import ActionBatch, PolicyInfoBatch, StepBatch
 from std_msgs.msg import String
 
-from safeplan_shield.bound_topics import BOUND_CAUSES, BoundSubscription
-from safeplan_shield.node_main import run_node
-from safeplan_shield.node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
-from safeplan_shield.step_order import ORDER_CAUSES, StepOrder
-from safeplan_shield.messages import (QUEUE_DEPTH, ActionRecord, PolicyInfoRecord, action_batch_message, step_batch_max_bytes,
+from safeplan_shield.nodes.bound_topics import BOUND_CAUSES, BoundSubscription
+from safeplan_shield.nodes.node_main import run_node
+from safeplan_shield.nodes.node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
+from safeplan_shield.core.step_order import ORDER_CAUSES, StepOrder
+from safeplan_shield.messaging.messages import (QUEUE_DEPTH, ActionRecord, PolicyInfoRecord, action_batch_message, step_batch_max_bytes,
                                       policy_info_batch_message, step_batch_records)
 
 from ..learning.checkpoint_trust import DEFAULT_MAX_ANNOUNCED_BYTES, CheckpointGate, CheckpointRefused, shown

@@ -48,7 +48,7 @@ import numpy as np
 from sklearn.cluster import KMeans
 from sklearn.exceptions import ConvergenceWarning
 
-from . import CLUSTER_RULES, DiscreteActions, SafetyShield, ShieldConfig, n_clusters_for
+from .. import CLUSTER_RULES, DiscreteActions, SafetyShield, ShieldConfig, n_clusters_for
 from .clustering import nearest_centers
 from .batching import single_thread_product
 

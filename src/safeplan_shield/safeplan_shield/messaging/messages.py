@@ -20,8 +20,8 @@ import numpy as np
 from safeplan_interfaces.msg import (Action, ActionBatch, Intervention, InterventionBatch, PolicyInfo,
                                      PolicyInfoBatch, Recovery, RecoveryPlan, Step, StepBatch)
 
-from .records import StepRecord
-from .shield import Reason
+from ..core.records import StepRecord
+from ..core.shield import Reason
 
 # Every safeplan data topic is reliable, volatile, keep last QUEUE_DEPTH (publishers and
 # subscribers). With one batched message per vectorised step, this is QUEUE_DEPTH steps.

@@ -21,7 +21,7 @@ import time
 from rclpy.serialization import deserialize_message
 from rclpy.subscription import Subscription
 
-from .publisher_binding import BINDING_CAUSES, StreamBinding, Writer, fully_qualified
+from ..core.publisher_binding import BINDING_CAUSES, StreamBinding, Writer, fully_qualified
 
 BOUND_CAUSES = (*BINDING_CAUSES, "oversized", "undecodable")
 REFRESH_S = 1.0  # the writer list is refetched at least this often while messages flow

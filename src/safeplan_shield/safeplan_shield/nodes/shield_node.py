@@ -35,16 +35,16 @@ from rclpy.node import Node
 from safeplan_interfaces.msg import ActionBatch, InterventionBatch, Recovery, RecoveryPlan, StepBatch
 from std_srvs.srv import Trigger
 
-from .actions import DiscreteActions, GridActions
+from ..core.actions import DiscreteActions, GridActions
 from .node_main import run_node
 from .bound_topics import BOUND_CAUSES, BoundSubscription
-from .messages import (QUEUE_DEPTH, ActionRecord, InterventionRecord, RecoveryPlanRecord, RecoveryRecord,
+from ..messaging.messages import (QUEUE_DEPTH, ActionRecord, InterventionRecord, RecoveryPlanRecord, RecoveryRecord,
                        action_batch_max_bytes, action_batch_message, intervention_batch_message, recovery_max_bytes,
                        recovery_message, recovery_plan_message, step_batch_max_bytes)
 from .node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
-from .persistence import remove_stale_temporaries
-from .session import DroppedInput, ShieldSession
-from .shield import CONFIG_LIMITS, SafetyShield, ShieldConfig
+from ..core.persistence import remove_stale_temporaries
+from ..messaging.session import DroppedInput, ShieldSession
+from ..core.shield import CONFIG_LIMITS, SafetyShield, ShieldConfig
 
 _DEFAULTS = ShieldConfig()
 _HELP = {f.name: f.name.replace("_", " ") for f in fields(ShieldConfig)}

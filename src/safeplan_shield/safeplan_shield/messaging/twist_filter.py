@@ -29,9 +29,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .actions import DiscreteActions, GridActions
-from .buffer import features_in_bounds, is_dangerous
-from .shield import Reason, SafetyShield, ShieldDecision
+from ..core.actions import DiscreteActions, GridActions
+from ..core.buffer import features_in_bounds, is_dangerous
+from ..core.shield import Reason, SafetyShield, ShieldDecision
 from .messages import StepRecord, step_record
 
 LINEAR_X, ANGULAR_Z = 0, 5  # indices of the mapped fields in a (6,) twist

@@ -9,7 +9,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.experimental import EventsExecutor
 from rclpy.signals import SignalHandlerOptions
 
-from .persistence import BufferFileError
+from ..core.persistence import BufferFileError
 from .ros_env import keep_dds_local
 
 

@@ -23,12 +23,12 @@ from rclpy.node import Node
 from safeplan_interfaces.msg import InterventionBatch, StepBatch
 
 from .bound_topics import BOUND_CAUSES, BoundSubscription
-from .clustering import CLUSTER_RULES
-from .messages import QUEUE_DEPTH, InterventionRecord, intervention_batch_message, step_batch_max_bytes
+from ..core.clustering import CLUSTER_RULES
+from ..messaging.messages import QUEUE_DEPTH, InterventionRecord, intervention_batch_message, step_batch_max_bytes
 from .node_main import run_node
 from .node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
-from .shield import ACTION_MATCHES, CONFIG_LIMITS, SafetyShield, ShieldConfig
-from .twist_filter import (DEFAULT_MAX_ANGULAR, DEFAULT_MAX_LINEAR, GridMapping, TableMapping, TwistFilter,
+from ..core.shield import ACTION_MATCHES, CONFIG_LIMITS, SafetyShield, ShieldConfig
+from ..messaging.twist_filter import (DEFAULT_MAX_ANGULAR, DEFAULT_MAX_LINEAR, GridMapping, TableMapping, TwistFilter,
                            check_limits, check_timeout, limits_note)
 
 CMD_VEL_DEPTH = 10  # the usual cmd_vel QoS (teleop_twist_keyboard, Nav2): reliable, volatile, keep last 10

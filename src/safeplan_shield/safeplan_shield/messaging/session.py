@@ -55,11 +55,11 @@ import numpy as np
 
 import time
 
-from .buffer import finite_feature
+from ..core.buffer import finite_feature
 from .messages import (ActionRecord, StepRecord, action_batch_records, action_record, recovery_plan_record,
                        recovery_record, step_batch_records, step_record)
-from .shield import SafetyShield, ShieldDecision
-from .step_order import StepOrder, TokenBucket
+from ..core.shield import SafetyShield, ShieldDecision
+from ..core.step_order import StepOrder, TokenBucket
 
 # Why an input was dropped: a step or action vector that does not unpack (or a NaN / out-of-space
 # action), an action for an older or finished step (or pushed out of the early-action hold), a

@@ -1,0 +1,1 @@
+"""Messages <-> numpy records and the per-node session logic (pure: no rclpy)."""
