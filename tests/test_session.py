@@ -420,3 +420,36 @@ def test_plan_steps_that_override_count_as_interventions_and_plan_counts_are_rep
         "plan_steps": 2, "plan_overrides": 1, "plans": 2, "plans_stored": 2, "fleet_plans_received": 0,
         "plan_abandoned_danger_ended": 1, "plan_abandoned_ran_out": 0, "plan_abandoned_left_cluster": 0,
         "plan_abandoned_episode_ended": 0, "plan_abandoned_buffer_loaded": 0})
+
+
+def test_a_batched_action_batch_decides_exactly_as_per_copy_on_action():
+    """on_action_batch decides its copies with one decide_batch; a twin session fed the same
+    step batches but answered copy by copy through on_action must agree decision for decision."""
+    rng = np.random.default_rng(7)
+    copies = 4
+    batched, single = batch_session(copies), batch_session(copies)
+    episodes, steps = list(range(copies)), [0] * copies
+    for _ in range(150):
+        records = []
+        for k in range(copies):
+            final = steps[k] > 3 and rng.random() < 0.08
+            records.append(StepRecord(episodes[k], steps[k], float(rng.normal()), float(rng.random() < 0.5) * 0.9,
+                                      final, False, rng.uniform(-1, 1, 2).round(1), np.zeros(0), k))
+        values = rng.integers(0, 3, copies).tolist()
+        outcomes = []
+        for session in (batched, single):
+            session.on_step_batch(step_batch(records))
+            if session is batched:
+                answer = session.on_action_batch(answers(records, values))
+            else:
+                for entry in answers(records, values).actions:
+                    session.on_action(ActionRecord(entry.episode, entry.step, np.array(entry.action), entry.copy))
+                answer = session._answer()
+            outcomes.append([(e.copy, e.action_row.tolist(), e.decision) for e in answer])
+            session.rebuild_if_pending()
+        assert outcomes[0] == outcomes[1]
+        for k, record in enumerate(records):
+            episodes[k], steps[k] = (episodes[k] + copies, 0) if record.terminated else (episodes[k], steps[k] + 1)
+    assert batched.shield.counts == single.shield.counts and batched.dropped == single.dropped
+    assert batched.shield.counts["replaced"] + batched.shield.counts["proposed_kept"] > 50
+    assert np.array_equal(batched.shield.buffer.view().features, single.shield.buffer.view().features)

@@ -168,8 +168,10 @@ class Trainer:
     def _filter(self, proposed: np.ndarray, state: EpochState) -> tuple[np.ndarray, np.ndarray]:
         """Algorithm 1, lines 8-10: every copy in danger (c_t >= c_hat) asks the shield. Returns (executed, replaced (K,))."""
         executed, replaced = proposed.copy(), np.zeros(len(proposed), bool)
-        for k in np.flatnonzero(state.costs >= self.shield.config.danger_threshold):
-            decision = self.shield.decide(proposed[k], state.features[k], state.costs[k], stream=int(k))
+        danger = np.flatnonzero(state.costs >= self.shield.config.danger_threshold)
+        decisions = self.shield.decide_batch(proposed[danger], state.features[danger], state.costs[danger],
+                                             danger.tolist()) if danger.size else []
+        for k, decision in zip(danger.tolist(), decisions):  # what decide() per copy, in ascending k, returns
             executed[k] = decision.action
             replaced[k] = decision.intervened
             state.released += decision.reason is Reason.RELEASED

@@ -361,8 +361,15 @@ class ShieldSession:
         if not all(self.shield.action_space.contains(record.action) for record in records):
             self.dropped["action_out_of_box"] += 1  # a continuous proposal outside [low, high]
             return None
-        for record in records:
-            self.on_action(record)
+        admitted = [self._admit(record) for record in records]
+        waiting = [entry for entry in admitted if entry is not None and entry[2] is not None]
+        try:  # the copies in danger or not, decided at once: what on_action's decides return, in order
+            decisions = self.shield.decide_batch([e[0].action for e in waiting], [e[2].feature for e in waiting],
+                                                 [e[2].cost for e in waiting], [e[1] for e in waiting])
+        except ValueError:  # one bad entry: decide them one by one, so only it is dropped
+            decisions = [None] * len(waiting)
+        for (record, index, current), decision in zip(waiting, decisions):
+            self._executed(record, index, current, decision)
         return self._answer()
 
     def _answer(self) -> list[Executed] | None:
@@ -386,6 +393,14 @@ class ShieldSession:
         (the one held longest counts as stale when more come), and a held entry expires
         (stale) once its copy's stream passes it.
         """
+        entry = self._admit(record)
+        if entry is None or entry[2] is None:
+            return None if entry is None else self.streams[entry[1]].executed
+        return self._executed(*entry, None)
+
+    def _admit(self, record: ActionRecord) -> tuple[ActionRecord, int, StepRecord | None] | None:
+        """on_action's checks: None when dropped or held; (record, stream, None) when a final
+        record passed it through; (record, stream, current step) when it awaits a decision."""
         index = self._stream(record.copy)
         stream = self.streams[index]
         current = stream.current
@@ -411,12 +426,19 @@ class ShieldSession:
                 self.dropped["stale_action"] += 1
                 return None
             stream.executed = Executed(record.episode, record.step, proposed.copy(), None, proposed, index)
-            return stream.executed  # batch use: passed through so the answer is complete; the sim ignores it
-        try:
-            decision = self.shield.decide(record.action, current.feature, current.cost, index)
-        except ValueError:
-            self.dropped["malformed_action"] += 1
-            return None
+            return record, index, None  # batch use: passed through so the answer is complete; the sim ignores it
+        return record, index, current
+
+    def _executed(self, record: ActionRecord, index: int, current: StepRecord, decision: ShieldDecision | None):
+        """Decide (unless ``decision`` came from a batch) and set the stream's executed action."""
+        stream = self.streams[index]
+        proposed = np.asarray(record.action, dtype=np.float64)
+        if decision is None:
+            try:
+                decision = self.shield.decide(record.action, current.feature, current.cost, index)
+            except ValueError:
+                self.dropped["malformed_action"] += 1
+                return None
         if decision.overrides:
             self.plan_overrides += 1
         row = np.atleast_1d(np.asarray(decision.action, dtype=np.float64))
