@@ -224,8 +224,8 @@ def test_a_huge_twist_comes_out_at_the_caps_and_a_lowered_cap_applies_live(ros_c
         assert harness.send_twist(1e300) == [-0.5, 0, 0, 0, 0, 0]  # forward replaced by backward, slowed to the cap
         assert harness.node.filter.clamped == 4
         harness.spin_until(lambda: harness.diagnostics and _values(harness.diagnostics[-1])["clamped"] == "4")
-        assert list(_values(harness.diagnostics[-1]))[:7] == ["state_age_s", "stale", "safe", "shielded", "refused",
-                                                                "clamped", "not_in_danger"]
+        assert list(_values(harness.diagnostics[-1]))[:8] == ["state_age_s", "stale", "safe", "shielded", "refused",
+                                                                "disabled", "clamped", "not_in_danger"]
     finally:
         harness.close()
 
@@ -277,3 +277,69 @@ def test_a_second_twist_writer_is_refused_and_the_first_goes_on_once_it_leaves(r
         harness.spin_until(lambda: harness.diagnostics and _values(harness.diagnostics[-1]).get("refused_foreign_publisher") == "6")
     finally:
         harness.close()
+
+
+# --- issue 23: Nav2's stamped cmd_vel, the ~/toggle service and the ~/state topic ----------------
+def test_stamped_cmd_vel_round_trips_the_header_and_the_toggle_switches_filtering(ros_context, backward_buffer):
+    import json
+
+    from geometry_msgs.msg import TwistStamped
+    from std_msgs.msg import String
+    from std_srvs.srv import SetBool
+
+    node = make_node(ros_context, buffer_path=backward_buffer, state_timeout=60.0, enable_stamped_cmd_vel=True)
+    peer = rclpy.create_node("nav2_peer", context=ros_context)
+    executor = SingleThreadedExecutor(context=ros_context)
+    executor.add_node(node)
+    executor.add_node(peer)
+    out, states = [], []
+    twist_pub = peer.create_publisher(TwistStamped, TELEOP, 10)
+    step_pub = peer.create_publisher(StepBatch, "step", 10)
+    peer.create_subscription(TwistStamped, "cmd_vel_out", out.append, 10)
+    peer.create_subscription(String, "/cmd_vel_shield/state", lambda m: states.append(json.loads(m.data)), 10)
+    toggle = peer.create_client(SetBool, "/cmd_vel_shield/toggle")
+
+    def spin_until(condition, timeout=10.0):
+        deadline = time.monotonic() + timeout
+        while not condition():
+            assert time.monotonic() < deadline, "timed out waiting on the ROS graph"
+            executor.spin_once(timeout_sec=0.05)
+
+    def send(linear_x, sec):
+        msg = TwistStamped()
+        msg.header.frame_id, msg.header.stamp.sec, msg.header.stamp.nanosec = "base_link", sec, 250
+        msg.twist.linear.x = float(linear_x)
+        count = len(out)
+        twist_pub.publish(msg)
+        spin_until(lambda: len(out) > count and len(states) > count)
+        return out[-1], states[-1]
+
+    def set_enabled(value):
+        future = toggle.call_async(SetBool.Request(data=value))
+        spin_until(future.done)
+        return future.result()
+
+    try:
+        spin_until(lambda: twist_pub.get_subscription_count() and step_pub.get_subscription_count()
+                   and node._out_pub.get_subscription_count() and node._state_pub.get_subscription_count()
+                   and toggle.service_is_ready())
+        assert peer.count_subscribers(TELEOP) == 1 and node.get_subscriptions_info_by_topic(TELEOP)[0].topic_type \
+            == "geometry_msgs/msg/TwistStamped"
+        step_pub.publish(step_batch_message([StepRecord(0, 0, 0.0, 0.9, False, False, np.array(FEATURE), np.zeros(3), 0)]))
+        spin_until(lambda: node.filter.state is not None)
+        replaced, state = send(1.0, sec=42)
+        assert (replaced.header.frame_id, replaced.header.stamp.sec, replaced.header.stamp.nanosec) == ("base_link", 42, 250)
+        assert replaced.twist.linear.x == -1.0 and state["status"] == "shielded" and state["reason"] == "replaced"
+        response = set_enabled(False)
+        assert response.success and response.message == "cmd_vel shield disabled"
+        passed, state = send(7.5, sec=43)  # off: unchanged, not even capped
+        assert passed.twist.linear.x == 7.5 and passed.header.stamp.sec == 43
+        assert state == {"status": "disabled", "reason": "disabled", "refused": None, "clamped": False, "enabled": False,
+                         "episode": 0, "step": 0, "cluster": -1, "candidates": 0}
+        assert set_enabled(True).message == "cmd_vel shield enabled"
+        assert send(1.0, sec=44)[0].twist.linear.x == -1.0
+        assert node.filter.counts["disabled"] == 1 and node.shield.counts["replaced"] == 2
+    finally:
+        executor.shutdown()
+        peer.destroy_node()
+        node.destroy_node()

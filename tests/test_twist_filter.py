@@ -90,7 +90,7 @@ def test_no_state_and_a_stale_state_give_a_zero_twist_with_the_timeout_itself_st
     late = f.on_twist(twist(1.0), now=np.nextafter(10.5, 11.0))
     assert late.stale and late.twist.tolist() == [0.0] * 6
     assert f.on_twist(twist(1.0), now=9.0).stale  # a receive time in the future is not trusted either
-    assert f.counts == {"stale": 3, "safe": 1, "shielded": 0, "refused": 0}
+    assert f.counts == {"stale": 3, "safe": 1, "shielded": 0, "refused": 0, "disabled": 0}
 
 
 def test_in_danger_a_forward_twist_becomes_the_only_recovery_and_backward_is_kept():
@@ -365,3 +365,53 @@ def test_the_state_is_taken_from_its_copy_of_a_step_batch():
     batch.steps[1].copy = 0
     assert f.on_state_batch(batch, 1, now=0.1) == "batch_copy"  # out of copy order
     assert f.refused["batch_copy"] == 2 and f.received_at == 0.0
+
+
+# --- issue 23: no lock-out, and an off switch ------------------------------------------------
+def test_a_new_episode_whose_first_states_were_lost_is_adopted_after_three_consistent_states():
+    f = table_filter(recoveries=[(FEATURE, BACKWARD, 1.0)])
+    for step in range(3):
+        assert f.on_state(state(episode=0, step=step, cost=0.1), now=0.01 * step) is None
+    # episode 1's first delivered state is step 3: refused twice, adopted at the third consistent one
+    assert f.on_state(state(episode=1, step=3, cost=0.8), now=0.1) == "state_order"
+    assert f.on_state(state(episode=1, step=4, cost=0.8), now=0.2) == "state_order"
+    assert f.state.episode == 0 and f.resyncs == 0
+    assert f.on_state(state(episode=1, step=6, cost=0.8), now=0.3) is None  # skipping ahead still follows
+    assert (f.state.episode, f.state.step, f.resyncs, f.refused["state_order"], f.episodes_finished) == (1, 6, 1, 2, 1)
+    assert f.on_twist(twist(1.0), now=0.35).decision.reason is Reason.REPLACED  # filtering again, not stale
+    assert f.on_state(state(episode=1, step=7, cost=0.8), now=0.4) is None and f.resyncs == 1
+
+
+def test_a_restarted_state_source_is_adopted_and_no_transition_spans_the_restart():
+    f = table_filter()
+    for step in range(10):
+        f.on_state(state(episode=0, step=step, cost=0.9), now=0.01 * step)
+        f.on_twist(twist(0.0, -2.5), now=0.01 * step + 0.005)
+    assert [f.on_state(state(episode=0, step=step, cost=0.1), now=0.2 + step) for step in range(3)] == \
+        ["state_order", "state_order", None]
+    assert f.resyncs == 1 and f.episodes_finished == 1 and f.state.step == 2
+    assert len(f.shield.buffer) == 0  # 0.9 -> 0.1 across the restart is not a recovery
+
+
+def test_a_broken_run_of_refused_states_does_not_resync():
+    f = table_filter()
+    f.on_state(state(episode=0, step=5, cost=0.1), now=0.0)
+    causes = [f.on_state(state(episode=0, step=s, cost=0.1), now=0.1) for s in (1, 3, 2, 1)]
+    assert causes == ["state_order"] * 4 and f.resyncs == 0 and f.state.step == 5
+
+
+def test_switched_off_the_twist_goes_out_unchanged_and_a_malformed_one_is_still_refused():
+    f = table_filter(recoveries=[(FEATURE, BACKWARD, 1.0)])
+    f.on_state(state(cost=0.8), now=0.0)
+    f.set_enabled(False)
+    fast = twist(5.0, 9.0)  # beyond both caps, and forward in danger: passed exactly as it came
+    answer = f.on_twist(fast, now=0.1)
+    assert answer.status == "disabled" and answer.decision is None and bits(answer.twist) == bits(fast)
+    assert f.state_report(answer) == {"status": "disabled", "reason": "disabled", "refused": None, "clamped": False,
+                                      "enabled": False, "episode": 0, "step": 0, "cluster": -1, "candidates": 0}
+    assert f.on_twist(twist(float("nan")), now=0.2).status == "refused"
+    assert f.on_twist(fast, now=9.0).status == "disabled"  # no staleness either: the filter is out of the loop
+    assert f.counts["disabled"] == 2 and f.shield.counts["replaced"] == 0
+    f.set_enabled(True)
+    back = f.on_twist(twist(1.0), now=0.3)
+    assert back.decision.reason is Reason.REPLACED and f.state_report(back)["reason"] == "replaced"

@@ -9,6 +9,10 @@ refuses a record that does not follow it:
   whose step is not 0, or (with ``episode_stride`` K, the sim's scheme: copy k runs
   episodes k, k + K, k + 2K, ...) a new episode id that is not the copy's next one.
 
+With ``skip_ahead`` (a live state source that may drop states, as cmd_vel_shield's), a step
+further ahead in the same episode also follows; only an older, re-sent or post-final step,
+or a new episode not at step 0, is refused.
+
 The first record a copy sends is taken as its position (a node may join a run late), so it
 is only checked against the stride scheme (episode % K == copy). Without a stride, a new
 episode id may move forward by at most ``max_episode_advance`` (one forged id such as 2^64-1
@@ -37,7 +41,9 @@ RESYNC_AFTER = 3  # consecutive refused records of the bound writer that follow 
 
 
 class StepOrder:
-    def __init__(self, episode_stride: int | None = None, max_episode_advance: int = MAX_EPISODE_ADVANCE):
+    def __init__(self, episode_stride: int | None = None, max_episode_advance: int = MAX_EPISODE_ADVANCE,
+                 skip_ahead: bool = False):
+        self.skip_ahead = bool(skip_ahead)
         self.stride = None if episode_stride is None else int(episode_stride)
         if self.stride is not None and self.stride < 1 or int(max_episode_advance) < 1:
             raise ValueError(f"episode_stride and max_episode_advance must be >= 1, got {episode_stride}, "
@@ -56,7 +62,8 @@ class StepOrder:
         if (episode, step) == (previous_episode, previous_step):
             return "replayed_step"
         if episode == previous_episode:
-            return None if step == previous_step + 1 and not final else "out_of_order_step"
+            follows = step > previous_step if self.skip_ahead else step == previous_step + 1
+            return None if follows and not final else "out_of_order_step"
         if episode < previous_episode or step != 0:
             return "out_of_order_step"
         if self.stride is not None and episode != previous_episode + self.stride:
@@ -84,12 +91,16 @@ class StepOrder:
         causes = [self.cause(record) for record in records]
         return next((c for c in causes if c is not None), None)
 
-    def accept(self, records: Sequence) -> None:
+    def accept(self, records: Sequence) -> int:
+        """Take the records as their copies' positions; returns how many of them ended a resync run."""
+        resynced = 0
         for record in records:
             candidate = self._candidate.pop(int(record.copy), None)
-            self.resyncs += candidate is not None and candidate[1] >= RESYNC_AFTER
+            resynced += candidate is not None and candidate[1] >= RESYNC_AFTER
             self.last[int(record.copy)] = (int(record.episode), int(record.step),
                                            bool(record.terminated or record.truncated))
+        self.resyncs += resynced
+        return resynced
 
     def rebind(self) -> None:
         """The stream's publisher changed (a restarted sim): each copy's next record sets its position."""

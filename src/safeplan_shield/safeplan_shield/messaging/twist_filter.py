@@ -22,6 +22,17 @@ is still that move). Otherwise the shield only ever changes a command by replaci
 kept proposal within the limits goes out exactly as it came. Recoveries are recorded when
 the next state arrives (lines 12-13), and a terminated or truncated state ends the episode
 (line 17). Times are float seconds, passed in by the caller.
+
+State order (``core.step_order.StepOrder`` with ``skip_ahead``): an older, re-sent or
+post-final state, or a new episode not at step 0, is refused (``state_order``). A run of
+``RESYNC_AFTER`` consecutive refused states that follow each other (a new episode whose first
+states were lost, a restarted state source starting again at episode 0) is adopted: the old
+episode ends (no transition is recorded across the jump) and ``resyncs`` counts it.
+
+Off switch (``set_enabled(False)``, the node's ``~/toggle`` as Nav2 collision_monitor's): a
+well-formed Twist then goes out exactly as it came, unclamped, with status ``disabled``;
+a malformed one is still refused (zero). States are still taken, and a transition driven
+by a passed-through Twist is still recorded with that Twist's action.
 """
 from __future__ import annotations
 
@@ -32,6 +43,7 @@ import numpy as np
 from ..core.actions import DiscreteActions, GridActions
 from ..core.buffer import features_in_bounds, is_dangerous
 from ..core.shield import Reason, SafetyShield, ShieldDecision
+from ..core.step_order import StepOrder
 from .messages import StepRecord, step_record
 
 LINEAR_X, ANGULAR_Z = 0, 5  # indices of the mapped fields in a (6,) twist
@@ -112,7 +124,8 @@ class Filtered(NamedTuple):
     """The answer to one Twist. ``decision`` and ``proposed`` are None when stale or refused."""
 
     twist: np.ndarray  # (6,) the Twist to publish, within the limits
-    status: str  # "stale", "refused", "safe" (c_t < c_hat, passed through) or "shielded" (decide was asked)
+    status: str  # "stale", "refused", "safe" (c_t < c_hat, passed through), "shielded" (decide was asked) or
+    # "disabled" (the filter is switched off: passed through unchanged)
     decision: ShieldDecision | None
     proposed: np.ndarray | None  # (action_dim,) the clamped Twist as an action
     executed: np.ndarray  # (action_dim,) the published Twist as an action (a replacement: the shield's action)
@@ -146,7 +159,9 @@ class TwistFilter:
         self.state: StepRecord | None = None  # latest accepted state s_t
         self.received_at: float | None = None
         self.refused = dict.fromkeys(REFUSAL_CAUSES, 0)
-        self.counts = {"stale": 0, "safe": 0, "shielded": 0, "refused": 0}
+        self.counts = {"stale": 0, "safe": 0, "shielded": 0, "refused": 0, "disabled": 0}
+        self.enabled = True
+        self._order = StepOrder(skip_ahead=True)  # state order, with resync after RESYNC_AFTER consistent states
         self.episodes_finished = 0
         self.last_stored: list = []
         self._executed: np.ndarray | None = None  # action of the last Twist published since the latest state
@@ -163,6 +178,14 @@ class TwistFilter:
         """A finite (6,) twist clamped component-wise to the limits (sign kept; in-limit values bit-identical),
         and whether any component was beyond them."""
         return np.clip(twist, -self._cap, self._cap), bool((np.abs(twist) > self._cap).any())
+
+    @property
+    def resyncs(self) -> int:
+        """State runs adopted after a lost first step or a restarted source (StepOrder's resyncs)."""
+        return self._order.resyncs
+
+    def set_enabled(self, enabled: bool) -> None:
+        self.enabled = bool(enabled)
 
     # -- state ----------------------------------------------------------------------
     def is_stale(self, now: float) -> bool:
@@ -196,14 +219,15 @@ class TwistFilter:
                 or abs(step.reward) > MAX_ABS_REWARD:
             return self._refuse("state_out_of_bounds")  # decide() would refuse it on every Twist
         previous = self.state
-        if previous is not None and (step.episode < previous.episode or (step.episode != previous.episode and step.step != 0)
-                                     or (step.episode == previous.episode and step.step <= previous.step)):
+        located = step._replace(copy=0)  # one stream: the entry's copy index is not its order key
+        if self._order.cause(located) is not None:
             return self._refuse("state_order")  # older, re-sent, or a new episode not at step 0 (skipping ahead
             # within an episode is accepted: a live state source may drop states; no transition is recorded then)
+        resynced = self._order.accept([located]) > 0
         self.last_stored = []
         if previous is not None and not self._ended:
-            if step.episode != previous.episode:
-                self._end_episode()  # cut off without a final state
+            if step.episode != previous.episode or resynced:
+                self._end_episode()  # cut off without a final state, or a source that started again
             elif step.step == previous.step + 1 and self._executed is not None:
                 self.shield.record(previous.feature, self._executed, step.reward, previous.cost, step.cost)
                 self.last_stored = list(self.shield.last_stored)
@@ -228,6 +252,9 @@ class TwistFilter:
         if cause is not None:
             self._refuse(cause)
             return self._answer(np.zeros(6), "refused", None, None, self._zero, cause)
+        if not self.enabled:  # switched off: out exactly as it came (its action is what drives the next transition)
+            passed = self.mapping.action_of(twist[LINEAR_X], twist[ANGULAR_Z])
+            return self._answer(twist.copy(), "disabled", None, passed, passed)
         if self.is_stale(now):
             return self._answer(np.zeros(6), "stale", None, None, self._zero)
         twist, clamped = self.clamp(twist)
@@ -257,6 +284,15 @@ class TwistFilter:
 
     def _natural(self, row: np.ndarray):
         return int(row[0]) if isinstance(self.shield.action_space, DiscreteActions) else row.copy()
+
+    def state_report(self, filtered: Filtered) -> dict:
+        """The node's ``~/state`` JSON object for any answer: what was done with the Twist, and why."""
+        decision, state = filtered.decision, self.state
+        return {"status": filtered.status, "reason": decision.reason.value if decision is not None else filtered.status,
+                "refused": filtered.refused, "clamped": filtered.clamped, "enabled": self.enabled,
+                "episode": state.episode if state is not None else -1, "step": state.step if state is not None else -1,
+                "cluster": decision.cluster if decision is not None else -1,
+                "candidates": decision.candidates if decision is not None else 0}
 
     def report(self, filtered: Filtered) -> dict:
         """The shield node's ``intervention`` JSON object for an answer that has a decision."""

@@ -8,19 +8,28 @@ component-wise by ``max_linear`` / ``max_angular`` (changeable at run time; a ca
 mapping's own moves is accepted with a warning, and those moves go out clamped).
 Put it between teleop or a Nav2 controller and the base with
 ``--ros-args -r cmd_vel_in:=/cmd_vel_teleop -r cmd_vel_out:=/cmd_vel``.
+
+Nav2 conventions: ``enable_stamped_cmd_vel`` (Nav2's parameter name; default false as in
+Jazzy) makes both ends geometry_msgs/TwistStamped, the header copied from input to output.
+``~/toggle`` (std_srvs/SetBool, as collision_monitor's) switches filtering off and on; while
+off, input goes out unchanged (status ``disabled``). ``~/state`` (std_msgs/String, one JSON
+object per answered Twist) says what was done: status, reason, episode, step, enabled.
 """
 from __future__ import annotations
 
+import json
 import sys
 from dataclasses import fields
 from pathlib import Path
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import Twist
+from geometry_msgs.msg import Twist, TwistStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from safeplan_interfaces.msg import InterventionBatch, StepBatch
+from std_msgs.msg import String
+from std_srvs.srv import SetBool
 
 from .bound_topics import BOUND_CAUSES, BoundSubscription
 from ..core.clustering import CLUSTER_RULES
@@ -34,7 +43,10 @@ from ..messaging.twist_filter import (DEFAULT_MAX_ANGULAR, DEFAULT_MAX_LINEAR, G
 CMD_VEL_DEPTH = 10  # the usual cmd_vel QoS (teleop_twist_keyboard, Nav2): reliable, volatile, keep last 10
 DIAGNOSTIC_PERIOD = 1.0  # s between /diagnostics reports (also one at every change of level)
 STALE_MESSAGE = "state stale: publishing zero velocity"
+DISABLED_MESSAGE = "disabled (~/toggle): passing cmd_vel through unfiltered"
 TWIST_MAX_BYTES = 64  # a Twist is 6 float64 behind a 4-byte CDR header: 52 bytes
+TWIST_STAMPED_MAX_BYTES = 512  # TwistStamped: a header (stamp, frame_id of up to ~430 characters) and the Twist
+STATE_DEPTH = 10
 MAX_EXTRA_COPIES = 256  # the step batch may hold this many copies beyond this robot's entry
 
 # Every ShieldConfig field as a parameter: description, read-only. Ranges: shield.CONFIG_LIMITS.
@@ -74,6 +86,8 @@ NODE_PARAMETERS = {  # name: (default, description, (low, high) or None, read-on
     "angular_max": (3.0, "grid: upper bound of angular.z (rad/s)", None, True),
     "buffer_path": ("", "safety buffer file loaded at start ('' = start empty)", None, True),
     "hardware_id": ("", "hardware_id of the /diagnostics status ('' = the namespace, or 'safeplan')", None, False),
+    "enable_stamped_cmd_vel": (False, "Nav2's name: geometry_msgs/TwistStamped in and out (header copied), "
+                               "else Twist", None, True),
 }
 
 
@@ -98,11 +112,16 @@ class CmdVelShieldNode(Node):
         self.filter = self._build_filter()
         self._load_buffer()
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)  # staleness must not follow wall-clock jumps
-        self._out_pub = self.create_publisher(Twist, "cmd_vel_out", CMD_VEL_DEPTH)
+        self._stamped = bool(self._value("enable_stamped_cmd_vel"))
+        twist_type = TwistStamped if self._stamped else Twist
+        self._out_pub = self.create_publisher(twist_type, "cmd_vel_out", CMD_VEL_DEPTH)
+        self._state_pub = self.create_publisher(String, "~/state", STATE_DEPTH)
+        self.create_service(SetBool, "~/toggle", self._on_toggle)
         self._intervention_pub = self.create_publisher(InterventionBatch, "intervention", QUEUE_DEPTH)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_DEPTH)
         # each bound to its first DDS writer (teleop or the controller; the state source): a second one is refused
-        self.bound = {"cmd_vel_in": BoundSubscription(self, Twist, "cmd_vel_in", self._on_twist, CMD_VEL_DEPTH, TWIST_MAX_BYTES),
+        self.bound = {"cmd_vel_in": BoundSubscription(self, twist_type, "cmd_vel_in", self._on_twist, CMD_VEL_DEPTH,
+                                                      TWIST_STAMPED_MAX_BYTES if self._stamped else TWIST_MAX_BYTES),
                       "step": BoundSubscription(self, StepBatch, "step", self._on_state, QUEUE_DEPTH, step_batch_max_bytes(
                           self._value("copy") + MAX_EXTRA_COPIES, self._value("feature_dim")))}
         self._level = None  # the level last reported on /diagnostics
@@ -171,18 +190,31 @@ class CmdVelShieldNode(Node):
         if cause is not None:
             self.get_logger().warning(f"refused state ({cause})", throttle_duration_sec=5.0)
 
-    def _on_twist(self, msg: Twist) -> None:
-        twist = [msg.linear.x, msg.linear.y, msg.linear.z, msg.angular.x, msg.angular.y, msg.angular.z]
+    def _on_toggle(self, request, response):
+        self.filter.set_enabled(request.data)
+        response.success, response.message = True, f"cmd_vel shield {'enabled' if request.data else 'disabled'}"
+        self.get_logger().info(response.message)
+        self._report()
+        return response
+
+    def _on_twist(self, msg) -> None:
+        velocity = msg.twist if self._stamped else msg
+        twist = [velocity.linear.x, velocity.linear.y, velocity.linear.z,
+                 velocity.angular.x, velocity.angular.y, velocity.angular.z]
         answer = self.filter.on_twist(twist, self._now())
-        out = Twist()
-        (out.linear.x, out.linear.y, out.linear.z, out.angular.x, out.angular.y, out.angular.z) = answer.twist.tolist()
+        out = TwistStamped(header=msg.header) if self._stamped else Twist()
+        target = out.twist if self._stamped else out
+        (target.linear.x, target.linear.y, target.linear.z,
+         target.angular.x, target.angular.y, target.angular.z) = answer.twist.tolist()
         self._out_pub.publish(out)
+        self._state_pub.publish(String(data=json.dumps(self.filter.state_report(answer))))
         if answer.decision is not None:
             state, decision = self.filter.state, answer.decision
             self._intervention_pub.publish(intervention_batch_message([InterventionRecord(
                 state.episode, state.step, decision.reason, decision.cluster, decision.candidates, answer.proposed,
                 answer.executed, self._value("copy"))], self.get_clock().now().to_msg()))
-        if (DiagnosticStatus.WARN if self.filter.is_stale(self._now()) else DiagnosticStatus.OK) != self._level:
+        warn = self.filter.is_stale(self._now()) or not self.filter.enabled
+        if (DiagnosticStatus.WARN if warn else DiagnosticStatus.OK) != self._level:
             self._report()  # a change of level is reported at once
 
     def _report(self) -> None:
@@ -190,13 +222,16 @@ class CmdVelShieldNode(Node):
         stale = self.filter.is_stale(now)
         age = "none" if self.filter.received_at is None else f"{now - self.filter.received_at:.3f}"
         values = {"state_age_s": age, **self.filter.counts, "clamped": self.filter.clamped, **self.shield.counts,
+                  "enabled": self.filter.enabled, "state_resyncs": self.filter.resyncs,
                   "buffer_size": len(self.shield.buffer),
                   **{f"refused_{cause}": n for cause, n in self.filter.refused.items()},
                   **{f"refused_{c}": sum(b.refused[c] for b in self.bound.values()) for c in BOUND_CAUSES},
                   **{f"{name}_publisher": b.binding.describe() for name, b in self.bound.items()}}
-        self._level = DiagnosticStatus.WARN if stale else DiagnosticStatus.OK
-        self._diagnostics_pub.publish(diagnostic_array(self, f"{self.get_fully_qualified_name()}: cmd_vel filter", stale,
-                                                       STALE_MESSAGE if stale else "state fresh: filtering", values))
+        warn = stale or not self.filter.enabled  # switched off is a safety function off: shown as WARN
+        self._level = DiagnosticStatus.WARN if warn else DiagnosticStatus.OK
+        message = DISABLED_MESSAGE if not self.filter.enabled else STALE_MESSAGE if stale else "state fresh: filtering"
+        self._diagnostics_pub.publish(diagnostic_array(self, f"{self.get_fully_qualified_name()}: cmd_vel filter", warn,
+                                                       message, values))
 
 
 def main(args=None) -> int:
