@@ -3,7 +3,7 @@
 # message package safeplan_interfaces into it, and
 # keep DDS on this machine. Reinstalls only when requirements or setup files change.
 set -euo pipefail
-REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+REPO="$(cd -P "$(dirname "${BASH_SOURCE[0]}")" && cd .. && pwd)"  # physical: a symlinked scripts/ finds its repo
 VENV="$REPO/.venv"
 PYTHON_BIN="${PYTHON:-python3.11}"
 command -v "$PYTHON_BIN" >/dev/null 2>&1 || PYTHON_BIN=python3
@@ -28,6 +28,8 @@ if [ "$(cat "$STAMP" 2>/dev/null)" != "$WANT" ]; then
 fi
 source "$REPO/scripts/build_interfaces.sh"
 export PATH="$VENV/bin:$PATH"
+# colcon's ament builds find rosidl and the message package in the venv (the ROS wheels' prefix)
+case ":${AMENT_PREFIX_PATH:-}:" in *":$VENV:"*) ;; *) export AMENT_PREFIX_PATH="$VENV${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}" ;; esac
 # DDS stays on loopback. Multi-host use is an explicit opt-in: set SAFEPLAN_DDS_RANGE=SUBNET.
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${SAFEPLAN_DDS_RANGE:-LOCALHOST}"
 # A domain per run, so parallel runs on one machine never talk to each other.

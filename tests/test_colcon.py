@@ -15,15 +15,28 @@ COLCON = shutil.which("colcon") or str(Path(sys.executable).with_name("colcon"))
 PACKAGES = ("safeplan_shield", "safeplan_sim", "safeplan_learner")
 
 
+def readme_build_commands() -> list[str]:
+    """The README's colcon block, up to and including its ``colcon build`` line."""
+    text = (REPO / "README.md").read_text()
+    block = text[text.index("```bash\nsource scripts/setup_env.sh"):].split("```")[1].splitlines()[1:]
+    lines = [line.split("  #")[0].strip() for line in block]
+    return lines[: next(i for i, line in enumerate(lines) if line.startswith("colcon build")) + 1]
+
+
 @pytest.fixture(scope="module")
 def workspace(tmp_path_factory):
+    """The README's commands, exactly as written, in a workspace whose src/ and scripts/ are the
+    repository's (symlinked, so build/, install/ and log/ land here) and with no AMENT_PREFIX_PATH set."""
     root = tmp_path_factory.mktemp("colcon_ws")
-    result = subprocess.run(
-        [COLCON, "--log-base", str(root / "log"), "build", "--base-paths", str(REPO / "src"),
-         "--build-base", str(root / "build"), "--install-base", str(root / "install")],
-        cwd=root, capture_output=True, text=True, timeout=600,
-        env={**os.environ, "AMENT_PREFIX_PATH": sys.prefix})  # the ROS wheels' prefix, as setup_env.sh builds with
+    for name in ("src", "scripts"):
+        (root / name).symlink_to(REPO / name)
+    commands = readme_build_commands()
+    assert commands == ["source scripts/setup_env.sh", "colcon build --base-paths src"], commands
+    env = {k: v for k, v in os.environ.items() if k != "AMENT_PREFIX_PATH"}
+    result = subprocess.run(["bash", "-c", " && ".join(commands)], cwd=root, capture_output=True, text=True,
+                            timeout=600, env=env)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert not (REPO / "src" / "build").exists()
     return root / "install"
 
 
