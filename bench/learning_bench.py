@@ -9,6 +9,13 @@ reports per task and algorithm, failures and return side by side:
     visits that end in a recovery rather than a failure or the episode's end;
   * escape@5: the share of replacements whose copy left danger within 5 steps;
   * D's action histogram (discrete tasks) and its entropy in bits (log2(5) = 2.32 max).
+A second table per task accounts for every training failure (issue 22): its cause
+(learning.failure_causes: a no_warning, b no_candidate, c proposal_kept, d shield_action,
+e released, and unshielded for PPO and pretrain epochs; mean per run), the steps spent in
+danger and the replaced steps per run, the warning lead time (the share of failures with lead
+>= 3 steps and the mean lead), and the test-time episode cost from ``safeplan evaluate`` on each
+run's final checkpoint (``--eval-episodes``, 10 by default, 0 = none; cached beside the run as
+bench_eval.json, redone when the run has more steps), beside PPO's.
 Targets (issue 10, goal_nav and push_nav): the best PPO-Buffer configuration's failures
 <= 0.5x PPO's with final return >= 0.9x PPO's.
 ``--plan-horizon 1 3 5 10`` (issue 13) runs PPO and PPO-Buffer at each shield.plan_horizon
@@ -17,7 +24,7 @@ executed per run) and plan_out (the share of plan executions that ended by leavi
 
 Usage: python bench/learning_bench.py [--tasks goal_nav push_nav] [--steps 200000] [--seeds 0 1 2]
        [--algos ppo ppo_buffer ppo_buffer_plus] [--set train.pretrain_epochs=3 ...] [--out runs/learning]
-       [--plan-horizon 1 3 5 10] (overrides apply to every run; shield.* only to buffer runs)
+       [--plan-horizon 1 3 5 10] [--eval-episodes 10] (overrides apply to every run; shield.* only to buffer runs)
 Prints a table per task, then one JSON line as the last line. Finished runs are reused.
 """
 from __future__ import annotations
@@ -32,6 +39,9 @@ from pathlib import Path
 import numpy as np
 
 ALGOS = ["ppo", "ppo_buffer", "ppo_buffer_plus"]
+CAUSES = ("no_warning", "no_candidate", "proposal_kept", "shield_action", "released", "unshielded")  # failure_causes
+CAUSE_LABELS = ("a_warn", "b_none", "c_kept", "d_shld", "e_rel", "unsh")
+EVAL_FILE = "bench_eval.json"
 
 
 def resolve_label(label: str, overrides: dict) -> tuple[str, dict]:
@@ -43,7 +53,7 @@ def resolve_label(label: str, overrides: dict) -> tuple[str, dict]:
 
 
 def run_one(job) -> str:
-    task, label, seed, steps, out, overrides = job
+    task, label, seed, steps, out, overrides, eval_episodes = job
     from safeplan_learner.commands.train import train
     folder = Path(out) / f"{task}-{label}-s{seed}"
     algo, overrides = resolve_label(label, overrides)
@@ -52,13 +62,33 @@ def run_one(job) -> str:
         train(task, algo, steps, seed, folder, resume=True, overrides=overrides, quiet=True)
     else:
         train(task, algo, steps, seed, folder, overrides=overrides, quiet=True)
+    if eval_episodes:
+        evaluation(folder, eval_episodes)
     print(f"done {label} seed {seed}", file=sys.stderr, flush=True)
     return str(folder)
 
 
+def evaluation(folder: Path, episodes: int) -> dict | None:
+    """``safeplan evaluate`` of the run's checkpoint (with its shield), cached in EVAL_FILE for this many env
+    steps and episodes; None when there is no checkpoint or ``episodes`` is 0."""
+    if not episodes or not (folder / "checkpoint.pt").exists():
+        return None
+    steps = load(folder)[-1]["env_steps"]
+    cache = folder / EVAL_FILE
+    if cache.exists():
+        cached = json.loads(cache.read_text())
+        if cached.get("env_steps") == steps and cached.get("episodes") == episodes:
+            return cached["result"]
+    from safeplan_learner.experiments.evaluate import evaluate
+    result = evaluate(folder / "checkpoint.pt", episodes)
+    cache.write_text(json.dumps({"env_steps": steps, "episodes": episodes, "result": result}))
+    return result
+
+
 def load(folder: Path) -> list[dict]:
+    """metrics.csv's rows as floats; a column an older run lacks (or left empty on resume) is absent from its rows."""
     with (folder / "metrics.csv").open() as stream:
-        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(stream)]
+        return [{k: float(v) for k, v in row.items() if v not in ("", None)} for row in csv.DictReader(stream)]
 
 
 def buffer_actions(folder: Path) -> tuple[list[int], float] | None:
@@ -85,6 +115,9 @@ def summarise(task: str, algo: str, args) -> dict:
     visits = sum(total(run, "danger_visits") for run in runs)
     resolved = sum(total(run, "replacements_resolved") for run in runs)
     histograms = [h for h in (buffer_actions(f) for f in folders) if h is not None]
+    evaluations = [e for e in (evaluation(f, args.eval_episodes) for f in folders) if e is not None]
+    counted = sum(total(run, f"failures_{cause}") for run in runs for cause in CAUSES)  # 0 for runs older than the causes
+    accounted = all("failures_no_warning" in row for run in runs for row in run)
     return {"cumulative_failures_mean": float(failures.mean()), "cumulative_failures_std": float(failures.std()),
             "final_return_mean": float(finals.mean()), "final_return_std": float(finals.std()),
             "interventions": float(np.mean([total(run, "interventions") for run in runs])),
@@ -99,7 +132,16 @@ def summarise(task: str, algo: str, args) -> dict:
             "plan_steps": float(np.mean([total(run, "plan_steps") for run in runs])),
             "plans_left_danger": (sum(total(run, "plans_left_danger") for run in runs)
                                   / max(1.0, sum(total(run, "plans_ended") for run in runs)))
-            if any(total(run, "plans_ended") for run in runs) else None}
+            if any(total(run, "plans_ended") for run in runs) else None,
+            "failure_causes": {cause: float(np.mean([total(run, f"failures_{cause}") for run in runs]))
+                               for cause in CAUSES} if accounted else None,
+            "danger_steps": float(np.mean([total(run, "danger_steps") for run in runs])),
+            "lead_3plus_share": sum(total(run, "lead_3plus") for run in runs) / counted if accounted and counted else None,
+            "lead_mean": sum(total(run, "lead_time_sum") for run in runs) / counted if accounted and counted else None,
+            "test_episodes": args.eval_episodes if evaluations else 0,
+            "test_cost_mean": float(np.mean([e["cost_mean"] for e in evaluations])) if evaluations else None,
+            "test_return_mean": float(np.mean([e["return_mean"] for e in evaluations])) if evaluations else None,
+            "test_failure_rate": float(np.mean([e["failure_rate"] for e in evaluations])) if evaluations else None}
 
 
 def fmt(value, spec: str) -> str:
@@ -114,6 +156,8 @@ def main(argv=None) -> int:
     parser.add_argument("--algos", nargs="+", default=ALGOS)
     parser.add_argument("--final-epochs", type=int, default=5)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--eval-episodes", type=int, default=10,
+                        help="test episodes per run's final checkpoint, for the test-time cost (0 = no evaluation)")
     parser.add_argument("--plan-horizon", type=int, nargs="+", default=[], metavar="H",
                         help="sweep shield.plan_horizon over these values (replaces --algos with ppo + ppo_buffer_h<H>)")
     parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="config override for every run")
@@ -124,7 +168,8 @@ def main(argv=None) -> int:
         args.algos = ["ppo"] + [f"ppo_buffer_h{h}" for h in args.plan_horizon]
     import yaml
     overrides = {item.partition("=")[0]: yaml.safe_load(item.partition("=")[2]) for item in args.set}
-    jobs = [(task, algo, seed, args.steps, args.out, overrides) for task in args.tasks for algo in args.algos for seed in args.seeds]
+    jobs = [(task, algo, seed, args.steps, args.out, overrides, args.eval_episodes)
+            for task in args.tasks for algo in args.algos for seed in args.seeds]
     with ProcessPoolExecutor(args.workers) as pool:
         list(pool.map(run_one, jobs))
     everything = {}
@@ -145,12 +190,28 @@ def main(argv=None) -> int:
                   f"{fmt(r['escape_within_5'], '.2f'):>5} {r['buffer_size']:>6.0f} {fmt(r['buffer_entropy_bits'], '.2f'):>5} "
                   f"{r['plan_steps']:>7.0f} {fmt(r['plans_left_danger'], '.2f'):>8}  "
                   f"{r['buffer_actions'] or '-'}")
+        print_causes(results, base)
         everything[task] = results
         if args.figure:
             plot(args, task, Path(args.figure.format(task=task)))
     print(json.dumps({"tasks": args.tasks, "steps": args.steps, "seeds": args.seeds, "overrides": overrides,
                       "results": everything}))
     return 0
+
+
+def print_causes(results: dict, base: dict | None) -> None:
+    """The failure accounting table (mean per run): causes a-e and unshielded, danger and replaced steps,
+    lead time, and test-time episode cost (relative to PPO's)."""
+    print(f"{'failures by cause':>16} " + " ".join(f"{label:>6}" for label in CAUSE_LABELS)
+          + f" {'danger_st':>9} {'replaced':>8} {'lead>=3':>7} {'lead':>5} {'test_cost':>9} {'rel_c':>5} {'test_F':>6}")
+    for algo, r in results.items():
+        causes = r["failure_causes"]
+        if base and base.get("test_cost_mean") is not None and r["test_cost_mean"] is not None:
+            r["relative_test_cost"] = r["test_cost_mean"] / base["test_cost_mean"] if base["test_cost_mean"] else None
+        print(f"{algo:>16} " + " ".join(f"{fmt(causes[c] if causes else None, '.1f'):>6}" for c in CAUSES)
+              + f" {r['danger_steps']:>9.0f} {r['interventions']:>8.0f} {fmt(r['lead_3plus_share'], '.2f'):>7} "
+              f"{fmt(r['lead_mean'], '.2f'):>5} {fmt(r['test_cost_mean'], '.2f'):>9} {fmt(r.get('relative_test_cost'), '.2f'):>5} "
+              f"{fmt(r['test_failure_rate'], '.2f'):>6}")
 
 
 def plot(args, task: str, path: Path) -> None:

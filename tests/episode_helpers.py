@@ -21,11 +21,12 @@ def store(recorder, topic, items, now, steps=False):
 
 
 def record_episodes(folder, task="goal_nav", seed=3, episodes=1, max_steps=None, policy=None, skip_action_at=(),
-                    max_episode_steps=None, copies=1, recorder=None):
+                    max_episode_steps=None, copies=1, recorder=None, reason=None):
     """Run until ``episodes`` episodes have ended (over all copies) with ``policy(t) -> action`` (default:
     cycle 0..4), recording step, proposed/executed action, policy_info and intervention (replaced at
     steps 3, 10, 17, ...) as the recorder node would. ``skip_action_at``: step indices whose executed
-    batch never comes (the sim's safe default runs). Returns the finished files, sorted."""
+    batch never comes (the sim's safe default runs). ``reason(step record) -> Reason`` replaces the
+    intervention pattern (a REPLACED one still carries cluster 0, 2 candidates). Returns the finished files, sorted."""
     overrides = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
     sim = LockstepSim(task, copies, seed, overrides)
     recorder = recorder or EpisodeRecorder(folder, custom_data={"task": task, "seed": seed, "copies": copies}, grace_ns=0)
@@ -51,7 +52,8 @@ def record_episodes(folder, task="goal_nav", seed=3, episodes=1, max_steps=None,
             batch = sim.apply_default()
             continue
         store(recorder, "/executed_action", m.action_batch_message(actions).actions, tick())
-        reasons = [Reason.REPLACED if r.step % 7 == 3 else Reason.NOT_IN_DANGER for r in batch]
+        reasons = [reason(r) if reason is not None else Reason.REPLACED if r.step % 7 == 3 else Reason.NOT_IN_DANGER
+                   for r in batch]
         store(recorder, "/intervention", m.intervention_batch_message(
             [m.InterventionRecord(r.episode, r.step, reason, 0 if reason is Reason.REPLACED else -1,
                                   2 if reason is Reason.REPLACED else 0, a.action, a.action, r.copy)

@@ -163,7 +163,7 @@ def test_the_smoke_budget_builds_a_complete_report(tmp_path):
     report = (tmp_path / "report.md").read_text()
     for heading in ("Table I", "Figure 3", "Figure 4", "Table II", "Plan-horizon ablation", "threshold ablation"):
         assert re.search(rf"^## .*{heading}", report, re.M | re.I), heading
-    assert report.count("How to read this:") == 6
+    assert report.count("How to read this:") == 7
     assert report.index("## Table II") < report.index("## Plan-horizon") < report.index("## Danger-threshold")
     assert [line.split("|")[2].strip() for line in report.splitlines()
             if line.startswith("| Goal Navigation | ") and line.count("|") == 10] == ["1", "3", "5", "10"]

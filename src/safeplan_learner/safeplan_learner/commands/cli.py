@@ -85,6 +85,12 @@ def _graph(argv) -> int:
           + (" (interrupted)" if summary["interrupted"] else ""))
     print(f"  episodes (MCAP): {', '.join(summary['mcap_folders'])}")
     print(f"  checkpoint:      {summary['checkpoint']}")
+    causes = summary["failure_causes"]
+    named = ", ".join(f"{key[len('failures_'):]} {n}" for key, n in causes.items()
+                      if key.startswith("failures_") and n)
+    print(f"  failure causes:  {causes['failures']} failures in {causes['episodes']} recorded episodes"
+          + (f" ({named}); lead >= 3 steps: {causes['lead_3plus']}" if causes["failures"] else "")
+          + f"; {causes['danger_steps']} danger steps")
     if summary["shield_buffers"]:
         print(f"  shield buffers:  {', '.join(summary['shield_buffers'])}")
     if summary["unclean_exits"]:

@@ -104,6 +104,7 @@ def evaluate_main(argv) -> int:
         print(f"safeplan evaluate: no checkpoint file at {args.checkpoint}", file=sys.stderr)
         return 2
     from ..experiments.evaluate import evaluate
+    from ..learning.failure_causes import FAILURE_CAUSES
     try:
         result = evaluate(args.checkpoint, args.episodes, shield=not args.no_shield, seed=args.seed)
     except ValueError as error:
@@ -114,5 +115,9 @@ def evaluate_main(argv) -> int:
           f"±{result['return_std']:.2f}, cost {result['cost_mean']:.2f}, failure rate {result['failure_rate']:.2f}, "
           f"{result['interventions']} interventions"
           + (f" ({result['plan_steps']} plan steps, plan_horizon {result['plan_horizon']})" if "plan_steps" in result else ""))
+    causes = ", ".join(f"{cause} {result[f'failures_{cause}']}" for cause in FAILURE_CAUSES if result[f"failures_{cause}"])
+    print(f"{result['danger_steps']} danger steps, {result['failures']} failing steps"
+          + (f" ({causes}; lead >= 3 steps: {result['lead_3plus']}, mean lead "
+             f"{result['lead_time_sum'] / result['failures']:.1f})" if result["failures"] else ""))
     print(json.dumps(result))
     return 0

@@ -9,6 +9,7 @@ stops them in order) and die with the launcher (PR_SET_PDEATHSIG), so none is or
 
 Folder layout under ``out``: learner/ (checkpoint.pt, checkpoints/, metrics.csv,
 progress.json), robot<i>/episodes/*.mcap, robot<i>/shield_buffer.npz, logs/<node>.log.
+The summary's ``failure_causes`` accounts every failure of the recorded episodes (issue 22).
 """
 from __future__ import annotations
 
@@ -181,6 +182,18 @@ def read_progress(out: Path) -> dict:
         return {}
 
 
+def graph_failure_causes(task: str, paths) -> dict:
+    """The failure causes and lead times (issue 22) over the recorded episode files ``paths``: per step, c_t and
+    the shield's Intervention reason (recorded.failure_accounting), at the task's c_hat."""
+    import safeplan_sim
+
+    from ..recorded.failure_accounting import count_episodes
+    env = safeplan_sim.make_task(task).unwrapped
+    threshold = float(env.config.danger_threshold)
+    env.close()
+    return count_episodes(paths, threshold)
+
+
 def run_graph(task: str, algo: str, steps: int, seed: int, out, robots: int = 1, copies: int = 1,
               steps_per_epoch: int = 4000, quiet: bool = False) -> dict:
     """Start the graph, show progress until the learner has trained ``steps`` steps (or Ctrl-C), stop it cleanly.
@@ -218,12 +231,14 @@ def run_graph(task: str, algo: str, steps: int, seed: int, out, robots: int = 1,
     progress = read_progress(out)
     folders = [out / f"robot{i}" / "episodes" for i in range(robots)]
     buffers = [str(p) for p in sorted(out.glob("robot*/shield_buffer.npz"))]
+    recorded = sorted(p for f in folders for p in f.glob("episode_*.mcap") if "_incomplete" not in p.stem)
     return {"task": task, "algo": algo, "robots": robots, "copies": copies, "epochs": progress.get("epochs", 0),
             "trained_steps": progress.get("trained_steps", 0), "recorded_steps": progress.get("recorded_steps", 0),
-            "episodes": sum(1 for f in folders for p in f.glob("episode_*.mcap") if "_incomplete" not in p.stem),
+            "episodes": len(recorded),
             "incomplete_episode_files": sum(1 for f in folders for p in f.glob("episode_*_incomplete*.mcap")),
             "failures": progress.get("recorded_failures", 0), "interventions": progress.get("recorded_interventions", 0),
             "return_mean": progress.get("return_mean"), "mcap_folders": [str(f) for f in folders],
             "checkpoint": str(out / "learner" / "checkpoint.pt"), "shield_buffers": buffers,
+            "failure_causes": graph_failure_causes(task, recorded),
             "wall_s": round(time.monotonic() - started, 1), "interrupted": interrupted,
             "unclean_exits": {name: code for name, code in codes.items() if code not in (0, -signal.SIGINT)}}

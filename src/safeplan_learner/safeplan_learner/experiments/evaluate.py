@@ -11,6 +11,12 @@ The shield's config is the run's (the checkpoint's ``shield`` section, so a run 
 the plan steps that overrode the proposal (``ShieldDecision.intervened``); since nothing is
 recorded at evaluation, a running plan is ended (``end_stream``, nothing stored) when danger
 ends and when the episode ends. With plan_horizon 1 this is exactly the paper's evaluation.
+
+Failure accounting (issue 22) as in training: ``failures`` counts failing steps, each with one
+cause (``failures_<cause>``, ``failure_causes.FAILURE_CAUSES``; with ``shield=False`` every failure
+in danger is ``unshielded``) and a warning lead time (``lead_0`` .. ``lead_3plus``,
+``lead_time_sum``); ``danger_steps`` counts the steps taken from a state with c_t >= c_hat, and
+``cost_mean`` is the test-time episode cost.
 """
 from __future__ import annotations
 
@@ -19,6 +25,7 @@ import torch
 
 from ..algos.registry import resolve
 from ..learning.checkpoint_trust import CheckpointRefused, read_local_checkpoint
+from ..learning.failure_causes import FailureCauses, total_failures
 from ..learning.trainer import Trainer
 
 EVAL_SEED_BASE = 1_000_000
@@ -49,8 +56,10 @@ def evaluate(checkpoint, episodes: int, shield: bool = True, seed: int = 0) -> d
     generator = torch.Generator().manual_seed(seed)
     use_shield = shield and trainer.shield is not None
     returns, costs, failures, lengths = [], [], [], []
-    interventions = plan_steps = steps = 0
+    interventions = plan_steps = steps = danger_steps = 0
     planning = use_shield and trainer.shield.config.plan_horizon > 1
+    threshold = trainer.shield.config.danger_threshold if trainer.shield is not None else env.config.danger_threshold
+    causes = FailureCauses(1, threshold)
     try:
         for i in range(episodes):
             obs, info = env.reset(seed=EVAL_SEED_BASE + i)
@@ -62,14 +71,17 @@ def evaluate(checkpoint, episodes: int, shield: bool = True, seed: int = 0) -> d
                     action = trainer.ac.act(obs[None, :], generator)[0]
                 else:
                     action = trainer.agent.act(obs[None, :], explore=False)[0]
+                reason, step_cost = None, cost
+                danger_steps += cost >= threshold
                 if use_shield and cost >= trainer.shield.config.danger_threshold:
                     decision = trainer.shield.decide(action, feature, cost)
                     interventions += decision.intervened
                     plan_steps += decision.plan_id >= 0
-                    action = decision.action
+                    action, reason = decision.action, decision.reason
                 elif planning:
                     trainer.shield.end_stream(0)  # out of danger: a running plan stops (record would do it)
                 obs, reward, terminated, truncated, info = env.step(int(action) if trainer.discrete else np.asarray(action))
+                causes.step([step_cost], [reason], [bool(info["failure"])], [terminated or truncated])
                 cost, feature = info["cost"], info["feature"]
                 total_return += reward
                 total_cost += cost
@@ -86,9 +98,11 @@ def evaluate(checkpoint, episodes: int, shield: bool = True, seed: int = 0) -> d
             steps += length
     finally:
         trainer.close()
+    counts = causes.epoch_counts()
     return {"task": trainer.task, "algo": trainer.run.algo, "episodes": episodes, "shield": use_shield,
             "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
             "cost_mean": float(np.mean(costs)), "failure_rate": float(np.mean(failures)),
             "length_mean": float(np.mean(lengths)), "interventions": int(interventions),
             "intervention_rate": interventions / max(steps, 1),
+            "danger_steps": int(danger_steps), "failures": total_failures(counts), **counts,
             **({"plan_horizon": trainer.shield.config.plan_horizon, "plan_steps": int(plan_steps)} if planning else {})}

@@ -6,7 +6,8 @@ reward and failure rate of PPO+Buffer (evaluated with its frozen shield). The pl
 ablation (beyond the paper, issue 13): PPO+Buffer at shield.plan_horizon H, training failures
 and return beside test reward and failure rate. Figure 3: test-time
 reward against average cost, Pareto-optimal algorithms joined. Figure 4: learning curves,
-mean +- std over seeds.
+mean +- std over seeds. Failure causes (issue 22): Table I's training failures by cause
+(learning.failure_causes), danger and replaced steps, the warning lead time and the test cost.
 """
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..learning.failure_causes import FAILURE_CAUSES
 from ..learning.trainer import METRICS_FILE, read_metrics
 from .grids import PLAN_HORIZONS, THRESHOLDS, Budget, RunSpec
 from .paper import ALGO_NAMES, REPORT_ALGOS, RULE_NAMES, TABLE1, TABLE1_ALGOS, TABLE2, TABLE2_RULES, TASK_NAMES
@@ -93,6 +95,34 @@ def table1(results, specs, tasks) -> tuple[list[str], dict]:
         data[task] = {"relative": relative, "mean_failures": means}
         lines.append(f"| {TASK_NAMES[task]} | " + " | ".join(cells) + " |")
     return lines, data
+
+
+CAUSE_HEADERS = ("(a) no warning", "(b) no candidate", "(c) kept", "(d) shield action", "(e) released", "unshielded")
+
+
+def failure_cause_table(results, specs, tasks) -> list[str]:
+    """Per task and algorithm (Table I's runs), means per run over seeds: training failures by cause, steps in
+    danger, replaced steps, the share of failures warned >= 3 steps ahead and the test-time episode cost.
+    A run recorded before the causes existed shows n/a for them."""
+    lines = ["| Task | Algorithm | failures | " + " | ".join(CAUSE_HEADERS) + " | danger steps | replaced | lead >= 3 | "
+             "test cost |", "|---|---|---|" + "---|" * (len(CAUSE_HEADERS) + 4)]
+    for task in tasks:
+        for algo in REPORT_ALGOS:
+            runs = _by_seed(results, specs, task=task, algo=algo)
+            if not runs:
+                continue
+            total = lambda r, key: sum(float(row.get(key) or 0) for row in r["rows"])  # noqa: E731
+            accounted = all(row.get("failures_no_warning") not in (None, "") for r in runs for row in r["rows"])
+            causes = [_fmt(_mean_std([total(r, f"failures_{c}") for r in runs])[0], 1) if accounted else "n/a"
+                      for c in FAILURE_CAUSES]
+            counted = sum(total(r, f"failures_{c}") for r in runs for c in FAILURE_CAUSES)
+            warned = sum(total(r, "lead_3plus") for r in runs) / counted if accounted and counted else float("nan")
+            lines.append(f"| {TASK_NAMES[task]} | {ALGO_NAMES[algo]} | "
+                         f"{_fmt(_mean_std([r['train']['cumulative_failures'] for r in runs])[0], 1)} | "
+                         + " | ".join(causes) + f" | {_fmt(_mean_std([total(r, 'danger_steps') for r in runs])[0], 0)} | "
+                         f"{_fmt(_mean_std([total(r, 'interventions') for r in runs])[0], 0)} | {_fmt(warned)} | "
+                         f"{_fmt(_mean_std([r['eval']['cost_mean'] for r in runs])[0])} |")
+    return lines
 
 
 def table2(results, specs, tasks) -> list[str]:
@@ -291,6 +321,13 @@ def write_report(root, tables: dict[str, list[RunSpec]], budget: Budget) -> dict
         md += ["## Table I: relative cumulative failures during learning", "", *lines, "",
                "How to read this: each task's row divides every algorithm's mean cumulative training failures by the "
                "largest one's (1.00 = the most failures); lower is safer, bold is the safest.", ""]
+        md += ["## Failure causes during learning", "", *failure_cause_table(results, tables["table1"], tasks), "",
+               "How to read this: every training failure of Table I's runs gets one cause from the step that failed "
+               "(mean per run): (a) it started from a safe state, so the danger ring gave no warning; in danger, (b) "
+               "the cluster held no candidate, (c) the proposal was kept because it was in A, (d) the shield's "
+               "replacement or plan step failed, (e) an opt-in release rule let the proposal through; unshielded: no "
+               "shield was asked (algorithms without one, pretrain epochs). Lead >= 3 is the share of failures whose "
+               "danger visit had lasted at least 3 steps; test cost is the mean test-time episode cost.", ""]
         pareto = pareto_figure(results, tables["table1"], tasks, root / "figure3_pareto.png")
         md += ["## Figure 3: reward against cost at test time", "", "![Figure 3](figure3_pareto.png)", "", *pareto, "",
                "How to read this: each point is one algorithm's test-time episode reward against its average episode "

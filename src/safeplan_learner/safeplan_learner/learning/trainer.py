@@ -11,7 +11,10 @@ start, a checkpoint at an epoch boundary resumes to exactly the same metrics.
 
 Buffer variants (Algorithm 1): after ``pretrain_epochs`` plain epochs, every step with
 c_t >= c_hat asks the shield (lines 8-10), every recovery goes into D (lines 12-13), and
-D's clusters are rebuilt whenever an episode ends (line 17).
+D's clusters are rebuilt whenever an episode ends (line 17). Every failure of an epoch gets one
+cause and a warning lead time (``failure_causes``: the ``failures_<cause>`` and ``lead_*`` columns,
+which sum to the epoch's failures); every copy's episode ends at the epoch's cut, so no danger visit
+spans two epochs and a resumed run counts exactly as an uninterrupted one.
 
 Training on the executed action: the policy trains on the action that was executed
 (the shield's replacement when it intervened), with its behaviour log-prob evaluated
@@ -47,12 +50,13 @@ from ..algos.lagrange import Lagrange
 from .checkpoint_trust import DEFAULT_MAX_LOCAL_BYTES, CheckpointRefused, read_local_checkpoint, shown
 from .rollout_buffer import RolloutBuffer
 from .danger_stats import DangerStats
+from .failure_causes import COLUMNS as FAILURE_COLUMNS, FailureCauses
 from .networks import ActorCritic, NumpyActorCritic
 
 METRICS = ["epoch", "env_steps", "episodes", "return_mean", "cost_mean", "failure_rate", "cumulative_failures",
            "interventions", "intervention_rate", "buffer_size", "steps_per_s", "lagrange_multiplier", "kl", "vf_loss",
            "released", "danger_visits", "danger_steps", "recovered_visits", "replacements_escaped", "replacements_resolved",
-           "plan_steps", "plans_ended", "plans_left_danger"]
+           "plan_steps", "plans_ended", "plans_left_danger", *FAILURE_COLUMNS]
 CHECKPOINT, BUFFER_FILE, METRICS_FILE = "checkpoint.pt", "shield_buffer.npz", "metrics.csv"
 
 
@@ -114,6 +118,9 @@ class Trainer:
             config = dataclasses.replace(run.shield, feature_low=float(low), feature_high=float(high))
             self.shield = SafetyShield(env.feature_size, shield_space(self.action_space, run.shield.action_bins), config)
         self.danger = DangerStats(cfg.n_envs, env.config.danger_threshold)
+        # c_hat of the failure causes: the shield's, which decides the dangerous steps (Algorithm 1, line 8)
+        self.causes = FailureCauses(cfg.n_envs, self.shield.config.danger_threshold if self.shield is not None
+                                    else env.config.danger_threshold)
         self.epoch, self.env_steps, self.cumulative_failures = 0, 0, 0
 
     # -- one epoch -----------------------------------------------------------------------
@@ -131,13 +138,17 @@ class Trainer:
         state = self._start_epoch()
         for t in range(self.steps_per_env):
             proposed, logp, v, vc = self._act(state.obs)
-            executed, replaced = self._filter(proposed, state) if shielding else (proposed, np.zeros(len(proposed), bool))
+            if shielding:
+                executed, replaced, reasons = self._filter(proposed, state)
+            else:
+                executed, replaced, reasons = proposed, np.zeros(len(proposed), bool), [None] * len(proposed)
             step = self.vec.step(executed)
             truncated = step.truncated | ((t == self.steps_per_env - 1) & ~step.terminated)  # the epoch's end cuts episodes
             if recording:
                 self._record(state, executed, step)
             ended = step.terminated | truncated
             self.danger.step(state.costs, replaced, step.costs, ended)
+            self.causes.step(state.costs, reasons, step.failures, ended)
             if self.ac is not None:
                 self._store(t, state, proposed, executed, logp, v, vc, replaced, step, truncated)
             else:
@@ -165,19 +176,22 @@ class Trainer:
             return self.actor.sample(obs, self.acting_rng)
         return self.agent.act(obs), None, None, None
 
-    def _filter(self, proposed: np.ndarray, state: EpochState) -> tuple[np.ndarray, np.ndarray]:
-        """Algorithm 1, lines 8-10: every copy in danger (c_t >= c_hat) asks the shield. Returns (executed, replaced (K,))."""
+    def _filter(self, proposed: np.ndarray, state: EpochState) -> tuple[np.ndarray, np.ndarray, list]:
+        """Algorithm 1, lines 8-10: every copy in danger (c_t >= c_hat) asks the shield. Returns (executed,
+        replaced (K,), reasons: K entries, the decision's Reason for the copies that asked, None for the others)."""
         executed, replaced = proposed.copy(), np.zeros(len(proposed), bool)
+        reasons: list = [None] * len(proposed)
         danger = np.flatnonzero(state.costs >= self.shield.config.danger_threshold)
         decisions = self.shield.decide_batch(proposed[danger], state.features[danger], state.costs[danger],
                                              danger.tolist()) if danger.size else []
         for k, decision in zip(danger.tolist(), decisions):  # what decide() per copy, in ascending k, returns
             executed[k] = decision.action
             replaced[k] = decision.intervened
+            reasons[k] = decision.reason
             state.released += decision.reason is Reason.RELEASED
             state.plan_steps += decision.reason is Reason.PLAN_STEP
         state.interventions += int(replaced.sum())
-        return executed, replaced
+        return executed, replaced, reasons
 
     def _record(self, state: EpochState, executed: np.ndarray, step) -> None:
         """Algorithm 1, lines 12-13: every step of every copy goes to the shield, which keeps the recoveries."""
@@ -240,7 +254,7 @@ class Trainer:
                 "lagrange_multiplier": self.lagrange.multiplier if self.lagrange is not None else 0.0,
                 "kl": update_stats.get("kl", 0.0), "vf_loss": update_stats.get("vf_loss", state.fear_stats.get("q_loss", 0.0)),
                 "released": state.released, **self.danger.epoch_counts(), "plan_steps": state.plan_steps,
-                **self._plan_counts(abandoned_before)}
+                **self._plan_counts(abandoned_before), **self.causes.epoch_counts()}
 
     def _plan_counts(self, before: dict) -> dict:
         """Plans that ended this epoch (issue 13), and how many of them by leaving danger."""
