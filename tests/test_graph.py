@@ -14,7 +14,7 @@ from safeplan_learner.commands.graph import plan_graph, run_graph
 from safeplan_learner.recorded.episodes import load_episode
 from safeplan_shield import DiscreteActions
 from safeplan_shield.core.persistence import read_buffer_file
-from safeplan_sim.replay import read_recording, verify
+from safeplan_sim.replay import decoded, read_recording, verify
 
 
 def processes_mentioning(text: str) -> list[str]:
@@ -44,6 +44,9 @@ def test_one_episode_through_the_whole_graph(tmp_path):
     assert topics == {"/robot0/step", "/robot0/proposed_action", "/robot0/executed_action", "/robot0/intervention",
                       "/robot0/policy_info"}
     assert verify(read_recording(first)).max_obs == 0.0
+    recording = read_recording(first)
+    stamps = [decoded(recording, m).stamp_ns for m in recording.messages if m.topic == "/robot0/step"]
+    assert len(stamps) == 501 and min(stamps) > 0 and stamps == sorted(stamps)  # every Step is stamped (issue 23)
     metrics = (out / "learner/metrics.csv").read_text().splitlines()
     assert len(metrics) == 2 and metrics[0].startswith("epoch,env_steps,episodes")
 

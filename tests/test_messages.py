@@ -136,3 +136,17 @@ def test_recovery_plans_round_trip_and_refuse_malformed_ones():
                             ({"actions": [0.0, math.nan]}, "actions must be finite")):
         with pytest.raises(ValueError, match=message):
             recovery_plan_record(RecoveryPlan(**{**good, **change}), feature_dim=2, action_dim=1)
+
+
+def test_every_step_carries_its_own_stamp_through_a_batch_and_back():
+    """Issue 23: the Step inside a StepBatch is stamped, not only the batch header."""
+    from builtin_interfaces.msg import Time
+
+    from safeplan_shield.messaging.messages import step_batch_message, step_batch_records
+
+    own = StepRecord(1, 2, 0.0, 0.0, False, False, np.zeros(2), np.zeros(0), 1, stamp_ns=5_000_000_007)
+    plain = StepRecord(0, 2, 0.0, 0.0, False, False, np.zeros(2), np.zeros(0), 0)
+    batch = step_batch_message([plain, own], Time(sec=12, nanosec=345))
+    assert [(s.header.stamp.sec, s.header.stamp.nanosec) for s in batch.steps] == [(12, 345), (5, 7)]
+    assert [r.stamp_ns for r in step_batch_records(batch, 2, 2)] == [12_000_000_345, 5_000_000_007]
+    assert step_batch_message([plain]).steps[0].header.stamp.sec == 0  # no stamp given: none invented

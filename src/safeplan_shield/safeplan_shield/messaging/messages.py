@@ -129,9 +129,14 @@ def _in_copy_order(items: Sequence, kind: str, copies: int | None) -> None:
 
 # --- steps --------------------------------------------------------------------------------------
 def step_message(record: StepRecord) -> Step:
-    return Step(copy=int(record.copy), episode=int(record.episode), step=int(record.step), reward=float(record.reward),
-                cost=float(record.cost), terminated=bool(record.terminated), truncated=bool(record.truncated),
-                feature=np.asarray(record.feature, np.float64).ravel(), observation=np.asarray(record.obs, np.float64).ravel())
+    """StepRecord -> Step; the header's stamp is ``record.stamp_ns`` (when the sim produced s_t)."""
+    msg = Step(copy=int(record.copy), episode=int(record.episode), step=int(record.step), reward=float(record.reward),
+               cost=float(record.cost), terminated=bool(record.terminated), truncated=bool(record.truncated),
+               feature=np.asarray(record.feature, np.float64).ravel(), observation=np.asarray(record.obs, np.float64).ravel())
+    stamp_ns = int(record.stamp_ns)
+    if stamp_ns:
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+    return msg
 
 
 def step_record(msg: Step, feature_dim: int, obs_dim: int | None = None) -> StepRecord:
@@ -141,13 +146,19 @@ def step_record(msg: Step, feature_dim: int, obs_dim: int | None = None) -> Step
         raise ValueError(f"cost must be in [0, 1], got {cost}")
     return StepRecord(msg.episode, msg.step, _finite(msg.reward, "reward"), cost, _flag(msg.terminated, "terminated"),
                       _flag(msg.truncated, "truncated"), _vector(msg.feature, "feature", feature_dim),
-                      _vector(msg.observation, "observation", obs_dim), msg.copy)
+                      _vector(msg.observation, "observation", obs_dim), msg.copy,
+                      msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
 
 
 def step_batch_message(records: Sequence[StepRecord], stamp=None) -> StepBatch:
+    """The K copies' Steps in one batch. ``stamp`` (builtin_interfaces/Time) stamps the batch and
+    every entry whose record carries no stamp of its own: the sim produced them all then."""
     batch = StepBatch(steps=[step_message(r) for r in records])
     if stamp is not None:
         batch.header.stamp = stamp
+        for entry, record in zip(batch.steps, records):
+            if not record.stamp_ns:
+                entry.header.stamp = stamp
     return batch
 
 
