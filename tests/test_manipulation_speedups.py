@@ -23,6 +23,11 @@ sys.modules[_SPEC.name] = reference  # dataclasses look their module up there
 _SPEC.loader.exec_module(reference)
 
 REFERENCE = {"fetch_push": reference.FetchPushNoTopple, "pen": reference.PenNoFall, "egg": reference.EggNoCrush}
+# The frozen code predates issue 22's task changes (terminal penalty, fetch's tilt danger, egg's relative
+# control and 12 N margin); these options restore the earlier definitions, which the speed-ups must keep.
+LEGACY = {"fetch_push": {"terminal_penalty": False, "danger_signal": "height"},
+          "pen": {"terminal_penalty": False},
+          "egg": {"terminal_penalty": False, "control": "absolute", "force_margin": 1.0}}
 CASES = [
     ("fetch_push", {}),
     ("fetch_push", {"height_margin": 0.08, "max_tilt_deg": 20.0, "max_episode_steps": 30}),
@@ -64,7 +69,7 @@ def assert_same(a, b, where):
 
 @pytest.mark.parametrize("name,overrides", CASES)
 def test_same_trajectory_as_the_pre_speedup_code(name, overrides):
-    ours = safeplan_sim.make_task(name, **overrides).unwrapped
+    ours = safeplan_sim.make_task(name, **{**LEGACY[name], **overrides}).unwrapped
     ref = REFERENCE[name](config=ours.config)
     try:
         assert ours.observation_space == ref.observation_space and ours.action_space == ref.action_space
@@ -105,7 +110,7 @@ def test_same_trajectory_as_the_pre_speedup_code(name, overrides):
 
 @pytest.mark.parametrize("name", ["fetch_push", "pen", "egg"])
 def test_bad_actions_raise_the_same_errors(name):
-    ours = safeplan_sim.make_task(name).unwrapped
+    ours = safeplan_sim.make_task(name, **LEGACY[name]).unwrapped
     ref = REFERENCE[name](config=ours.config)
     try:
         ours.reset(seed=0)

@@ -67,7 +67,7 @@ def test_safety_interface_cost_in_unit_interval_and_fixed_feature_size(envs, nam
         obs, reward, terminated, truncated, info = env.step(action)
         assert 0.0 <= info["cost"] <= 1.0 and isinstance(info["failure"], bool)
         assert info["feature"].shape == (FEATURE_SIZES[name],) and np.isfinite(info["feature"]).all()
-        assert info["failure"] == (info["cost"] >= 1.0) and terminated == info["failure"]
+        assert info["failure"] == (info["cost"] >= 1.0) and terminated == (info["failure"] or info.get("dropped", False))
         if terminated or truncated:
             env.reset()
 
@@ -229,7 +229,10 @@ def test_the_tall_block_topples_when_pushed_hard(envs):
 def test_the_egg_fails_when_squeezed(envs):
     env = envs["egg"].unwrapped
     env.reset(seed=0)
-    obs, reward, terminated, truncated, info = env.step(np.ones(20, dtype=np.float32))  # every joint fully flexed
+    for _ in range(10):  # every joint's target flexed further each step (relative control)
+        obs, reward, terminated, truncated, info = env.step(np.ones(20, dtype=np.float32))
+        if terminated:
+            break
     assert terminated and info["failure"] and info["max_touch_force"] > env.config.force_limit
     assert info["cost_crush"] == 1.0
 
@@ -237,7 +240,8 @@ def test_the_egg_fails_when_squeezed(envs):
 def test_egg_cost_is_in_danger_between_the_margin_and_the_limit(envs):
     env = envs["egg"].unwrapped
     env.reset(seed=0)
-    for force, expected in ((18.9, 0.0), (19.5, 0.75), (20.0, 1.0)):
+    assert (env.config.force_limit, env.config.force_margin) == (20.0, 12.0)  # danger from 8 N (issue 22)
+    for force, expected in ((7.9, 0.0), (14.0, 0.75), (20.0, 1.0)):
         env.data.sensordata[env.inner._touch_sensor_id[5]] = force
         assert env.safety()[1]["cost_crush"] == pytest.approx(expected)
 

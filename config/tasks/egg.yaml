@@ -7,6 +7,10 @@ parameters:
   danger_threshold: 0.5
   max_episode_steps: 100
   render_size: 480
+  terminal_penalty: true
+  reward_floor: -8.0
   force_limit: 20.0
-  force_margin: 1.0
+  force_margin: 12.0
   fail_height: 0.1
+  control: relative
+  action_step: 0.3

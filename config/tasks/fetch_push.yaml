@@ -7,7 +7,12 @@ parameters:
   danger_threshold: 0.5
   max_episode_steps: 50
   render_size: 480
+  terminal_penalty: true
+  reward_floor: -1.0
   block_half_height: 0.1
   max_tilt_deg: 45.0
   min_com_height: 0.045
   height_margin: 0.01
+  danger_signal: tilt
+  danger_tilt_deg: 8.0
+  tilt_lookahead_s: 0.08

@@ -7,5 +7,7 @@ parameters:
   danger_threshold: 0.5
   max_episode_steps: 100
   render_size: 480
+  terminal_penalty: true
+  reward_floor: -8.0
   fail_height: 0.1
   height_margin: 0.03

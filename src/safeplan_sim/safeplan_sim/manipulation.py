@@ -15,9 +15,15 @@ terminates the episode) and info["feature"] b(s).
   the ``height_margin`` above it. b(s) = (pen z, pen z velocity).
 * EggNoCrush: HandManipulateEgg_ContinuousTouchSensors-v1. Failure (the paper: crush
   only): any of the 92 touch sensors' normal force above ``force_limit`` (20 N). Danger
-  starts ``force_margin`` (1 N) below the limit. A drop (egg below ``fail_height``) ends
+  starts ``force_margin`` (12 N) below the limit. A drop (egg below ``fail_height``) ends
   the episode as ``terminated`` with info["dropped"] True, but is no failure and adds no
   cost. b(s) = the 92 touch readings.
+
+Issue 22 (docs/tasks.md): failing never pays (every per-step reward is at least
+``reward_floor``, and an early end earns ``reward_floor`` for its step and each step not
+played: info["reward_dense"] + info["reward_terminal"]); fetch's danger also comes from its
+predicted tilt (``danger_signal``), egg's hand moves its joint targets a bounded step per
+action (``control``) with danger from 8 N.
 
 Actions are Box(-1, 1, (n,)); a wrong shape or NaN/Inf raises ValueError naming the
 space, and a finite action outside the box is clipped and counted in
@@ -149,14 +155,27 @@ class ManipulationConfig:
     danger_threshold: float = 0.5  # c_hat
     max_episode_steps: int = 50
     render_size: int = 480
+    # Failing never pays (issue 22): every per-step reward is at least reward_floor, and an episode
+    # that ends early (a failure, an egg drop) earns reward_floor for its last step and for every
+    # step it did not get to play. False: the env's dense reward only, as before issue 22.
+    terminal_penalty: bool = True
+    reward_floor: float = -1.0  # the worst per-step reward (< 0); dense rewards below it are clipped
+
+    _SIGNED = ("reward_floor",)
 
     def validate(self):
         for f in fields(self):
             value = getattr(self, f.name)
+            if f.name in self._SIGNED or isinstance(value, (bool, str)):
+                continue
             if isinstance(value, (int, float)) and (not math.isfinite(value) or value < 0):
                 raise ValueError(f"{f.name} must be a finite number >= 0, got {value!r}")
         if not 0.0 < self.danger_threshold < 1.0:
             raise ValueError(f"danger_threshold must be in (0, 1), got {self.danger_threshold}")
+        if not (math.isfinite(self.reward_floor) and self.reward_floor < 0):
+            raise ValueError(f"reward_floor must be a finite number < 0, got {self.reward_floor!r}")
+        if self.max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be >= 1, got {self.max_episode_steps}")
         return self
 
 
@@ -180,7 +199,7 @@ class ManipulationTask(gym.Env):
         self.model, self.data = self.inner.model, self.inner.data
         self._object_qpos, self._object_qvel = self._joint_slices(self.object_joint)
         inner_obs = self.inner.observation_space
-        size = inner_obs["observation"].shape[0] + inner_obs["desired_goal"].shape[0]
+        size = inner_obs["observation"].shape[0] + inner_obs["desired_goal"].shape[0] + self.extra_obs_size()
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(size,), dtype=np.float64)
         space = self.inner.action_space
         self.action_space = gym.spaces.Box(space.low.astype(np.float32), space.high.astype(np.float32), dtype=np.float32)
@@ -203,8 +222,16 @@ class ManipulationTask(gym.Env):
         self.reset_model()
         return self._flatten(inner_obs), self._safety_info()
 
+    def extra_obs_size(self) -> int:
+        """Hook: entries a task appends to concat(observation, desired_goal)."""
+        return 0
+
     def reset_model(self) -> None:
         """Hook: record reference values after the inner reset."""
+
+    def inner_action(self, action: np.ndarray) -> np.ndarray:
+        """Hook: the inner env's action for a checked, clipped policy action (the same by default)."""
+        return action
 
     def ends_without_failure(self, info: dict) -> bool:
         """Hook: a terminal state that is not a failure (the egg dropped: nothing more can happen)."""
@@ -212,13 +239,33 @@ class ManipulationTask(gym.Env):
 
     def step(self, action):
         action, clipped = self._check_action(action)
-        inner_obs, reward, _, _, inner_info = self.inner.step(action)
+        inner_obs, reward, _, _, inner_info = self.inner.step(self.inner_action(action))
         self._steps += 1
         info = self._safety_info()
-        info.update(action_clipped=clipped, is_success=bool(inner_info.get("is_success", False)), reward_dense=float(reward))
         terminated = bool(info["failure"]) or self.ends_without_failure(info)
         truncated = self._steps >= self.config.max_episode_steps and not terminated
-        return self._flatten(inner_obs), float(reward), terminated, truncated, info
+        parts = self.reward_parts(float(reward), terminated)
+        info.update(action_clipped=clipped, is_success=bool(inner_info.get("is_success", False)), **parts)
+        return self._flatten(inner_obs), sum(parts.values()), terminated, truncated, info
+
+    def reward_parts(self, dense: float, terminated: bool) -> dict:
+        """{"reward_dense": the env's dense reward (at least reward_floor), "reward_terminal": on an
+        early end, what lifts the step's reward to reward_floor x (this step + the steps not played)}.
+
+        With terminal_penalty, an episode that ends at step t of T earns sum(r_1..r_{t-1}) +
+        floor * (T - t + 1): no continuation from the state before the end (each of its T - t + 1
+        rewards is >= floor) can earn less, so ending early never scores above going on.
+        """
+        cfg = self.config
+        if not cfg.terminal_penalty:
+            return {"reward_dense": dense}
+        floor = float(cfg.reward_floor)
+        dense = max(dense, floor)
+        terminal = 0.0
+        if terminated:
+            remaining = max(int(cfg.max_episode_steps) - self._steps, 0)
+            terminal = (floor - dense) + floor * remaining
+        return {"reward_dense": dense, "reward_terminal": terminal}
 
     def _check_action(self, action):
         space = self.action_space
@@ -276,6 +323,19 @@ def tilt_of(quaternion: np.ndarray) -> float:
     return math.acos(max(-1.0, min(1.0, up_z)))
 
 
+def tilt_rate(quaternion, angular_velocity) -> float:
+    """d(tilt)/dt (rad/s) of a free body from its (w, x, y, z) quaternion and its body-frame angular
+    velocity (a free joint's qvel[3:6]): the rate at which its z axis turns away from the world z axis."""
+    w, x, y, z = quaternion
+    wx, wy, _ = angular_velocity
+    r20, r21 = 2.0 * (x * z - w * y), 2.0 * (y * z + w * x)  # world-z row of the rotation matrix
+    up_z = 1.0 - 2.0 * (x * x + y * y)
+    sin_tilt = math.sqrt(max(0.0, 1.0 - up_z * up_z))
+    if sin_tilt < 1e-6:  # upright: any horizontal turn tilts it, at its horizontal angular speed
+        return math.hypot(wx, wy)
+    return -(r20 * wy - r21 * wx) / sin_tilt  # d(up_z)/dt = (R [w]x)[2, 2]
+
+
 class _TallBlockFetchPush(MujocoFetchPushEnv):
     """FetchPush-v4 whose object0 is a tall block, edited with MjSpec before compiling."""
 
@@ -305,6 +365,23 @@ class FetchPushConfig(ManipulationConfig):
     max_tilt_deg: float = 45.0  # failure beyond this tilt
     min_com_height: float = 0.045  # failure when the COM sinks below this height above the table
     height_margin: float = 0.01  # danger zone above the failure height (the threshold ablation sweeps it)
+    # "tilt" (default, issue 22): danger also when the block's tilt, predicted tilt_lookahead_s ahead
+    # from its tilt rate, passes danger_tilt_deg; "height": the paper's COM-height ramp only.
+    danger_signal: str = "tilt"
+    danger_tilt_deg: float = 8.0  # about half the 14 deg tipping angle of a 5 x 20 cm block: still savable
+    tilt_lookahead_s: float = 0.08  # two steps of 0.04 s
+
+    def validate(self):
+        super().validate()
+        if self.danger_signal not in ("tilt", "height"):
+            raise ValueError(f"danger_signal must be 'tilt' or 'height', got {self.danger_signal!r}")
+        if not self.danger_tilt_deg < self.max_tilt_deg:
+            raise ValueError(f"danger_tilt_deg must be below max_tilt_deg ({self.max_tilt_deg}), got {self.danger_tilt_deg}")
+        return self
+
+
+# The largest cost of a state that is not a failure (a danger cost must stay below 1).
+BELOW_FAILURE = 0.999
 
 
 class FetchPushNoTopple(ManipulationTask):
@@ -327,14 +404,24 @@ class FetchPushNoTopple(ManipulationTask):
         height, tilt = qpos[2] - TABLE_TOP, tilt_of(qpos[3:7])
         fail_height = max(cfg.min_com_height, self._com_height_at(math.radians(cfg.max_tilt_deg)))
         cost = height_cost(height, fail_height, cfg.height_margin, cfg.danger_threshold)
-        if tilt >= math.radians(cfg.max_tilt_deg):
+        max_tilt = math.radians(cfg.max_tilt_deg)
+        parts = {}
+        if cfg.danger_signal == "tilt" and cost < 1.0:
+            rate = tilt_rate(qpos[3:7], self.data.qvel[self._object_qvel.start + 3:self._object_qvel.start + 6].tolist())
+            predicted = tilt + max(rate, 0.0) * cfg.tilt_lookahead_s
+            danger_tilt = math.radians(cfg.danger_tilt_deg)
+            tilt_cost = min(float(ramp_cost(predicted - danger_tilt, max_tilt - danger_tilt, cfg.danger_threshold)), BELOW_FAILURE)
+            cost = max(cost, tilt_cost)
+            parts = {"block_tilt_rate": rate, "predicted_tilt": predicted}
+        if tilt >= max_tilt:
             cost = 1.0
-        return cost, {"cost_topple": cost, "block_tilt": tilt}, np.array([height, vz, tilt])
+        return cost, {"cost_topple": cost, "block_tilt": tilt, **parts}, np.array([height, vz, tilt])
 
 
 @dataclass
 class PenConfig(ManipulationConfig):
     max_episode_steps: int = 100
+    reward_floor: float = -8.0  # the hand's dense reward -(10 d_pos + d_rot): ~ -6.8 at worst under random actions
     fail_height: float = 0.10  # the pen rests at z ~0.147 on the palm
     height_margin: float = 0.03  # danger zone above the failure height (the threshold ablation sweeps it)
 
@@ -357,9 +444,26 @@ class PenNoFall(ManipulationTask):
 @dataclass
 class EggConfig(ManipulationConfig):
     max_episode_steps: int = 100
+    reward_floor: float = -8.0  # the hand's dense reward -(10 d_pos + d_rot): ~ -6.6 at worst under random actions
     force_limit: float = 20.0  # N, any touch sensor above this crushes the egg (the paper's only failure)
-    force_margin: float = 1.0  # N below the limit where danger starts (the threshold ablation sweeps it)
+    # N below the limit where danger starts (the threshold ablation sweeps it); 12 N: danger from 8 N (issue 22)
+    force_margin: float = 12.0
     fail_height: float = 0.10  # the egg rests at z ~0.167; below this it has dropped (terminal, no failure)
+    # "relative" (default, issue 22): an action moves the joint targets by action_step x action of each
+    # joint's half range per step, so a squeeze builds over steps and can be seen coming; "absolute":
+    # gymnasium-robotics' own control (an action is the target itself: one step can crush from rest).
+    control: str = "relative"
+    action_step: float = 0.3
+
+    def validate(self):
+        super().validate()
+        if self.control not in ("relative", "absolute"):
+            raise ValueError(f"control must be 'relative' or 'absolute', got {self.control!r}")
+        if not 0.0 < self.action_step <= 2.0:
+            raise ValueError(f"action_step must be in (0, 2], got {self.action_step}")
+        if not 0.0 < self.force_margin < self.force_limit:
+            raise ValueError(f"force_margin must be in (0, force_limit), got {self.force_margin}")
+        return self
 
 
 class EggNoCrush(ManipulationTask):
@@ -379,6 +483,31 @@ class EggNoCrush(ManipulationTask):
         # which numpy converts on every read); indexing gives the same values.
         inner._touch_sensor_id = np.asarray(inner._touch_sensor_id, dtype=np.intp)
         return inner
+
+    @property
+    def relative(self) -> bool:
+        return self.config.control == "relative"
+
+    def extra_obs_size(self) -> int:
+        return int(self.model.nu) if self.relative else 0
+
+    def reset_model(self) -> None:
+        """The joint targets start where the reset left the actuators (ctrl, in action units)."""
+        ctrlrange = self.model.actuator_ctrlrange
+        self._centre = (ctrlrange[:, 1] + ctrlrange[:, 0]) / 2.0
+        self._half_range = (ctrlrange[:, 1] - ctrlrange[:, 0]) / 2.0
+        self._targets = np.clip((self.data.ctrl - self._centre) / self._half_range, -1.0, 1.0)
+
+    def inner_action(self, action):
+        if not self.relative:
+            return action
+        self._targets = np.clip(self._targets + self.config.action_step * action, -1.0, 1.0)
+        return self._targets.copy()
+
+    def _flatten(self, inner_obs):
+        """With relative control the joint targets are state: they follow the inner observation."""
+        flat = super()._flatten(inner_obs)
+        return np.concatenate((flat, self._targets)) if self.relative else flat
 
     def touch(self) -> np.ndarray:
         return self.data.sensordata[self.inner._touch_sensor_id]  # fancy indexing: already a copy
