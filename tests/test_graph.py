@@ -34,6 +34,11 @@ def test_one_episode_through_the_whole_graph(tmp_path):
     summary = run_graph("goal_nav", "ppo_buffer", 500, 0, out, steps_per_epoch=500, quiet=True)
     assert summary["epochs"] == 1 and summary["trained_steps"] == 500 and summary["unclean_exits"] == {}
     assert not summary["interrupted"] and summary["episodes"] >= 1
+    causes = summary["failure_causes"]  # issue 22: every recorded failure has one cause
+    assert (causes["episodes"], causes["skipped_files"]) == (summary["episodes"], 0)
+    assert causes["failures"] == sum(v for k, v in causes.items() if k.startswith("failures_")) == sum(
+        load_episode(p, 66, np.zeros(1)).failure for p in (out / "robot0/episodes").glob("episode_*.mcap")
+        if "_incomplete" not in p.stem)
     assert processes_mentioning(str(out)) == []  # no orphans
     assert (out / "learner/checkpoints/epoch_0001.pt").is_file() and (out / "robot0/shield_buffer.npz").is_file()
     first = out / "robot0/episodes/episode_000000.mcap"
