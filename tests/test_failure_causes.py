@@ -211,7 +211,8 @@ def test_recorded_episodes_are_accounted_as_the_graph_summary_counts_them(tmp_pa
     counts = graph_failure_causes("goal_nav", files + [tmp_path / "missing_episode_0.mcap"])
     assert lead >= 1
     assert counts == {**expected("proposal_kept", lead), "episodes": 1, "skipped_files": 1, "failures": 1,
-                      "danger_steps": int(np.sum(episode.costs[:-1] >= C_HAT))}
+                      "danger_steps": int(np.sum(episode.costs[:-1] >= C_HAT)), "steps": episode.length,
+                      "interventions": episode.interventions}
 
 
 def _feature_size() -> int:

@@ -34,6 +34,15 @@ def test_one_episode_through_the_whole_graph(tmp_path):
     summary = run_graph("goal_nav", "ppo_buffer", 500, 0, out, steps_per_epoch=500, quiet=True)
     assert summary["epochs"] == 1 and summary["trained_steps"] == 500 and summary["unclean_exits"] == {}
     assert not summary["interrupted"] and summary["episodes"] >= 1
+    files = [load_episode(p, 66, np.zeros(1)) for p in sorted((out / "robot0/episodes").glob("episode_*.mcap"))
+             if "_incomplete" not in p.stem]  # issue 23: the summary's counts are these files' own
+    assert summary["recorded"] == {"episodes": len(files), "steps": sum(e.length for e in files),
+                                   "failures": sum(e.failure for e in files),
+                                   "interventions": sum(e.interventions for e in files)}
+    assert (summary["episodes"], summary["failures"], summary["interventions"]) == tuple(
+        summary["recorded"][k] for k in ("episodes", "failures", "interventions"))
+    assert summary["trained"]["steps"] == 500 and summary["trained"]["episodes"] == 1
+    assert summary["recorded"]["steps"] <= 2 * 500  # the sim stopped once the update's data was in
     causes = summary["failure_causes"]  # issue 22: every recorded failure has one cause
     assert (causes["episodes"], causes["skipped_files"]) == (summary["episodes"], 0)
     assert causes["failures"] == sum(v for k, v in causes.items() if k.startswith("failures_")) == sum(

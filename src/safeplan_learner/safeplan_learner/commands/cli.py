@@ -79,10 +79,12 @@ def _graph(argv) -> int:
     except (ValueError, RuntimeError) as error:
         print(f"safeplan graph: {error}", file=sys.stderr)
         return 2
+    trained, recorded = summary["trained"], summary["recorded"]
     print(f"{summary['algo']} on {summary['task']} through the node graph ({summary['robots']} robot(s) x "
-          f"{summary['copies']} copies): {summary['epochs']} epochs, {summary['trained_steps']} steps trained, "
-          f"{summary['episodes']} episodes, {summary['failures']} failures, {summary['interventions']} shield interventions"
-          + (" (interrupted)" if summary["interrupted"] else ""))
+          f"{summary['copies']} copies), {summary['epochs']} epochs" + (" (interrupted)" if summary["interrupted"] else ""))
+    for name, counts in (("trained", trained), ("recorded", recorded)):
+        print(f"  {name + ':':<17}{counts['episodes']} episodes, {counts['steps']} steps, {counts['failures']} failures, "
+              f"{counts['interventions']} shield interventions")
     print(f"  episodes (MCAP): {', '.join(summary['mcap_folders'])}")
     print(f"  checkpoint:      {summary['checkpoint']}")
     causes = summary["failure_causes"]

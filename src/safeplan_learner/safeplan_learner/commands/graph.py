@@ -9,7 +9,10 @@ stops them in order) and die with the launcher (PR_SET_PDEATHSIG), so none is or
 
 Folder layout under ``out``: learner/ (checkpoint.pt, checkpoints/, metrics.csv,
 progress.json), robot<i>/episodes/*.mcap, robot<i>/shield_buffer.npz, logs/<node>.log.
-The summary's ``failure_causes`` accounts every failure of the recorded episodes (issue 22).
+The summary counts two sets apart, each over itself: ``recorded`` (and the top-level
+``episodes``, ``failures``, ``interventions``, ``failure_causes``) over the complete episode
+files, and ``trained`` over the episodes the learner's updates used. The sims stop as soon
+as the last update's episodes are in, so little is recorded that training does not use.
 """
 from __future__ import annotations
 
@@ -127,6 +130,7 @@ class GraphRunner:
     def __init__(self, nodes: list[NodeProcess], out: Path):
         self.nodes, self.out = nodes, Path(out)
         self.processes: dict[str, subprocess.Popen] = {}
+        self.stopped: dict[str, int] = {}  # name -> exit code of the nodes stopped so far
         (self.out / "logs").mkdir(parents=True, exist_ok=True)
 
     def start(self, node: NodeProcess) -> None:
@@ -154,25 +158,28 @@ class GraphRunner:
 
     def check_alive(self, allow: tuple = ()) -> None:
         for name, process in self.processes.items():
-            if process.poll() is not None and name not in allow:
+            if process.poll() is not None and name not in allow and name not in self.stopped:
                 tail = self.log(name).read_text().strip().splitlines()[-1:] or ["(no output)"]
                 raise RuntimeError(f"{name} exited with code {process.returncode}: {tail[0]} (log: {self.log(name)})")
 
+    def stop(self, kind: str, timeout: float = 15.0) -> None:
+        """SIGINT every node whose name ends with ``kind``, SIGKILL what ignores it; codes go to ``stopped``."""
+        group = [(n, p) for n, p in self.processes.items() if n.endswith(kind) and n not in self.stopped]
+        for _, process in group:
+            if process.poll() is None:
+                process.send_signal(signal.SIGINT)
+        for name, process in group:
+            try:
+                self.stopped[name] = process.wait(timeout)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                self.stopped[name] = process.wait()
+
     def stop_all(self, timeout: float = 15.0) -> dict[str, int]:
         """SIGINT in STOP_ORDER (sims first, learner last), SIGKILL what ignores it; returns exit codes."""
-        codes = {}
         for kind in STOP_ORDER:
-            group = [(n, p) for n, p in self.processes.items() if n.endswith(kind)]
-            for _, process in group:
-                if process.poll() is None:
-                    process.send_signal(signal.SIGINT)
-            for name, process in group:
-                try:
-                    codes[name] = process.wait(timeout)
-                except subprocess.TimeoutExpired:
-                    process.kill()
-                    codes[name] = process.wait()
-        return codes
+            self.stop(kind, timeout)
+        return dict(self.stopped)
 
 
 def read_progress(out: Path) -> dict:
@@ -220,6 +227,8 @@ def run_graph(task: str, algo: str, steps: int, seed: int, out, robots: int = 1,
             bar.set_postfix(epochs=progress.get("epochs", 0), fails=progress.get("recorded_failures", 0),
                             shield=progress.get("recorded_interventions", 0), refresh=False)
             bar.refresh()
+            if progress.get("final_epoch_in") and "sim_node" not in " ".join(runner.stopped):
+                runner.stop("sim_node")  # the last update's data is in: no more steps than training uses
             time.sleep(0.5)
         if learner.returncode != 0:
             runner.check_alive()
@@ -232,13 +241,18 @@ def run_graph(task: str, algo: str, steps: int, seed: int, out, robots: int = 1,
     folders = [out / f"robot{i}" / "episodes" for i in range(robots)]
     buffers = [str(p) for p in sorted(out.glob("robot*/shield_buffer.npz"))]
     recorded = sorted(p for f in folders for p in f.glob("episode_*.mcap") if "_incomplete" not in p.stem)
-    return {"task": task, "algo": algo, "robots": robots, "copies": copies, "epochs": progress.get("epochs", 0),
-            "trained_steps": progress.get("trained_steps", 0), "recorded_steps": progress.get("recorded_steps", 0),
-            "episodes": len(recorded),
+    files = graph_failure_causes(task, recorded)  # every count below it: over the same complete files
+    trained = {"epochs": progress.get("epochs", 0), "episodes": progress.get("trained_episodes", 0),
+               "steps": progress.get("trained_steps", 0), "failures": progress.get("cumulative_failures", 0),
+               "interventions": progress.get("interventions", 0), "return_mean": progress.get("return_mean")}
+    return {"task": task, "algo": algo, "robots": robots, "copies": copies, "epochs": trained["epochs"],
+            "trained_steps": trained["steps"], "recorded_steps": files["steps"],
+            "episodes": files["episodes"], "failures": files["failures"], "interventions": files["interventions"],
+            "recorded": {key: files[key] for key in ("episodes", "steps", "failures", "interventions")},
+            "trained": trained,
             "incomplete_episode_files": sum(1 for f in folders for p in f.glob("episode_*_incomplete*.mcap")),
-            "failures": progress.get("recorded_failures", 0), "interventions": progress.get("recorded_interventions", 0),
-            "return_mean": progress.get("return_mean"), "mcap_folders": [str(f) for f in folders],
+            "return_mean": trained["return_mean"], "mcap_folders": [str(f) for f in folders],
             "checkpoint": str(out / "learner" / "checkpoint.pt"), "shield_buffers": buffers,
-            "failure_causes": graph_failure_causes(task, recorded),
+            "failure_causes": files,
             "wall_s": round(time.monotonic() - started, 1), "interrupted": interrupted,
             "unclean_exits": {name: code for name, code in codes.items() if code not in (0, -signal.SIGINT)}}

@@ -12,7 +12,8 @@ written>, "epoch": N}``, ``learning.checkpoint_trust.encode_announce``; reliable
 local: a policy node that joins late still gets the latest). It writes the initial weights
 as epoch 0 at start, so every policy node can start from the same weights, and
 ``<out>/progress.json`` whenever new data arrives. With ``total_steps`` > 0 it shuts down
-after the update that reaches it.
+after the update that reaches it; progress.json says ``final_epoch_in`` as soon as that
+update's episodes are in (before it runs), so the graph stops the sims then.
 """
 from __future__ import annotations
 
@@ -62,6 +63,7 @@ class LearnerNode(Node):
         self.seen: set[Path] = set()
         self.pending, self.rows, self.rejected, self.failed_updates = [], [], 0, 0
         self.recorded = {"steps": 0, "failures": 0, "interventions": 0}  # every ingested episode, trained on or not
+        self.final_epoch_in = False
         self.latest = self.learner.save()  # epoch 0: the weights every policy node starts from
         self._announce = self.create_publisher(String, "checkpoint_announce", ANNOUNCE_QOS)
         self._announce.publish(String(data=encode_announce(self.learner.last_saved)))
@@ -85,7 +87,11 @@ class LearnerNode(Node):
             for key, value in (("steps", episode.length), ("failures", episode.failure), ("interventions", episode.interventions)):
                 self.recorded[key] += int(value)
         epoch = take_epoch(self.pending, self.learner.run.train.steps_per_epoch)
+        total = self.get_parameter("total_steps").value
         if epoch is not None:
+            if total and self.learner.env_steps + sum(e.length for e in epoch) >= total:
+                self.final_epoch_in = True
+                self._write_progress()  # the data is all in: the sims may stop while this update runs
             try:
                 row = self.learner.update(epoch)
             except Exception as error:  # noqa: BLE001 - data that passed validation yet breaks the update
@@ -104,7 +110,6 @@ class LearnerNode(Node):
                                    f"failures {row['cumulative_failures']}, interventions {row['interventions']}")
         if new or epoch is not None:
             self._write_progress()
-        total = self.get_parameter("total_steps").value
         if total and self.learner.env_steps >= total:
             self.get_logger().info(f"reached total_steps={total}; stopping")
             self._timer.cancel()
@@ -118,6 +123,7 @@ class LearnerNode(Node):
                     "failed_updates": self.failed_updates,
                     "cumulative_failures": self.learner.cumulative_failures,
                     "interventions": sum(r["interventions"] for r in self.rows), "return_mean": last.get("return_mean"),
+                    "trained_episodes": sum(int(r["episodes"]) for r in self.rows), "final_epoch_in": self.final_epoch_in,
                     "checkpoint": str(self.latest)}
         self.out.mkdir(parents=True, exist_ok=True)
         temporary = self.out / ".progress.json.tmp"

@@ -23,6 +23,12 @@ def episode_trace(path) -> tuple[np.ndarray, list, np.ndarray]:
     """(costs (T,): c_t of s_0..s_{T-1}, reasons: T entries, Reason or None, failed (T,) bool) of one complete
     episode file. ValueError (one line) for a file ``mcap_io`` refuses or one without contiguous steps and a
     final step; ``episodes.load_episode`` validates the rest (sizes, actions) for training."""
+    costs, reasons, failed, _ = _trace(path)
+    return costs, reasons, failed
+
+
+def _trace(path) -> tuple[np.ndarray, list, np.ndarray, int]:
+    """``episode_trace`` plus the episode's shield replacements (REPLACED decisions, as EpisodeRollout counts)."""
     file = read_file(Path(path))
     steps, reasons = {}, {}
     for raw in file.messages:
@@ -39,24 +45,29 @@ def episode_trace(path) -> tuple[np.ndarray, list, np.ndarray]:
     if final and steps[final].terminated and steps[final].cost >= 1.0:
         failed[-1] = True
     shown = [reasons.get(t) for t in range(final)]
-    return costs, [None if r is Reason.NOT_IN_DANGER else r for r in shown], failed
+    replaced = sum(r is Reason.REPLACED for r in shown)
+    return costs, [None if r is Reason.NOT_IN_DANGER else r for r in shown], failed, replaced
 
 
 def count_episodes(paths, danger_threshold: float) -> dict:
     """FailureCauses' counts over the episode files ``paths``, plus ``danger_steps`` (steps taken from a state
-    with c_t >= c_hat), ``failures`` (their sum over the causes), ``episodes`` (the files counted) and
-    ``skipped_files`` (those ``episode_trace`` refused)."""
+    with c_t >= c_hat), ``failures`` (their sum over the causes), ``episodes`` (the files counted), ``steps``
+    and ``interventions`` (shield replacements) in them, and ``skipped_files`` (those ``episode_trace``
+    refused): every count over the same set of episodes."""
     causes, danger_steps, episodes, skipped = FailureCauses(1, danger_threshold), 0, 0, 0
+    steps = interventions = 0
     for path in paths:
         try:
-            costs, reasons, failed = episode_trace(path)
+            costs, reasons, failed, replaced = _trace(path)
         except ValueError:
             skipped += 1
             continue
         episodes += 1
+        steps, interventions = steps + costs.size, interventions + replaced
         danger_steps += int(np.sum(costs >= danger_threshold))
         for t in range(costs.size):
             causes.step(costs[t:t + 1], reasons[t:t + 1], failed[t:t + 1], [t == costs.size - 1])
     counts = causes.epoch_counts()
     failures = sum(v for k, v in counts.items() if k.startswith("failures_"))
-    return {"episodes": episodes, "skipped_files": skipped, "failures": failures, "danger_steps": danger_steps, **counts}
+    return {"episodes": episodes, "skipped_files": skipped, "steps": steps, "failures": failures,
+            "interventions": interventions, "danger_steps": danger_steps, **counts}
