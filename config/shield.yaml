@@ -19,6 +19,8 @@
     feature_low: -1000.0      # b_t entries below this are refused (set the task's range: navigation -1.0)
     feature_high: 1000.0      # b_t entries above this are refused (navigation 1.0; egg 10 x force_limit)
     plan_horizon: 1           # beyond the paper: store and follow recovery plans of up to H actions (1 = off, the paper)
+    failure_memory: 0         # beyond the paper: remember the last N dangerous (b, a) of each failure; such a kept proposal is replaced (0 = off)
+    failure_capacity: 1024    # failure_memory > 0: rows the failure memory holds at most (oldest out first)
     feature_dim: 64
     action_kind: discrete     # discrete | continuous
     n_actions: 5

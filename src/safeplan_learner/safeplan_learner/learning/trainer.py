@@ -227,6 +227,8 @@ class Trainer:
                 for key, value in (("return", state.returns[k]), ("cost", state.episode_costs[k]),
                                    ("length", state.lengths[k]), ("failure", bool(step.failures[k]))):
                     state.finished[key].append(value)
+            if recording and step.failures[k] and self.shield.config.failure_memory:  # beyond the paper (0 = off)
+                self.shield.record_failure(int(k))  # the failure memory F learns this failure's last dangerous (b, a)
             if recording:
                 self.shield.end_episode(stream=int(k))
             state.returns[k] = state.episode_costs[k] = state.lengths[k] = 0

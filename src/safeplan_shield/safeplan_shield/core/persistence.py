@@ -10,6 +10,13 @@ Version 2 adds the multi-step recovery plans (plan_horizon > 1, beyond the paper
 each plan's length), ``plan_lengths`` (P,) int64 in [1, H] and ``plan_returns`` (P,)
 float64; meta ``plan_horizon`` is H. Plan clusters are not saved: they are refit on load.
 Version 1 files (no plan arrays) are still read, as holding no plans.
+
+Version 3 adds the failure memory F (failure_memory > 0, beyond the paper; failures.py):
+``failure_features`` (F, d) float32 and ``failure_actions`` (F, action_dim) float64, oldest
+first; meta ``failure_memory`` is the N the file was saved with (informative). Both arrays are
+always written (empty when F is). They are validated as D's are: shapes, NaN/Inf, actions
+inside the action space, and features outside the bounds dropped. Version 1 and 2 files are
+read as holding no failures.
 """
 from __future__ import annotations
 
@@ -27,9 +34,10 @@ from .actions import action_space_from_dict
 from .buffer import features_in_bounds
 
 FORMAT_NAME = "safeplan-safety-buffer"
-FORMAT_VERSION = 2
-READ_VERSIONS = (1, 2)  # version 1: no plans
+FORMAT_VERSION = 3
+READ_VERSIONS = (1, 2, 3)  # version 1: no plans; versions 1 and 2: no failure memory
 PLAN_ARRAYS = ("plan_features", "plan_actions", "plan_lengths", "plan_returns")
+FAILURE_ARRAYS = ("failure_features", "failure_actions")
 
 
 class BufferFileError(ValueError):
@@ -67,7 +75,7 @@ def save_shield(shield, path) -> Path:
     meta = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "feature_dim": shield.feature_dim,
             "action_space": shield.action_space.to_dict(), "cluster_rule": shield.config.cluster_rule,
             "rank_horizon": shield.config.rank_horizon,  # what the rewards field holds: H-step scores (informative)
-            "plan_horizon": shield.plans.horizon,
+            "plan_horizon": shield.plans.horizon, "failure_memory": shield.config.failure_memory,
             "clustered_rows": int(getattr(clusters, "n_seen_", 0)) if clusters is not None else shield._n_indexed}
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -75,7 +83,7 @@ def save_shield(shield, path) -> Path:
         with os.fdopen(handle, "wb") as stream:
             np.savez(stream, meta=np.array(json.dumps(meta)), features=stored.features,
                      actions=stored.actions, rewards=stored.rewards, centers=centers,
-                     **dict(zip(PLAN_ARRAYS, shield.plans.view())))
+                     **dict(zip(PLAN_ARRAYS, shield.plans.view())), **dict(zip(FAILURE_ARRAYS, shield.failures.view())))
             stream.flush()
             os.fsync(stream.fileno())
         os.replace(temporary, path)
@@ -96,6 +104,7 @@ def read_buffer_file(path, feature_dim: int, action_space, feature_bounds: tuple
         with np.load(path, allow_pickle=False) as data:
             arrays = {name: data[name] for name in ("meta", "features", "actions", "rewards", "centers")}
             plan_arrays = {name: data[name] for name in PLAN_ARRAYS if name in data.files}
+            failure_arrays = {name: data[name] for name in FAILURE_ARRAYS if name in data.files}
         meta = json.loads(str(arrays["meta"]))
     except FileNotFoundError:
         raise BufferFileError(f"{path}: no such safety buffer file") from None
@@ -134,8 +143,40 @@ def read_buffer_file(path, feature_dim: int, action_space, feature_bounds: tuple
             features, actions, rewards = features[keep], actions[keep], rewards[keep]
             centers = np.zeros((0, feature_dim), np.float32)  # fitted with the dropped tuples: refit
     plans = _read_plans(path, meta, plan_arrays, feature_dim, action_space, feature_bounds)
+    failures = _read_failures(path, meta, failure_arrays, feature_dim, action_space, feature_bounds)
     return {"meta": meta, "features": features, "actions": actions, "rewards": rewards, "centers": centers,
-            "dropped": dropped, "plans": plans}
+            "dropped": dropped, "plans": plans, "failures": failures}
+
+
+def _read_failures(path: Path, meta: dict, arrays: dict, feature_dim: int, action_space, feature_bounds) -> dict:
+    """The validated failure memory: features (F, d) float32, actions (F, action_dim) float64, and how
+    many rows were dropped for features outside ``feature_bounds``. Versions 1 and 2 have none."""
+    empty = {"features": np.zeros((0, feature_dim), np.float32), "actions": np.zeros((0, action_space.dim)), "dropped": 0}
+    if meta.get("version") in (1, 2):
+        return empty
+    missing = [name for name in FAILURE_ARRAYS if name not in arrays]
+    if missing:
+        raise BufferFileError(f"{path}: bad failure section (missing {', '.join(missing)})")
+    features, actions = (arrays[name] for name in FAILURE_ARRAYS)
+    count = features.shape[0] if features.ndim == 2 else -1
+    if count < 0 or features.shape != (count, feature_dim) or actions.shape != (count, action_space.dim):
+        raise BufferFileError(f"{path}: inconsistent failure array shapes failure_features {features.shape}, "
+                              f"failure_actions {actions.shape}")
+    if not all(a.dtype.kind in "iuf" for a in (features, actions)):
+        raise BufferFileError(f"{path}: failure arrays must hold real numbers, got {features.dtype} and {actions.dtype}")
+    if not (np.all(np.isfinite(features)) and np.all(np.isfinite(actions))):
+        raise BufferFileError(f"{path}: failure arrays contain NaN or Inf values")
+    if count and hasattr(action_space, "n"):
+        if not (np.all(actions == np.round(actions)) and actions.min() >= 0 and actions.max() < action_space.n):
+            raise BufferFileError(f"{path}: stores failure actions outside {action_space.describe()}")
+    if count and not all(map(action_space.contains, actions)):
+        raise BufferFileError(f"{path}: stores failure actions outside {action_space.describe()}")
+    features, actions, dropped = features.astype(np.float32), actions.astype(np.float64), 0
+    if feature_bounds is not None and count:
+        keep = features_in_bounds(features, feature_bounds)
+        dropped = int(count - keep.sum())
+        features, actions = features[keep], actions[keep]
+    return {"features": features, "actions": actions, "dropped": dropped}
 
 
 def _read_plans(path: Path, meta: dict, arrays: dict, feature_dim: int, action_space, feature_bounds) -> dict:

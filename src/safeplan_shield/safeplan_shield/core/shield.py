@@ -7,12 +7,25 @@ copies ("streams", numbered 0..K-1; stream 0 when there is one), all sharing D::
     next_obs, reward, ... = env.step(decision.action)
     shield.record(feature, decision.action, reward, cost, next_cost, stream=k)  # lines 12-13
     if episode_over: shield.end_episode(k)                             # line 17
+    # (with failure_memory > 0: shield.end_episode(k, failed=True) when it ended in a failure)
 
 ``decide_batch(actions, features, costs, streams)`` decides the K copies of one step at once
 and returns exactly what K ``decide`` calls in that order return (issue 21).
 
-``release_after``, ``rank_horizon``, ``release_prob`` and ``plan_horizon`` go beyond the
-paper; their defaults (0, 1, 0 and 1) are the paper's Algorithms 1 and 2 exactly.
+``release_after``, ``rank_horizon``, ``release_prob``, ``plan_horizon`` and ``failure_memory``
+go beyond the paper; their defaults (0, 1, 0, 1 and 0) are the paper's Algorithms 1 and 2 exactly.
+
+Failure memory (beyond the paper; ``failure_memory`` N > 0; failures.py has the details)
+------------------------------------------------------------------------------------------
+With N = 0 (the default) nothing below exists. With N > 0, ``record`` keeps each stream's
+last N dangerous (b_t, executed a_t) rows of its current danger visit, and
+``record_failure(stream)`` (or ``end_episode(stream, failed=True)``) moves them into the
+failure memory F (at most ``failure_capacity`` rows, oldest out first). In Algorithm 2, a
+proposal in A that an F entry of the same cluster of D holds (same action by the matching
+rule) is not kept: the max-reward tuple of A whose action no F entry of the cluster holds is
+executed (REPLACED; ``failure_vetoes`` counts these), or, when A has none, the proposal is
+kept after all. F is consulted by the one-step rule only (not by plans), is labelled by D's
+clusters at every rebuild, and is saved and loaded with D.
 
 Multi-step recovery plans (beyond the paper, its stated future work; ``plan_horizon`` H > 1)
 ------------------------------------------------------------------------------------------
@@ -64,6 +77,7 @@ from .persistence import read_buffer_file, save_shield
 from .cluster_index import ClusterIndex, ClusterIndexer, Relabelled
 from .clustering import CLUSTER_RULES, RecoveryClusters
 from .plans import PlanBuffer, PlanIndex
+from .failures import FailureIndex, FailureMemory
 
 
 @dataclass
@@ -83,6 +97,8 @@ class ShieldConfig:
     rank_horizon: int = 1  # 1 = paper (rank by r_t); H > 1: score a recovery r_t + ... + r_{t+H-1}
     release_prob: float = 0.0  # beyond the paper (0 = off): a REPLACED decision executes the proposal with this probability
     plan_horizon: int = 1  # beyond the paper (1 = off, the paper): H > 1 stores and follows recovery plans of up to H actions
+    failure_memory: int = 0  # beyond the paper (0 = off): N > 0 remembers the last N dangerous (b, a) of each failure; such a kept proposal is replaced
+    failure_capacity: int = 1024  # failure_memory > 0: the failure memory F holds at most this many rows (oldest out first)
     feature_low: float = -1000.0  # b_t entries outside [feature_low, feature_high] are refused; tasks declare theirs
     feature_high: float = 1000.0  # (navigation [-1, 1]); the defaults only guard unscaled library use
 
@@ -106,7 +122,8 @@ class ShieldConfig:
         if not (_is_number(self.feature_low) and _is_number(self.feature_high) and np.isfinite(self.feature_low)
                 and np.isfinite(self.feature_high) and self.feature_low < self.feature_high):
             raise ValueError(f"feature_low < feature_high must both be finite numbers, got {self.feature_low!r}, {self.feature_high!r}")
-        for name, minimum in (("release_after", 0), ("rank_horizon", 1), ("plan_horizon", 1)):
+        for name, minimum in (("release_after", 0), ("rank_horizon", 1), ("plan_horizon", 1), ("failure_memory", 0),
+                              ("failure_capacity", 1)):
             value = getattr(self, name)
             if not _is_integer(value) or value < minimum:
                 raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
@@ -124,7 +141,8 @@ ACTION_MATCHES = ("grid", "distance")
 # ends stay validate()'s: danger_threshold and match_tolerance refuse 0, release_prob refuses 1.
 CONFIG_LIMITS = {"danger_threshold": (0.0, 1.0), "match_tolerance": (0.0, 1.0), "release_prob": (0.0, 1.0),
                  "action_bins": (1, None), "refit_rows": (1, None), "refresh_rows": (1, None), "max_iter": (1, None),
-                 "release_after": (0, None), "rank_horizon": (1, None), "plan_horizon": (1, None)}
+                 "release_after": (0, None), "rank_horizon": (1, None), "plan_horizon": (1, None),
+                 "failure_memory": (0, None), "failure_capacity": (1, None)}
 
 
 def release_draw(seed: int, feature: np.ndarray, proposed: np.ndarray) -> float:
@@ -190,17 +208,19 @@ PLAN_ABANDON_CAUSES = ("danger_ended", "ran_out", "left_cluster", "episode_ended
 
 
 class _Stream:
-    """One stream's state: its run of replacements, recoveries awaiting their H rewards, and
-    (plan_horizon > 1) the current danger visit's last rows and its running plan."""
+    """One stream's state: its run of replacements, recoveries awaiting their H rewards,
+    (plan_horizon > 1) the current danger visit's last rows and its running plan, and
+    (failure_memory N > 0) the current danger visit's last N (b, a) rows."""
 
-    __slots__ = ("replaced", "pending", "visit", "plan", "plan_next")
+    __slots__ = ("replaced", "pending", "visit", "plan", "plan_next", "danger_rows")
 
-    def __init__(self, plan_horizon: int = 1):
+    def __init__(self, plan_horizon: int = 1, failure_memory: int = 0):
         self.replaced = 0  # REPLACED decisions in a row in this danger visit
         self.pending: deque[list] = deque()  # [feature (d,), action, score, rewards still to add]
         self.visit: deque[tuple] = deque(maxlen=plan_horizon)  # (feature (d,), action (action_dim,), reward)
         self.plan = -1  # the running plan's id, -1 when none
         self.plan_next = 0  # the running plan's next step
+        self.danger_rows: deque[tuple] = deque(maxlen=max(1, failure_memory))  # (feature (d,), action (action_dim,))
 
 
 def _stream_id(stream) -> int:
@@ -236,6 +256,11 @@ class SafetyShield:
         self.plan_abandoned = {cause: 0 for cause in PLAN_ABANDON_CAUSES}
         self.last_stored_plans: list[int] = []  # ids of the plans stored by the last record or end_stream call
         self._reset_plan_index()
+        # failure_memory > 0 (beyond the paper): F, its labels by D's clusters, and the vetoes it caused
+        self._remembering = self.config.failure_memory > 0
+        self.failures = FailureMemory(self.feature_dim, action_space, self.config.failure_capacity)
+        self.failure_vetoes = 0  # kept proposals replaced because F holds them
+        self.failure_unvetoed = 0  # F held them, but every action of A is in F: kept
 
     # -- Algorithm 1 ---------------------------------------------------------------
     def decide(self, action, feature, cost, stream: int = 0) -> ShieldDecision:
@@ -517,16 +542,21 @@ class SafetyShield:
         cost = finite_scalar(cost, "cost")
         next_cost = finite_scalar(next_cost, "next_cost")
         recovery = is_recovery(cost, next_cost, self.config.danger_threshold)
-        dangerous = self._planning and is_dangerous(cost, self.config.danger_threshold)
-        state = self._stream(stream) if self._planning else self._streams.get(stream)
+        in_danger = is_dangerous(cost, self.config.danger_threshold)
+        dangerous, remember = self._planning and in_danger, self._remembering and in_danger
+        state = self._stream(stream) if self._planning or self._remembering else self._streams.get(stream)
         pending = state.pending if state is not None else ()
-        if recovery or dangerous:
+        if recovery or dangerous or remember:
             feature = finite_feature(feature, self.feature_dim, self.config.feature_bounds).copy()
             action = self.action_space.clip(self.action_space.validate(action)).copy()  # D holds what ran: in the box
         if recovery or pending or dangerous:
             reward = finite_scalar(reward, "reward")
         if self._planning:
             self._record_visit(state, dangerous, recovery, feature, action, reward)
+        if remember:
+            state.danger_rows.append((feature, action))
+        elif self._remembering:
+            state.danger_rows.clear()  # a safe step: the next failure is not this visit's
         done = []
         for entry in pending:
             entry[2] += reward
@@ -590,11 +620,31 @@ class SafetyShield:
             self._abandon(state, "episode_ended")
         self._store([tuple(entry[:3]) for entry in state.pending] if state else [])
 
-    def end_episode(self, stream: int | None = None) -> None:
-        """Line 17: rebuild the clusters over everything stored so far; ``end_stream(stream)`` first when given."""
+    def record_failure(self, stream: int = 0) -> int:
+        """failure_memory N > 0: the stream's episode failed; the (b_t, a_t) rows of its last N dangerous
+        steps in the current danger visit (none when the step before the failure was safe) enter F.
+        They take effect at the next rebuild (``end_episode``). Returns how many entered (0 when off).
+        Call it after the failing step's ``record`` and before the stream's ``end_stream``."""
+        stream = _stream_id(stream)
+        state = self._streams.get(stream)
+        if not self._remembering or state is None or not state.danger_rows:
+            return 0
+        rows = list(state.danger_rows)
+        state.danger_rows.clear()
+        self.failures.extend(np.stack([row[0] for row in rows]), np.stack([row[1] for row in rows]))
+        return len(rows)
+
+    def end_episode(self, stream: int | None = None, failed: bool = False) -> None:
+        """Line 17: rebuild the clusters over everything stored so far; ``end_stream(stream)`` first when given.
+        ``failed`` (failure_memory > 0; ignored otherwise): the stream's episode ended in a failure,
+        ``record_failure(stream)`` first."""
         if stream is None:
+            if failed:
+                raise ValueError("end_episode(failed=True) needs the stream whose episode failed")
             self.last_stored = []
         else:
+            if failed:
+                self.record_failure(stream)
             self.end_stream(stream)
         self._rebuild()
 
@@ -638,6 +688,12 @@ class SafetyShield:
         if candidates == 0:
             return ShieldDecision(self._natural(proposed), Reason.NO_CANDIDATE, cluster, 0)
         if self._contains(proposed, cluster, start, stop):
+            if self._failure_index.vetoes and self._vetoed(proposed, cluster):
+                allowed = self._best_allowed(cluster, start, stop)
+                if allowed >= 0:
+                    self.failure_vetoes += 1
+                    return ShieldDecision(self._natural(self._actions[allowed]), Reason.REPLACED, cluster, candidates)
+                self.failure_unvetoed += 1
             return ShieldDecision(self._natural(proposed), Reason.PROPOSED_KEPT, cluster, candidates)
         best = self._best_candidate(cluster)
         return ShieldDecision(self._natural(self._actions[best]), Reason.REPLACED, cluster, candidates)
@@ -686,6 +742,39 @@ class SafetyShield:
             same_key = self._index.order[start + keys.searchsorted(key, "left"):start + keys.searchsorted(key, "right")]
         return bool((self._buckets[same_key] == self.action_space.buckets(proposed[None, :])).all(axis=1).any())
 
+    def _vetoed(self, proposed: np.ndarray, cluster: int) -> bool:
+        """failure_memory: an F entry of b_t's cluster holds the proposal (failures.py)."""
+        return self._failure_index.vetoed(proposed, cluster, self.config.action_match, self.config.match_tolerance)
+
+    def _best_allowed(self, cluster: int, start: int, stop: int) -> int:
+        """Index of the max-reward tuple of A whose action no F entry of the cluster holds (lowest
+        stored index on ties), -1 when there is none. k-means: found once per cluster and rebuild."""
+        index, key = self._failure_index, (cluster, self.config.action_match, self.config.match_tolerance)
+        if self._clusters is not None and key in index.best:
+            return index.best[key]
+        members = self._ties if self._clusters is None else self._index.order[start:stop]
+        allowed = members[index.allowed(cluster, self._actions[members], self._buckets[members], *key[1:])]
+        best = -1
+        if allowed.size:
+            rewards = self._rewards[allowed]
+            best = int(allowed[rewards == rewards.max()].min())
+        if self._clusters is not None:
+            index.best[key] = best
+        return best
+
+    def _index_failures(self) -> None:
+        """Label F's entries by the cluster of D they fall in (k-means: the nearest centre, as decide
+        finds b_t's; brute force: the nearest stored tuple, lowest index, as _locate names it)."""
+        if not self._remembering or not len(self.failures) or not self._n_indexed:
+            self._failure_index.build([], self.failures.actions)
+            return
+        features, actions = self.failures.view()
+        if self._clusters is None:
+            labels = [int(self._nearest_rows(feature)[0]) for feature in features]
+        else:
+            labels = nearest_clusters(self._clusters, features)
+        self._failure_index.build(labels, actions)
+
     def _key_of(self, proposed: np.ndarray):
         return self.action_space.keys(self.action_space.buckets(proposed[None, :]))[0]
 
@@ -713,8 +802,10 @@ class SafetyShield:
         buffer = SafetyBuffer(self.feature_dim, self.action_space, initial_capacity=max(1, len(data["rewards"])))
         buffer.extend(data["features"], data["actions"], data["rewards"])
         plans = self._loaded_plans(path, data["plans"])
-        previous = (self.buffer, self._clusters, self._n_indexed)
+        failures = self._loaded_failures(path, data["failures"])
+        previous = (self.buffer, self._clusters, self._n_indexed, self.failures, self._failure_index)
         self.buffer = buffer
+        self.failures = failures
         self._reset_clusters()
         try:
             same_rule = data["meta"].get("cluster_rule") == self.config.cluster_rule
@@ -726,7 +817,7 @@ class SafetyShield:
             if self._planning:
                 self._swap_plans(plans)
         except BaseException:
-            self.buffer, self._clusters, self._n_indexed = previous
+            self.buffer, self._clusters, self._n_indexed, self.failures, self._failure_index = previous
             self._lookup = None  # decide() takes the general path on whatever index is left
             raise
         return data["dropped"]
@@ -750,6 +841,24 @@ class SafetyShield:
         plans.extend(section["features"][keep], actions, section["lengths"][keep], section["returns"][keep])
         return plans
 
+    def _loaded_failures(self, path, section: dict) -> FailureMemory:
+        """A FailureMemory of the file's failure rows (none when failure_memory is 0: F is not used);
+        beyond failure_capacity only the newest are kept. Both cases warn."""
+        memory = FailureMemory(self.feature_dim, self.action_space, self.config.failure_capacity)
+        count = len(section["features"])
+        if section["dropped"]:
+            warnings.warn(f"{path}: dropped {section['dropped']} stored failures with features outside "
+                          f"[{self.config.feature_low:g}, {self.config.feature_high:g}]", stacklevel=3)
+        if not self._remembering:
+            if count:
+                warnings.warn(f"{path}: ignoring {count} stored failures (failure_memory is 0)", stacklevel=3)
+            return memory
+        if count > memory.capacity:
+            warnings.warn(f"{path}: kept the newest {memory.capacity} of {count} stored failures (failure_capacity)",
+                          stacklevel=3)
+        memory.extend(section["features"], section["actions"])
+        return memory
+
     def _swap_plans(self, plans: PlanBuffer) -> None:
         """Adopt loaded plans (refitting their clusters); running plans stop (``buffer_loaded``).
         On an error the previous plans stay, and nothing else changed."""
@@ -767,7 +876,7 @@ class SafetyShield:
         stream = _stream_id(stream)
         state = self._streams.get(stream)
         if state is None:
-            state = self._streams[stream] = _Stream(self.config.plan_horizon)
+            state = self._streams[stream] = _Stream(self.config.plan_horizon, self.config.failure_memory)
         return state
 
     def _store(self, tuples: list) -> None:
@@ -791,6 +900,7 @@ class SafetyShield:
             rule, self.config.refit_rows, self.config.refresh_rows, self.config.max_iter, self.config.seed)
         self._indexer = ClusterIndexer()
         self._n_indexed = 0
+        self._failure_index = FailureIndex(self.action_space, self._discrete)  # F's labels name D's clusters: none yet
         self._lookup = None  # discrete k-means: (candidates per cluster, best action per cluster) as lists
 
     def _index_tuples(self, stored, relabelled: Relabelled | None = None) -> None:
@@ -810,7 +920,9 @@ class SafetyShield:
                 self._count_presence(labels, n_clusters, relabelled if n_old else None)
         self._n_indexed = len(self.buffer)
         self._lookup = None
-        if self._clusters is not None and self._discrete and self._n_indexed and not self._planning:
+        if self._remembering:
+            self._index_failures()
+        if self._clusters is not None and self._discrete and self._n_indexed and not self._planning and not self._remembering:
             best = self._index.best  # -1 for an empty cluster: its entry is never used (no candidates)
             self._lookup = (np.diff(self._index.offsets).tolist(), self._actions[best, 0].astype(np.int64).tolist())
 
@@ -839,5 +951,8 @@ class SafetyShield:
     def summary(self) -> dict:
         """Counts for logs and tests."""
         plans = {"plans": len(self.plans), "plan_abandoned": dict(self.plan_abandoned)} if self._planning else {}
+        if self._remembering:
+            plans.update(failure_memory=len(self.failures), failure_vetoes=self.failure_vetoes,
+                         failure_unvetoed=self.failure_unvetoed)
         return {"buffer_size": len(self.buffer), "clusters": self.n_clusters, **self.counts, **plans,
                 "config": asdict(self.config)}

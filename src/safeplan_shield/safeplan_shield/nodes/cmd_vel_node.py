@@ -67,6 +67,8 @@ SHIELD_PARAMETERS = {
     "feature_low": ("b_t entries below this are refused", False),
     "feature_high": ("b_t entries above this are refused", False),
     "plan_horizon": ("beyond the paper: recovery plans of up to H steps (1 = the paper's one-step method)", True),
+    "failure_memory": ("beyond the paper: remember the last N dangerous (b, a) of each failure (0 = off)", True),
+    "failure_capacity": ("failure_memory > 0: at most this many remembered rows", True),
 }
 _OPEN_ENDS = {"danger_threshold": "(0, 1]: 0 is refused", "match_tolerance": "(0, 1]: 0 is refused",
               "release_prob": "[0, 1): 1 is refused", "state_timeout": "(0, 3600]: 0 is refused",

@@ -57,13 +57,18 @@ _HELP.update(danger_threshold="c_hat: the state is dangerous when cost >= this (
              release_after="after this many replacements in a row in one danger visit, execute the next proposal (0 = off)",
              rank_horizon="score a recovery by its reward plus the next H-1 rewards of its stream (1 = paper)",
              release_prob="probability that a replacement executes the proposal instead, [0, 1) (0 = off)",
-             plan_horizon="beyond the paper: store and follow multi-step recovery plans of up to H actions (1 = off, the paper)")
+             plan_horizon="beyond the paper: store and follow multi-step recovery plans of up to H actions (1 = off, the paper)",
+             failure_memory="beyond the paper: remember the last N dangerous (b, a) of each failed episode; such a kept "
+                            "proposal is replaced (0 = off, the paper; the step messages carry no failure flag, so "
+                            "only failures loaded with buffer_path are used)",
+             failure_capacity="failure_memory > 0: the failure memory holds at most this many rows (oldest out first)")
 # The open ends of closed ROS ranges, refused by ShieldConfig.validate().
 _OPEN_ENDS = {"danger_threshold": "(0, 1]: 0 is refused", "match_tolerance": "(0, 1]: 0 is refused",
               "release_prob": "[0, 1): 1 is refused"}
 # Parameters fixed at start-up: they shape the buffer itself (rank_horizon: what a stored score means).
 _STRUCTURAL = ("feature_dim", "action_kind", "n_actions", "action_low", "action_high", "action_bins", "cluster_rule",
                "refit_rows", "refresh_rows", "max_iter", "seed", "rank_horizon", "plan_horizon",
+               "failure_memory", "failure_capacity",
                "feature_low", "feature_high", "buffer_path", "copies", "fleet_topic", "fleet_plan_topic")
 # The session's trust bounds (ShieldSession.configure_trust), changeable at run time.
 _TRUST = ("max_abs_reward", "fleet_rate_limit", "fleet_burst", "fleet_allowed_publishers")
