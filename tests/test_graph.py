@@ -61,8 +61,40 @@ def test_one_episode_through_the_whole_graph(tmp_path):
     recording = read_recording(first)
     stamps = [decoded(recording, m).stamp_ns for m in recording.messages if m.topic == "/robot0/step"]
     assert len(stamps) == 501 and min(stamps) > 0 and stamps == sorted(stamps)  # every Step is stamped (issue 23)
+    check_recorded_scene(first, recording, set(stamps))
     metrics = (out / "learner/metrics.csv").read_text().splitlines()
     assert len(metrics) == 2 and metrics[0].startswith("epoch,env_steps,episodes")
+
+
+def check_recorded_scene(path, recording, step_stamps):
+    """The scene in the file, read by mcap-ros2-support alone (issue 23): one scene_static, one scene per
+    state stamped as its Step, and the robot in its decision's colour whenever its label names one."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from safeplan_sim.mcap_io import REASON_NAMES
+    from safeplan_sim.overlay import DECISION_COLOURS
+    with path.open("rb") as stream:
+        scenes = [(c.topic, d) for _, c, _, d in make_reader(stream, decoder_factories=[DecoderFactory()])
+                  .iter_decoded_messages(topics=["/robot0/scene", "/robot0/scene_static"])]
+    static = [d for t, d in scenes if t.endswith("/scene_static")]
+    states = [d for t, d in scenes if t.endswith("/scene")]
+    assert len(static) == 1 and {m.ns for m in static[0].markers} >= {"copy0/walls", "copy0/hazards"}
+    assert len(states) == 501 and all(m.header.frame_id == "map" for d in states for m in d.markers)
+    stamp = lambda m: m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec  # noqa: E731
+    assert {stamp(d.markers[0]) for d in states} == step_stamps
+    reasons = {decoded(recording, m).step: REASON_NAMES[decoded(recording, m).reason]
+               for m in recording.messages if m.topic == "/robot0/intervention"}
+    labelled = 0
+    for scene in states:
+        robot = next(m for m in scene.markers if m.ns == "copy0/robot" and m.id == 0)
+        label = next(m for m in scene.markers if m.ns == "copy0/label").text
+        named = [r for r in set(reasons.values()) if r in label]
+        if named:
+            labelled += 1
+            if named[0] in DECISION_COLOURS:
+                assert [round(255 * c) for c in (robot.color.r, robot.color.g, robot.color.b)] == \
+                    list(DECISION_COLOURS[named[0]])
+    assert labelled >= 0.9 * len(reasons)  # a state's markers wait for its decision (at most 0.25 s)
 
 
 def test_two_robots_feed_one_learner_and_share_recoveries(tmp_path):

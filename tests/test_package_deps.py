@@ -17,7 +17,7 @@ PACKAGES = ("safeplan_shield", "safeplan_sim", "safeplan_learner")
 # -pip install from PyPI; mcap-ros2-support is the key's own name (rosdistro's python.yaml).
 MODULE_KEYS = {
     **{ros: ros for ros in ("rclpy", "std_msgs", "std_srvs", "rcl_interfaces", "diagnostic_msgs", "geometry_msgs",
-                            "builtin_interfaces", "ament_index_python", "safeplan_interfaces", "safeplan_shield",
+                            "builtin_interfaces", "visualization_msgs", "ament_index_python", "safeplan_interfaces", "safeplan_shield",
                             "safeplan_sim", "safeplan_learner")},
     "numpy": "python3-numpy",
     "sklearn": "python3-sklearn",

@@ -13,6 +13,7 @@
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>visualization_msgs</exec_depend>  <!-- safeplan replay republishes the scene -->
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>safeplan_shield</exec_depend>
   <exec_depend>safeplan_sim</exec_depend>

@@ -12,6 +12,7 @@
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>visualization_msgs</exec_depend>  <!-- the scene topics -->
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>safeplan_shield</exec_depend>
   <exec_depend>python3-numpy</exec_depend>

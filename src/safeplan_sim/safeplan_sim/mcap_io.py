@@ -3,7 +3,10 @@
 An episode file carries one copy's own messages, typed safeplan_interfaces/msg/Step,
 Action, Intervention and PolicyInfo (the recorder splits each live batch by copy), on the
 topic names of the live graph (``step``, ``proposed_action``, ``executed_action``,
-``intervention``, ``policy_info``).
+``intervention``, ``policy_info``), and, when the sim draws one, its scene: ``scene`` and
+``scene_static`` (visualization_msgs/msg/MarkerArray, SCENE_TOPICS), stored as recorded, never
+decoded by these readers (``read_file`` keeps them apart, in ``EpisodeFile.scene``), and the
+Foxglove layout as the metadata record ``foxglove.layout``.
 
 rosbag2's MCAP conventions (rosbag2_storage_mcap, Jazzy), all written here: profile
 ``ros2``; one schema per message type, shared by every channel of that type, named
@@ -58,7 +61,12 @@ INTERVENTION, POLICY_INFO = "safeplan_interfaces/msg/Intervention", "safeplan_in
 TOPIC_TYPES = {"step": STEP, "proposed_action": ACTION, "executed_action": ACTION, "intervention": INTERVENTION,
                "policy_info": POLICY_INFO}
 EPISODE_TOPICS = {f"/{name}": type_name for name, type_name in TOPIC_TYPES.items()}  # the channels of a file, un-namespaced
-RECORDED_TYPES = frozenset(TOPIC_TYPES.values())
+# The sim's scene (issue 23): optional channels, stored as recorded and never decoded by safeplan's readers
+# (read_file keeps them apart, in EpisodeFile.scene); files recorded before them hold none.
+MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"
+SCENE_TOPICS = {"scene": MARKER_ARRAY, "scene_static": MARKER_ARRAY}
+SCENE_TYPES = frozenset(SCENE_TOPICS.values())
+RECORDED_TYPES = frozenset(TOPIC_TYPES.values()) | SCENE_TYPES
 SCHEMA_ENCODING, MESSAGE_ENCODING = "ros2msg", "cdr"
 # SHA-256 of schema texts the recorder wrote before the installed ones: Intervention.msg before
 # plan_id / plan_step (commits e09e772 and 1997b22); a file with any other text is refused.
@@ -71,6 +79,14 @@ QOS = [{"history": "keep_last", "depth": QUEUE_DEPTH, "reliability": "reliable",
         "deadline": {"sec": 0, "nsec": 0}, "lifespan": {"sec": 0, "nsec": 0}, "liveliness": "automatic",
         "liveliness_lease_duration": {"sec": 0, "nsec": 0}, "avoid_ros_namespace_conventions": False}]
 QOS_TEXT = yaml.safe_dump(QOS, sort_keys=False)
+# scene_static is transient local, depth 1 (a late subscriber gets the episode's static markers)
+STATIC_QOS = [{**QOS[0], "depth": 1, "durability": "transient_local"}]
+TOPIC_QOS = {"scene_static": STATIC_QOS}
+
+
+def offered_qos(topic: str) -> list:
+    """The QoS profiles a topic's channel records (by its last name component)."""
+    return TOPIC_QOS.get(topic.rsplit("/", 1)[-1], QOS)
 CHUNK_BYTES = 64 * 1024
 _SEPARATOR = "=" * 80
 # rosbag2's MSG_FIELD_TYPE_REGEX and PRIMITIVE_TYPES (local_message_definition_source.cpp)
@@ -81,6 +97,7 @@ _PRIMITIVES = {"bool", "byte", "char", "float32", "float64", "int8", "uint8", "i
 
 CUSTOM_CRC = "crc32"  # key of the CRC of the up-front `safeplan` metadata record's other entries
 INCOMPLETE = "incomplete"  # custom_data key of a file closed without its final step (the reason)
+LAYOUT_METADATA = "foxglove.layout"  # the metadata record of an embedded Foxglove layout (foxglove-sdk's name)
 
 
 def custom_crc(custom: dict) -> str:
@@ -403,7 +420,10 @@ def check_types(path, types) -> None:
 class EpisodeWriter:
     """Write one episode: ``write_cdr(topic, cdr_bytes, log_time_ns)`` (or ``write(topic, record, ...)``), then ``close()``."""
 
-    def __init__(self, path, topics: dict[str, str], custom_data: dict[str, str] | None = None):
+    def __init__(self, path, topics: dict[str, str], custom_data: dict[str, str] | None = None,
+                 layout: str | None = None):
+        """``layout``: a Foxglove layout (JSON text), stored as the metadata record ``foxglove.layout`` (key
+        '') as foxglove-sdk's MCAPWriter.write_layout stores one."""
         unknown = sorted(set(topics.values()) - RECORDED_TYPES)
         if unknown:
             raise ValueError(f"unsupported message type(s) {', '.join(unknown)}; supported: {', '.join(sorted(RECORDED_TYPES))}")
@@ -418,6 +438,8 @@ class EpisodeWriter:
         if self._custom_data:  # also up front, so a file killed before close still names its task and seed;
             # with its own CRC, since a killed file has no data-section CRC to cover it
             self._writer.add_metadata("safeplan", {**self._custom_data, CUSTOM_CRC: custom_crc(self._custom_data)})
+        if layout:
+            self._writer.add_metadata(LAYOUT_METADATA, {"": layout})
         self._channels, self._counts, self._types, schemas = {}, {}, dict(topics), {}
         for topic, type_name in topics.items():
             if type_name not in schemas:  # one schema per type, shared by every channel of that type (rosbag2)
@@ -425,7 +447,8 @@ class EpisodeWriter:
                                                                   message_definition(type_name).encode())
             self._channels[topic] = self._writer.register_channel(
                 topic, MESSAGE_ENCODING, schemas[type_name],
-                metadata={"offered_qos_profiles": QOS_TEXT, "topic_type_hash": type_hash(type_name)})
+                metadata={"offered_qos_profiles": yaml.safe_dump(offered_qos(topic), sort_keys=False),
+                          "topic_type_hash": type_hash(type_name)})
             self._counts[topic] = 0
         self._first, self._last = None, None
 
@@ -460,7 +483,8 @@ class EpisodeWriter:
             "starting_time": {"nanoseconds_since_epoch": start}, "message_count": sum(self._counts.values()),
             "topics_with_message_count": [
                 {"topic_metadata": {"name": topic, "type": self._types[topic], "serialization_format": "cdr",
-                                    "offered_qos_profiles": QOS, "type_description_hash": type_hash(self._types[topic])},
+                                    "offered_qos_profiles": offered_qos(topic),
+                                    "type_description_hash": type_hash(self._types[topic])},
                  "message_count": count} for topic, count in self._counts.items()],
             "compression_format": "", "compression_mode": "", "relative_file_paths": [target.name],
             "files": [{"path": target.name, "starting_time": {"nanoseconds_since_epoch": start},
@@ -508,9 +532,10 @@ class EpisodeFile(NamedTuple):
     """What ``read_file`` read: only data whose CRCs were checked."""
     path: Path
     metadata: dict  # the rosbag2 bag metadata ({"custom_data": ...} alone for a killed file)
-    messages: list  # RawMessage, in log-time order (file order among equal times)
+    messages: list  # RawMessage of the episode topics, in log-time order (file order among equal times)
     problem: str | None  # None for a complete file; one line for a truncated one read up to where it breaks
     schemas: tuple = ()  # the schema names recorded
+    scene: list = []  # RawMessage of the scene topics (SCENE_TOPICS), in log-time order, never decoded here
 
     @property
     def custom(self) -> dict:
@@ -550,7 +575,8 @@ def check_layout(path, schemas, channels) -> None:
     encoding ``ros2msg`` and a definition text in ``known_definitions`` (the full text with its
     dependencies, compared by SHA-256), one schema per type used; channels with message encoding
     ``cdr``, exactly one per episode topic (``TOPIC_TYPES``, by the last name component, so namespaces
-    and remaps that keep it are fine), each of its topic's type. OldLayoutError for a
+    and remaps that keep it are fine) and at most one per scene topic (``SCENE_TOPICS``), each of its
+    topic's type. OldLayoutError for a
     pre-safeplan_interfaces file; LayoutError otherwise: ``<file>: not a readable MCAP episode (wrong
     layout: <cause>)``. ``schemas``, ``channels``: mcap Schema / Channel records by id."""
     check_types(path, {s.name for s in schemas.values()})
@@ -565,13 +591,14 @@ def check_layout(path, schemas, channels) -> None:
             refuse(f"schema {schema.name}: its definition text (sha256 {digest[:16]}) is not the one the "
                    "recorder writes")
     names: dict[str, str] = {}
+    expected = {**TOPIC_TYPES, **SCENE_TOPICS}
     for channel in sorted(channels.values(), key=lambda c: c.id):
         topic, schema = channel.topic, schemas[channel.schema_id]
         name = topic.rsplit("/", 1)[-1]
-        if name not in TOPIC_TYPES:
-            refuse(f"channel {topic[:80]!r} is not an episode topic ({', '.join(TOPIC_TYPES)})")
-        if schema.name != TOPIC_TYPES[name]:
-            refuse(f"channel {topic!r} has type {schema.name}, expected {TOPIC_TYPES[name]}")
+        if name not in expected:
+            refuse(f"channel {topic[:80]!r} is not an episode topic ({', '.join(expected)})")
+        if schema.name != expected[name]:
+            refuse(f"channel {topic!r} has type {schema.name}, expected {expected[name]}")
         if channel.message_encoding != MESSAGE_ENCODING:
             refuse(f"channel {topic!r} has message encoding {channel.message_encoding[:40]!r}, "
                    f"expected {MESSAGE_ENCODING!r}")
@@ -581,7 +608,7 @@ def check_layout(path, schemas, channels) -> None:
     missing = [name for name in TOPIC_TYPES if name not in names]
     if missing:
         refuse(f"no {', '.join(missing)} channel")
-    unused = sorted({s.name for s in schemas.values()} - {TOPIC_TYPES[name] for name in names})
+    unused = sorted({s.name for s in schemas.values()} - {expected[name] for name in names})
     if unused or len(schemas) != len({s.name for s in schemas.values()}):
         refuse(f"schemas used by no channel or repeated: {', '.join(unused) or 'a repeated type'}")
 
@@ -738,8 +765,14 @@ def _read_complete(path: Path, data: bytes) -> EpisodeFile:
             raise ValueError("the rosbag2 custom_data is not a mapping")
         if any(stored.get(k) != v for k, v in custom.items()):
             raise ValueError("the rosbag2 custom_data differs from the safeplan metadata record")
-    messages = sorted(records.messages, key=lambda m: m.log_time_ns)
-    return EpisodeFile(path, bag, messages, None, tuple(sorted({s.name for s in records.schemas.values()})))
+    messages, scene = _split_scene(records.messages)
+    return EpisodeFile(path, bag, messages, None, tuple(sorted({s.name for s in records.schemas.values()})), scene)
+
+
+def _split_scene(messages) -> tuple[list, list]:
+    """(episode-topic messages, scene messages), each in log-time order."""
+    ordered = sorted(messages, key=lambda m: m.log_time_ns)
+    return [m for m in ordered if m.type not in SCENE_TYPES], [m for m in ordered if m.type in SCENE_TYPES]
 
 
 class _Finished(Exception):
@@ -778,8 +811,9 @@ def _read_partial(path: Path, data: bytes) -> EpisodeFile:
         raise ValueError(problem)
     check_layout(path, records.schemas, records.channels)
     metadata = {"custom_data": custom} if custom is not None else {}
-    messages = sorted(records.messages, key=lambda m: m.log_time_ns)
-    return EpisodeFile(path, metadata, messages, problem, tuple(sorted({s.name for s in records.schemas.values()})))
+    messages, scene = _split_scene(records.messages)
+    return EpisodeFile(path, metadata, messages, problem, tuple(sorted({s.name for s in records.schemas.values()})),
+                       scene)
 
 
 def read_file(path, partial: bool = False) -> EpisodeFile:

@@ -74,6 +74,15 @@ File names are ``episode_%06d.mcap`` of the uint64 id (at most 20 digits). An ep
 file already exists is refused (``exists``) and never overwritten. Every refusal is counted
 by cause in ``refused`` (``dropped`` is their sum; ``last_refusal`` describes the latest).
 
+The scene (optional: topics ``scene`` and ``scene_static``, visualization_msgs/MarkerArray):
+``add_scene(topic, copy, stamp_ns, cdr, log_time_ns)`` takes one copy's markers of one state
+(the node splits each message by the markers' ``copy<k>/`` namespace) and files them in the
+episode whose step record carries the same stamp (the sim stamps a state's markers with its
+step's stamp, and an episode's static markers with its step 0's); a message that comes before
+its step record waits for it (at most SCENE_WAITING per copy, then ``scene_unmatched``). Scene
+messages are stored as they came (their CDR is not decoded here: the node's rclpy decoded it,
+and readers never decode it), at most MAX_SCENE_BYTES each.
+
 What the recorder cannot tell apart: a valid record forged for exactly the (copy, episode,
 step) the sim's next one will have, arriving first, is stored and the real one refused as
 ``replayed_step`` (DDS here has no authentication; docs/security.md).
@@ -81,16 +90,21 @@ step) the sim's next one will have, arriving first, is stored and the real one r
 from __future__ import annotations
 
 import os
+from collections import OrderedDict
 from pathlib import Path
 
-from .mcap_io import ACTION, EPISODE_TOPICS, STEP, TOPIC_TYPES, EpisodeWriter, StepRecord, encode
+from .mcap_io import ACTION, EPISODE_TOPICS, SCENE_TOPICS, SCENE_TYPES, STEP, TOPIC_TYPES, EpisodeWriter, StepRecord, encode
 from .record_checks import RECORD_CAUSES, MessageLimits, RecordRefused, check_message
+from .scene_markers import scene_key
 
 __all__ = ["TOPIC_TYPES", "EpisodeRecorder", "REFUSALS", "FIRST_AHEAD", "episode_path", "incomplete_path",
            "recover_stale"]
 
 REFUSALS = ("unknown_topic", *RECORD_CAUSES, "bad_id", "off_scheme", "out_of_sequence", "replayed_step",
-            "out_of_order_step", "closed", "too_many_open", "exists", "write_error")
+            "out_of_order_step", "closed", "too_many_open", "exists", "write_error", "scene_unmatched")
+MAX_SCENE_BYTES = 1 << 20  # one copy's markers of one state; more is refused (``malformed``)
+SCENE_WAITING = 16  # scene messages per copy that may wait for the step record they belong to
+SCENE_STAMPS = 64  # step stamps remembered per copy to file scene messages by
 FIRST_AHEAD = 4  # a copy's first episode may be at most this many strides (x K) past the highest id opened
 
 
@@ -127,14 +141,19 @@ def _number(value) -> int:
 
 class EpisodeRecorder:
     def __init__(self, folder, topics: dict[str, str] | None = None, custom_data: dict | None = None,
-                 grace_ns: int = 500_000_000, close_budget: int = 4, max_open_episodes: int = 0,
+                 grace_ns: int = 500_000_000, close_budget: int = 4, max_open_episodes: int = 0, layout: str | None = None,
                  idle_timeout_ns: int = 30_000_000_000, limits: MessageLimits | None = None):
         self.folder = Path(folder)
         self.topics = dict(topics or EPISODE_TOPICS)
-        if sorted((t.rsplit("/", 1)[-1], k) for t, k in self.topics.items()) != sorted(TOPIC_TYPES.items()):
+        data = {t: k for t, k in self.topics.items() if k not in SCENE_TYPES}
+        scene = sorted((t.rsplit("/", 1)[-1], k) for t, k in self.topics.items() if k in SCENE_TYPES)
+        if sorted((t.rsplit("/", 1)[-1], k) for t, k in data.items()) != sorted(TOPIC_TYPES.items()) or \
+                scene not in ([], sorted(SCENE_TOPICS.items())):
             raise ValueError(f"the recorder records exactly the episode topics ({', '.join(TOPIC_TYPES)}, one each, "
-                             f"any namespace); got {', '.join(self.topics)}")
+                             f"any namespace), and either both scene topics ({', '.join(SCENE_TOPICS)}) or none; "
+                             f"got {', '.join(self.topics)}")
         self.custom_data = dict(custom_data or {})
+        self.layout = layout  # a Foxglove layout embedded in every file (EpisodeWriter)
         self.copies = max(1, _number(self.custom_data.get("copies")))  # K (1 when not given)
         task = str(self.custom_data.get("task") or "")
         self.limits = limits if limits is not None else MessageLimits.of_task(task) if task else MessageLimits()
@@ -163,6 +182,12 @@ class EpisodeRecorder:
         self.refused = dict.fromkeys(REFUSALS, 0)
         self.last_refusal = ""
         self.gaps, self.last_gap, self.gapped = 0, "", set()  # episodes with a skipped-ahead step record
+        # scene messages are filed by their markers' stamp: a step record's stamp, or an episode's step 0's
+        self.step_stamps: dict[int, OrderedDict] = {}  # copy -> stamp_ns -> episode, the latest SCENE_STAMPS
+        self.scene_waiting: dict[int, list] = {}  # copy -> [(topic, stamp_ns, cdr, log_time_ns)] before their step
+        self.static_stored: set[int] = set()  # episodes whose file holds a scene_static message
+        self.start_stamp: dict[int, tuple[int, int]] = {}  # copy -> (stamp_ns, episode) of its latest step 0
+        self.scene_stored = 0
         self.folder.mkdir(parents=True, exist_ok=True)
         self.recovered = recover_stale(self.folder)
 
@@ -215,7 +240,8 @@ class EpisodeRecorder:
             cause, text = "exists", f"{path} already exists (never overwritten; record into an empty folder)"
         else:
             try:
-                writer = EpisodeWriter(path, self.topics, {**self.custom_data, "episode": episode, "copy": copy})
+                writer = EpisodeWriter(path, self.topics, {**self.custom_data, "episode": episode, "copy": copy},
+                                       self.layout)
             except OSError as error:
                 cause, text = "write_error", f"cannot open {path}: {error}"
             else:
@@ -274,6 +300,7 @@ class EpisodeRecorder:
             self.last_step[episode] = record.step
             if record.terminated or record.truncated:
                 self.ending[episode] = log_time_ns
+            self._stamp_stored(copy, episode, record.step, record.stamp_ns)
         else:
             self.topic_step[episode][topic] = record.step
         return True
@@ -311,6 +338,67 @@ class EpisodeRecorder:
                     return "wrong_size", (f"{topic}: episode {episode} step {step}: {field} has {size} values, its "
                                           f"episode's {fixed[field]}")
         return None
+
+    # -- the scene -----------------------------------------------------------------------------------
+    def add_scene(self, topic: str, cdr: bytes, log_time_ns: int) -> bool:
+        """One copy's markers of one state (a MarkerArray's CDR whose markers are all in namespace ``copy<k>/``
+        and stamped alike: scene_markers.scene_key walks it, else ``malformed``), filed in the episode whose
+        step record has that stamp (scene_static: the step 0 of that stamp), once it is stored; up to
+        SCENE_WAITING per copy wait for it, the oldest refused (``scene_unmatched``) beyond.
+        A scene_static message for an episode that has one already is skipped (True: the sim repeats every
+        drawn copy's static markers when any copy starts an episode)."""
+        if self.topics.get(topic) not in SCENE_TYPES:
+            return self._refuse("unknown_topic", f"{topic!r}")
+        if len(cdr) > MAX_SCENE_BYTES:
+            return self._refuse("malformed", f"{topic}: {len(cdr)} bytes (at most {MAX_SCENE_BYTES})")
+        try:
+            copy, stamp_ns = scene_key(cdr)
+        except ValueError as error:
+            return self._refuse("malformed", f"{topic}: {error}")
+        if copy >= self.copies:
+            return self._refuse("off_scheme", f"{topic}: markers of copy {copy} with {self.copies} copies")
+        episode = self.step_stamps.get(copy, {}).get(stamp_ns)
+        start = self.start_stamp.get(copy)
+        if episode is None and start is not None and start[0] == stamp_ns:
+            episode = start[1]
+        if episode is None:
+            waiting = self.scene_waiting.setdefault(copy, [])
+            waiting.append((topic, stamp_ns, cdr, log_time_ns))
+            if len(waiting) > SCENE_WAITING:
+                old = waiting.pop(0)
+                return self._refuse("scene_unmatched", f"{old[0]} of copy {copy} stamped {old[1]}: no step record "
+                                                       "of that copy has that stamp")
+            return True
+        return self._store_scene(topic, copy, episode, cdr, log_time_ns)
+
+    def _store_scene(self, topic: str, copy: int, episode: int, cdr: bytes, log_time_ns: int) -> bool:
+        static = topic.rsplit("/", 1)[-1] == "scene_static"
+        if static and episode in self.static_stored:
+            return True
+        writer = self.writers.get(episode)
+        if writer is None:
+            return self._refuse("closed", f"{topic} for episode {episode} of copy {copy}, whose file is closed")
+        try:
+            writer.write_cdr(topic, cdr, log_time_ns)
+        except Exception as error:  # noqa: BLE001 - a full disk: counted, never a crash
+            return self._refuse("write_error", f"episode {episode}: {type(error).__name__}: {error}")
+        self.scene_stored += 1
+        if static:
+            self.static_stored.add(episode)
+        return True
+
+    def _stamp_stored(self, copy: int, episode: int, step: int, stamp_ns: int) -> None:
+        if step == 0:
+            self.start_stamp[copy] = (stamp_ns, episode)
+        stamps = self.step_stamps.setdefault(copy, OrderedDict())
+        stamps[stamp_ns] = episode
+        while len(stamps) > SCENE_STAMPS:
+            stamps.popitem(last=False)
+        waiting = self.scene_waiting.get(copy)
+        if waiting:
+            for item in [w for w in waiting if w[1] == stamp_ns]:
+                waiting.remove(item)
+                self._store_scene(item[0], copy, episode, item[2], item[3])
 
     def add_record(self, topic: str, record, log_time_ns: int) -> bool:
         """A StepRecord / ActionData / InterventionData / PolicyInfoData, encoded here (tests and tools)."""
@@ -350,6 +438,7 @@ class EpisodeRecorder:
         for state in (self.ending, self.last_step, self.topic_step, self.sizes, self.last_active):
             state.pop(episode, None)
         self.gapped.discard(episode)
+        self.static_stored.discard(episode)
         self.open_of[self.copy_of.pop(episode)].discard(episode)
         writer = self.writers.pop(episode)
         self.closed_episodes.add(episode)
@@ -371,4 +460,5 @@ class EpisodeRecorder:
         """Counts for the node's shutdown summary and /diagnostics."""
         return {"open": len(self.writers), "files": len(self.finished), "incomplete": len(self.incomplete),
                 "recovered": len(self.recovered), "gaps": self.gaps, "refused": self.dropped,
+                "scene_messages": self.scene_stored,
                 **{f"refused_{cause}": n for cause, n in self.refused.items()}}

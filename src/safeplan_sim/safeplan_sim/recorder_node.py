@@ -18,6 +18,13 @@ Every refused message is counted by cause, logged (throttled), reported on ``/di
 every ``diagnostics_period`` seconds (WARN once anything was refused; ``refused_<cause>``
 for every cause; header stamp, ``hardware_id``) and in the shutdown summary. No message,
 file or full disk makes the node exit.
+
+It also records the sim's scene: ``scene`` (visualization_msgs/MarkerArray, reliable, volatile)
+and ``scene_static`` (reliable, transient local, one per copy), each bound to its first writer
+and at most 1 MiB a message. Each message is one copy's markers of one state; its CDR is stored
+as it came (rclpy never decodes it here: a MarkerArray costs ~2 ms to decode in Python), filed by
+the core after it walks the bytes (recorder.py, ``add_scene``). Every file embeds the Foxglove layout named by ``foxglove_layout``
+(config/foxglove/safeplan_episode.json by default) as the metadata record ``foxglove.layout``.
 """
 from __future__ import annotations
 
@@ -28,13 +35,16 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
 from safeplan_interfaces.msg import ActionBatch, InterventionBatch, PolicyInfoBatch, StepBatch
+from visualization_msgs.msg import MarkerArray
 
 from safeplan_shield.nodes.bound_topics import BOUND_CAUSES, BoundSubscription
 from safeplan_shield.messaging.messages import QUEUE_DEPTH, action_batch_max_bytes, step_batch_max_bytes
 from safeplan_shield.nodes.node_main import run_node
 from safeplan_shield.nodes.node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
 
-from .recorder import TOPIC_TYPES, EpisodeRecorder
+from .mcap_io import SCENE_TOPICS
+from .recorder import MAX_SCENE_BYTES, TOPIC_TYPES, EpisodeRecorder
+from .registry import foxglove_layout
 
 QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=QUEUE_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
                  durability=DurabilityPolicy.VOLATILE)
@@ -58,10 +68,16 @@ class RecorderNode(Node):
                 "(episode_NNNNNN_incomplete.mcap; 0 = never)", True, (0.0, 86_400.0))
         declare(self, "diagnostics_period", 1.0, "seconds between /diagnostics reports", True, (0.01, 3600.0))
         declare(self, "hardware_id", "", "hardware_id of /diagnostics statuses ('' = the namespace, or 'safeplan')")
-        topics = {name: self.resolve_topic_name(name) for name in TOPIC_TYPES}
+        declare(self, "foxglove_layout", "safeplan_episode", "the shipped Foxglove layout (config/foxglove/<name>.json) "
+                "embedded in each file as metadata 'foxglove.layout' ('' = none)", True)
+        topics = {name: self.resolve_topic_name(name) for name in (*TOPIC_TYPES, *SCENE_TOPICS)}
         custom = {name: self.get_parameter(name).value for name in ("task", "seed", "copies")}
         value = lambda name: self.get_parameter(name).value  # noqa: E731
-        self.recorder = EpisodeRecorder(value("folder"), {topics[n]: t for n, t in TOPIC_TYPES.items()}, custom,
+        types = {topics[n]: t for n, t in {**TOPIC_TYPES, **SCENE_TOPICS}.items()}
+        layout = foxglove_layout(value("foxglove_layout")) if value("foxglove_layout") else None
+        if value("foxglove_layout") and layout is None:
+            self.get_logger().warning(f"no Foxglove layout {value('foxglove_layout')!r} found; files embed none")
+        self.recorder = EpisodeRecorder(value("folder"), types, custom, layout=layout,
                                         max_open_episodes=value("max_open_episodes"),
                                         idle_timeout_ns=int(value("idle_timeout_s") * 1e9))
         for path in self.recorder.recovered:
@@ -73,6 +89,12 @@ class RecorderNode(Node):
         self.bound = {name: BoundSubscription(  # each bound to its first DDS writer: a second one is refused
             self, kind, name, self._on_batch(topics[name], field, name == "step"), QOS,
             bounds.get(name, action_batch_max_bytes(copies, most))) for name, (kind, field) in BATCHES.items()}
+        static_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=min(copies, QUEUE_DEPTH),  # one per copy
+                                reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        for name in SCENE_TOPICS:  # stored as they come: the core walks their CDR, nothing decodes them
+            self.bound[name] = BoundSubscription(self, MarkerArray, name, self._on_scene(topics[name]),
+                                                 static_qos if name == "scene_static" else QOS, MAX_SCENE_BYTES,
+                                                 decode=False)
         self.create_timer(0.1, self._close_due)
         self._diagnostics = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_DEPTH)
         self.create_timer(value("diagnostics_period"), self._report)
@@ -129,6 +151,14 @@ class RecorderNode(Node):
             if self.recorder.dropped != refused:
                 self.get_logger().warning(f"{topic}: refused {self.recorder.last_refusal}", throttle_duration_sec=5.0)
         return on_batch
+
+    def _on_scene(self, topic: str):
+        def on_scene(cdr: bytes) -> None:
+            refused = self.recorder.dropped
+            self.recorder.add_scene(topic, cdr, self._now())
+            if self.recorder.dropped != refused:
+                self.get_logger().warning(f"{topic}: refused {self.recorder.last_refusal}", throttle_duration_sec=5.0)
+        return on_scene
 
     def _now(self) -> int:
         return self.get_clock().now().nanoseconds

@@ -66,6 +66,15 @@ def task_parameters(name: str) -> dict:
     return {}
 
 
+def foxglove_layout(name: str = "safeplan_episode") -> str | None:
+    """The text of config/foxglove/<name>.json (the shipped Foxglove layouts), or None when none is found."""
+    for directory in config_dirs():
+        path = directory / "foxglove" / f"{name}.json"
+        if path.is_file():
+            return path.read_text()
+    return None
+
+
 def make_task(name: str, render_mode=None, **overrides) -> gym.Env:
     """Make a task by short name or id, with its parameter file and keyword overrides applied.
 

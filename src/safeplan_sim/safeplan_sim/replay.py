@@ -34,6 +34,7 @@ class Recording(NamedTuple):
     metadata: dict  # the rosbag2 metadata (custom_data holds task, seed, copies, episode)
     messages: list[RecordedMessage]  # in log-time order
     problem: str | None  # one line when the file is truncated (the messages are those before the break)
+    scene: list[RecordedMessage] = []  # the scene topics' MarkerArray messages (never decoded here), in log-time order
 
 
 def read_recording(path) -> Recording:
@@ -41,7 +42,7 @@ def read_recording(path) -> Recording:
     ValueError naming the file and the cause when any check fails; a file without its end (a killed
     recording) up to where it breaks, with ``problem`` saying where; a ValueError when nothing is readable."""
     file = read_file(path, partial=True)
-    return Recording(file.path, file.metadata, file.messages, file.problem)
+    return Recording(file.path, file.metadata, file.messages, file.problem, file.scene)
 
 
 def decoded(recording: Recording, message: RecordedMessage):

@@ -11,6 +11,15 @@ start once ``min_subscribers`` nodes subscribe to ``step``, a publisher of
 step), and ``start_delay`` more
 seconds have passed for the endpoints to match; from then on a batch that gets no valid
 answer within ``action_timeout`` seconds gets the task's safe default action in every copy.
+
+The scene (scene.py builds it, scene_markers.py writes its CDR): ``scene_static``
+(visualization_msgs/MarkerArray, reliable, transient local, depth = the copies drawn: a late
+subscriber still gets them) whenever a drawn copy starts an episode, and ``scene`` (MarkerArray,
+reliable, volatile, depth QUEUE_DEPTH) once per state, both in the fixed frame ``map``, one
+message per drawn copy (the first ``scene_copies`` copies; -1: all, 0: none). Each state's robot is coloured by the shield's decision for the
+action taken from it, read from ``intervention`` (InterventionBatch, bound to its first
+writer, display only): the state's markers wait for it (at most 0.25 s), or go out at once
+when nothing publishes interventions (an unshielded graph).
 """
 from __future__ import annotations
 
@@ -20,20 +29,31 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
 
 from safeplan_shield.nodes.node_main import run_node
 from safeplan_shield.nodes.node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
-from safeplan_interfaces.msg import ActionBatch, StepBatch
+from safeplan_interfaces.msg import ActionBatch, InterventionBatch, StepBatch
 
 from safeplan_shield.nodes.bound_topics import BoundSubscription
 from safeplan_shield.messaging.messages import QUEUE_DEPTH, action_batch_max_bytes, action_batch_records, step_batch_message
 
 from .lockstep import LockstepSim
+from .mcap_io import REASON_NAMES
+from .scene import SceneStream
+from .scene_markers import encode_marker_array
 
 # Above these the safe default would never come (inf, 1e300) or the sim would never start.
 MAX_ACTION_TIMEOUT = 60.0
 MAX_START_DELAY = 3600.0
+
+
+def static_qos(copies: int) -> QoSProfile:
+    """scene_static: each drawn copy's latest static markers for any subscriber that joins later."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=max(1, min(copies, QUEUE_DEPTH)),
+                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 class SimNode(Node):
@@ -48,7 +68,8 @@ class SimNode(Node):
                 ("action_timeout", 0.5, "seconds to wait for an action before the safe default, in (0, 60]", False,
                  (0.0, MAX_ACTION_TIMEOUT)),
                 ("hardware_id", "", "hardware_id of /diagnostics statuses ('' = the namespace, or 'safeplan')", False,
-                 None)):
+                 None),
+                ("scene_copies", -1, "copies drawn on scene / scene_static (-1 = all, 0 = no scene)", True, (-1, None))):
             declare(self, name, default, text, read_only, limits, "(0, 60]: 0 is refused" if name == "action_timeout" else "")
         refused = self._on_set_parameters([self.get_parameter("action_timeout")])
         if not refused.successful:
@@ -63,6 +84,14 @@ class SimNode(Node):
                                                action_batch_max_bytes(self.sim.copies, self.sim.action_dim))
         self._action_sub = self._action_bound.subscription
         self.create_service(Trigger, "~/reset", self._on_reset)
+        drawn = self.get_parameter("scene_copies").value
+        self.scene = SceneStream(self.sim.envs, self.sim.copies if drawn < 0 else drawn)
+        self._scene_pub = self._scene_static_pub = self._decision_bound = None
+        if self.scene.drawn:
+            self._scene_pub = self.create_publisher(MarkerArray, "scene", QUEUE_DEPTH)
+            self._scene_static_pub = self.create_publisher(MarkerArray, "scene_static", static_qos(self.scene.drawn))
+            self._decision_bound = BoundSubscription(self, InterventionBatch, "intervention", self._on_decisions,
+                                                     QUEUE_DEPTH, action_batch_max_bytes(self.sim.copies, self.sim.action_dim))
         self._published_at = None
         self._ready_since = None
         self.create_timer(0.005, self._tick)
@@ -87,10 +116,30 @@ class SimNode(Node):
         return True
 
     def _publish(self, records) -> None:
-        self._step_pub.publish(step_batch_message(records, self.get_clock().now().to_msg()))
+        now = self.get_clock().now()
+        self._step_pub.publish(step_batch_message(records, now.to_msg()))
         self._published_at = time.monotonic()
+        if self.scene.drawn:
+            wait = self._decision_bound.subscription.get_publisher_count() > 0
+            static, frames = self.scene.step(records, now.nanoseconds, self._published_at, wait)
+            self._publish_frames(static or (), self._scene_static_pub)
+            self._publish_frames(frames)
+
+    def _publish_frames(self, frames, publisher=None) -> None:
+        for frame in frames:  # one copy's markers a message, as CDR bytes
+            (publisher or self._scene_pub).publish(encode_marker_array([frame]))
+
+    def _on_decisions(self, msg: InterventionBatch) -> None:
+        try:
+            entries = [(i.copy, i.episode, i.step, REASON_NAMES[i.reason], i.cluster, i.candidates, i.plan_id,
+                        i.plan_step) for i in msg.interventions]
+        except IndexError:  # an unknown reason: not drawn (the shield's own checks are the recorder's)
+            return
+        self._publish_frames(self.scene.decide(entries, time.monotonic()))
 
     def _tick(self) -> None:
+        if self.scene.pending:
+            self._publish_frames(self.scene.due(time.monotonic()))
         if not self.sim.started:
             if self._ready_since is None and self._graph_ready():
                 self._ready_since = time.monotonic()

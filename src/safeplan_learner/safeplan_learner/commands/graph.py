@@ -111,9 +111,10 @@ def plan_graph(task: str, algo: str, steps: int, seed: int, out: Path, robots: i
         nodes.append(NodeProcess(f"robot{i}/sim_node", "safeplan_sim", "sim_node", ns,
                                  {"task": task, "seed": sim_seed, "copies": copies, "action_timeout": float(action_timeout),
                                   "min_subscribers": 3 if shielded else 2, "start_delay": START_DELAY,
-                                  # the recorder (and the shield) listen to every topic before the first step
-                                  "start_topics": ["executed_action=2", "policy_info=1"] + (
-                                      ["proposed_action=2", "intervention=1"] if shielded else [])}))
+                                  # the recorder (and the shield) listen to every topic before the first step;
+                                  # intervention=2: the recorder and the sim (it colours the scene's robot)
+                                  "start_topics": ["executed_action=2", "policy_info=1", "scene=1", "scene_static=1"] + (
+                                      ["proposed_action=2", "intervention=2"] if shielded else [])}))
     return nodes
 
 

@@ -1,11 +1,12 @@
 """``safeplan replay FILE.mcap``: republish a recorded episode, verify it against a re-simulation, render it.
 
-    safeplan replay FILE.mcap [--fast] [--verify] [--video out.mp4 [--video-size PX] [--plain]] [--publish] [--ros-args ...]
+    safeplan replay FILE.mcap [--fast] [--delay S] [--verify] [--video out.mp4 [--video-size PX] [--plain]] [--publish] [--ros-args ...]
 
 Without --verify or --video the episode is republished on its recorded topics with the
 recorded types (one copy's safeplan_interfaces Step / Action / Intervention / PolicyInfo,
-the recorded CDR bytes unchanged, as ``ros2 bag play`` would), at the recorded rate, or as
-fast as possible with --fast;
+and the scene's visualization_msgs/MarkerArray on ``scene`` and ``scene_static`` when the
+file has them, the latter transient local as the sim offers it; the recorded CDR bytes
+unchanged, as ``ros2 bag play`` would), at the recorded rate, or as fast as possible with --fast;
 --publish republishes as well when --verify / --video is given. Remap topics with
 ``--ros-args -r /robot0/step:=/step``. A truncated file (a recorder killed mid-write)
 replays up to its last CRC-checked chunk, with a one-line warning naming where it breaks;
@@ -34,30 +35,37 @@ def publish(recording, fast: bool, ros_args: list[str], start_delay: float = 1.0
     """Republish every message on its topic; returns (messages, seconds)."""
     import rclpy
     from safeplan_interfaces.msg import Action, Intervention, PolicyInfo, Step
+    from visualization_msgs.msg import MarkerArray
 
     from safeplan_shield.messaging.messages import QUEUE_DEPTH
     from safeplan_shield.nodes.ros_env import keep_dds_local
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    # as the sim offers scene_static: a late subscriber still gets the static markers
+    static_qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
     types = {f"safeplan_interfaces/msg/{t.__name__}": t for t in (Step, Action, Intervention, PolicyInfo)}
+    types["visualization_msgs/msg/MarkerArray"] = MarkerArray
+    messages = sorted([*recording.messages, *recording.scene], key=lambda m: m.log_time_ns)
     keep_dds_local()
     rclpy.init(args=["safeplan_replay", *ros_args])
     node = rclpy.create_node("safeplan_replay")
     try:
         publishers = {}
-        for message in recording.messages:
+        for message in messages:
             if message.topic not in publishers:
                 if message.type not in types:
                     raise ValueError(f"{recording.path}: cannot republish type {message.type} on {message.topic}")
-                publishers[message.topic] = node.create_publisher(types[message.type], message.topic, QUEUE_DEPTH)
+                qos = static_qos if message.topic.rsplit("/", 1)[-1] == "scene_static" else QUEUE_DEPTH
+                publishers[message.topic] = node.create_publisher(types[message.type], message.topic, qos)
         time.sleep(start_delay)  # let subscribers discover the publishers
         started = time.monotonic()
-        first = recording.messages[0].log_time_ns if recording.messages else 0
-        for message in recording.messages:
+        first = messages[0].log_time_ns if messages else 0
+        for message in messages:
             if not fast:
                 wait = (message.log_time_ns - first) / 1e9 - (time.monotonic() - started)
                 if wait > 0:
                     time.sleep(wait)
             publishers[message.topic].publish(message.cdr)
-        return len(recording.messages), time.monotonic() - started
+        return len(messages), time.monotonic() - started
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
@@ -70,6 +78,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="safeplan replay", description=__doc__.splitlines()[0])
     parser.add_argument("file", help="an episode .mcap written by recorder_node (or its .tmp if the recorder was killed)")
     parser.add_argument("--fast", action="store_true", help="publish as fast as possible instead of at the recorded rate")
+    parser.add_argument("--delay", type=float, default=1.0, metavar="S",
+                        help="seconds to wait for subscribers to discover the publishers before publishing (as ros2 bag "
+                             "play's --delay; default 1)")
     parser.add_argument("--verify", action="store_true", help="re-simulate the recorded actions; report the largest divergence")
     parser.add_argument("--video", metavar="OUT.mp4", help="render the episode offscreen to an mp4 (MUJOCO_GL=egl)")
     parser.add_argument("--video-size", type=int, metavar="PX", help="square render size of the video, even, 16-480 (default: the task's render_size)")
@@ -105,8 +116,9 @@ def main(argv=None) -> int:
             if args.verify and max(result.max_obs, result.max_reward, result.max_cost) > VERIFY_TOLERANCE:
                 code = 1
         if args.publish or not (args.verify or args.video):
-            count, seconds = publish(recording, args.fast, ros_args)
-            print(f"replayed {count} messages on {len({m.topic for m in recording.messages})} topics in {seconds:.2f} s")
+            count, seconds = publish(recording, args.fast, ros_args, max(0.0, args.delay))
+            topics = len({m.topic for m in (*recording.messages, *recording.scene)})
+            print(f"replayed {count} messages on {topics} topics in {seconds:.2f} s")
     except (ValueError, RuntimeError) as error:
         print(f"safeplan replay: {str(error).splitlines()[0]}", file=sys.stderr)
         return 2

@@ -31,10 +31,13 @@ MIN_REFRESH_S = 0.05  # ... and at most this often on refusals (a flood cannot b
 class BoundSubscription:
     """A raw subscription of ``msg_type`` on ``topic`` whose ``callback(msg)`` only sees messages
     from the topic's bound writer. ``on_rebind(writer)`` is called before the first message of a
-    new binding (a restarted publisher). ``allowed``: node names or GIDs that may be bound."""
+    new binding (a restarted publisher). ``allowed``: node names or GIDs that may be bound.
+    ``decode`` False: ``callback`` gets the serialised bytes (a caller that checks them itself)."""
 
-    def __init__(self, node, msg_type, topic: str, callback, qos, max_bytes: int, allowed=(), on_rebind=None):
+    def __init__(self, node, msg_type, topic: str, callback, qos, max_bytes: int, allowed=(), on_rebind=None,
+                 decode: bool = True):
         self.node, self.msg_type, self.callback, self.on_rebind = node, msg_type, callback, on_rebind
+        self.decode = decode
         self.max_bytes = int(max_bytes)
         self.subscription = node.create_subscription(msg_type, topic, self._on_message, qos, raw=True)
         self.subscription._callback_type = Subscription.CallbackType.WithMessageInfo
@@ -70,7 +73,7 @@ class BoundSubscription:
                                            f"{self.binding.describe()})", throttle_duration_sec=5.0)
             return None
         try:
-            msg = deserialize_message(data, self.msg_type)
+            msg = deserialize_message(data, self.msg_type) if self.decode else bytes(data)
         except Exception:  # noqa: BLE001 - bytes that do not decode are refused, whatever rclpy raises
             return self._refuse("undecodable")
         if self.binding.just_bound:
