@@ -278,9 +278,20 @@ def recorded(tmp_path_factory):
             return original(self, *args, **kwargs)
         return call
 
+    def logged_batch(self, proposals, features, costs, streams=None):
+        """The trainer decides a step's copies with one decide_batch: logged as its K decide() calls."""
+        shields.append(self)
+        ids = list(range(len(costs))) if streams is None else list(streams)
+        for proposal, feature, cost, stream in zip(proposals, features, costs, ids):
+            calls.append(("decide", (np.array(proposal, copy=True), np.array(feature, copy=True), cost),
+                          {"stream": int(stream)}))
+        return original_batch(self, proposals, features, costs, streams)
+
+    original_batch = SafetyShield.decide_batch
     with pytest.MonkeyPatch.context() as patch:
         for name in ("decide", "record", "end_episode", "end_stream"):
             patch.setattr(SafetyShield, name, logged(name))
+        patch.setattr(SafetyShield, "decide_batch", logged_batch)
         train("goal_nav", "ppo_buffer", 3200, 0, tmp_path_factory.mktemp("run") / "run", quiet=True,
               overrides={"train.steps_per_epoch": 1600, "train.n_envs": 16, "train.record_during_pretrain": True,
                          "task.danger_radius": 0.8})
