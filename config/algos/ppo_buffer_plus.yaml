@@ -4,6 +4,11 @@
 #   0.2, so D stops collapsing to the first action that recovered (a way out of the lock-in);
 # - train.intervention_penalty 0.1: the learner sees -0.1 at every replaced step, so a policy
 #   that leans on the shield (drives into danger and gets bounced out) pays for it.
+# - shield.failure_memory 3 (issue 22): the last 3 dangerous (b, a) rows of every failed episode
+#   enter a failure memory F; in danger a proposal that would be kept because it is in A, but
+#   whose action failed in the same cluster of D, is replaced by A's best action that has not
+#   (docs/benchmarks.md, issue 22: 0.49x -> 0.37x PPO's failures on goal_nav at equal return;
+#   a no-op where D holds a single action).
 # Everything else mirrors ppo_buffer.yaml.
 train:
   n_envs: 4
@@ -36,3 +41,4 @@ shield:
   max_iter: 100
   seed: 0
   release_prob: 0.2
+  failure_memory: 3
