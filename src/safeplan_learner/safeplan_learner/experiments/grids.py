@@ -26,7 +26,7 @@ THRESHOLDS = {"goal_nav": ("danger_radius", (0.05, 0.1, 0.15, 0.25)),
               "survival_nav": ("danger_radius", (0.05, 0.1, 0.15, 0.25)),
               "fetch_push": ("height_margin", (0.005, 0.01, 0.02, 0.03)),
               "pen": ("height_margin", (0.01, 0.03, 0.05, 0.07)),
-              "egg": ("force_margin", (0.5, 1.0, 2.0, 3.0))}
+              "egg": ("force_margin", (6.0, 9.0, 12.0, 15.0))}  # around its default, 12 N (issue 22)
 
 
 @dataclass(frozen=True)
