@@ -99,13 +99,14 @@ def check_recorded_scene(path, recording, step_stamps):
 
 def test_two_robots_feed_one_learner_and_share_recoveries(tmp_path):
     out = tmp_path / "fleet"
-    summary = run_graph("survival_nav", "ppo_buffer", 1000, 1, out, robots=2, steps_per_epoch=1000, quiet=True)
-    assert summary["unclean_exits"] == {} and summary["trained_steps"] >= 1000
+    # 2,000 steps: a random survival_nav policy recovers 5-13 times per 1,250 recorded steps, and 1,000 once gave none
+    summary = run_graph("survival_nav", "ppo_buffer", 2000, 1, out, robots=2, steps_per_epoch=2000, quiet=True)
+    assert summary["unclean_exits"] == {} and summary["trained_steps"] >= 2000
     for i in (0, 1):
         assert list((out / f"robot{i}/episodes").glob("episode_*.mcap"))
     buffers = [read_buffer_file(out / f"robot{i}/shield_buffer.npz", 64, DiscreteActions(5)) for i in (0, 1)]
     sizes = [len(b["rewards"]) for b in buffers]
-    assert sizes[0] == sizes[1] > 0  # each shield holds its own recoveries and every one the other shared
+    assert sizes[0] == sizes[1] > 0, (sizes, summary)  # each holds its own recoveries and every one the other shared
     assert sorted(buffers[0]["rewards"].tolist()) == sorted(buffers[1]["rewards"].tolist())
     assert processes_mentioning(str(out)) == []
 
