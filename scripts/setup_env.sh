@@ -16,15 +16,27 @@ STAMP="$VENV/.safeplan-installed"
 WANT="$(cat "$REPO/requirements.txt" "$REPO"/src/*/setup.py "$REPO"/src/*/setup.cfg | sha256sum | cut -d' ' -f1)"
 if [ "$(cat "$STAMP" 2>/dev/null)" != "$WANT" ]; then
   echo "safeplan: installing into $VENV (log: $VENV/install.log) ..."
-  if ! "$VENV/bin/python" -m pip install --disable-pip-version-check -r "$REPO/requirements.txt" \
-       -e "$REPO/src/safeplan_shield" -e "$REPO/src/safeplan_sim" -e "$REPO/src/safeplan_learner" \
-       > "$VENV/install.log" 2>&1; then
-    grep -v "^WARNING: Location" "$VENV/install.log" | tail -20 >&2
-    echo "safeplan: install failed; full log in $VENV/install.log" >&2
-    exit 1
+  SECONDS=0
+  PACKAGES=(-r "$REPO/requirements.txt" -e "$REPO/src/safeplan_shield" -e "$REPO/src/safeplan_sim" -e "$REPO/src/safeplan_learner")
+  # uv (pinned) downloads in parallel and skips byte-compiling: ~15 s against pip's ~150 s here. It
+  # gets pip's find-links (where the CPU torch wheel lies); pip does the install if uv cannot.
+  LINKS="$("$VENV/bin/python" -m pip config list 2>/dev/null | sed -n "s/^[^.]*\.find-links='\(.*\)'$/\1/p" | head -1)"
+  LINKS="${PIP_FIND_LINKS:-$LINKS}"
+  if "$VENV/bin/python" -m pip install --disable-pip-version-check uv==0.13.15 > "$VENV/install.log" 2>&1 &&
+     "$VENV/bin/uv" pip install --python "$VENV/bin/python" ${LINKS:+--find-links "$LINKS"} "${PACKAGES[@]}" \
+       >> "$VENV/install.log" 2>&1; then
+    INSTALLER=uv
+  else
+    echo "safeplan: uv could not install (see $VENV/install.log); using pip" >&2
+    INSTALLER=pip
+    if ! "$VENV/bin/python" -m pip install --disable-pip-version-check "${PACKAGES[@]}" >> "$VENV/install.log" 2>&1; then
+      grep -v "^WARNING: Location" "$VENV/install.log" | tail -20 >&2
+      echo "safeplan: install failed; full log in $VENV/install.log" >&2
+      exit 1
+    fi
   fi
   echo "$WANT" > "$STAMP"
-  echo "safeplan: install done"
+  echo "safeplan: install done ($INSTALLER, ${SECONDS} s)"
 fi
 source "$REPO/scripts/build_interfaces.sh"
 export PATH="$VENV/bin:$PATH"

@@ -6,6 +6,7 @@ import json
 import os
 import pickle
 import pickletools
+import re
 import threading
 import time
 import zipfile
@@ -60,7 +61,8 @@ def malicious_checkpoint(path, marker) -> bytes:
 def one_line_naming(refusal: CheckpointRefused, cause: str, limit: int = 300):
     text = str(refusal)
     assert refusal.cause == cause and f"({cause})" in text, text
-    assert "\n" not in text and len(text) < limit, text
+    # a path counts as 80 characters (a serial run's tmp path), however long pytest-xdist's worker folders make it
+    assert "\n" not in text and len(re.sub(r"/\S*pytest-of-\S*", "P" * 80, text)) < limit, text
 
 
 @pytest.fixture(scope="module")

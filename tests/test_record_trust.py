@@ -230,8 +230,10 @@ def test_messages_on_other_topics_follow_the_episodes_step_records(tmp_path):
     step = lambda t, final=False: StepRecord(0, t, 0.5, 0.0, final, False, np.zeros(FEATURE), np.zeros(OBS), 0)  # noqa: E731
     action = lambda t, a=1.0: ActionData(0, 0, t, np.array([a]))  # noqa: E731
     recorder = EpisodeRecorder(tmp_path, custom_data={"task": TASK, "copies": 1}, grace_ns=0)
-    assert not recorder.add_record("/executed_action", action(0), 1)  # no step record yet: no file opens
-    assert recorder.add_record("/step", step(0), 2) and recorder.add_record("/executed_action", action(0), 3)
+    assert not recorder.add_record("/executed_action", action(1), 1)  # no step record yet: no file opens
+    assert recorder.add_record("/executed_action", action(0), 2)  # step 0 overtook its step record: it waits
+    assert recorder.writers == {} and not list(tmp_path.glob("*.mcap*"))
+    assert recorder.add_record("/step", step(0), 3)  # opens the file and files the waiting action
     assert not recorder.add_record("/executed_action", action(0, 2.0), 4)  # the same step again
     assert not recorder.add_record("/executed_action", action(5), 5)  # ahead of the step records
     assert recorder.add_record("/executed_action", action(1), 6)  # one ahead: handled before its step record
@@ -243,6 +245,31 @@ def test_messages_on_other_topics_follow_the_episodes_step_records(tmp_path):
     [path] = recorder.close_all()
     episode = load_episode(path, FEATURE, np.zeros(1), OBS)
     assert episode.actions[:, 0].tolist() == [1.0] and episode.defaults == 0
+
+
+def test_step_0_messages_wait_for_their_step_record_within_bounds(tmp_path):
+    """Issue 24: under load a first action can overtake the step 0 that opens its file. It waits
+    (EARLY_WAITING per copy), is filed at its own log time once that step opens the episode, and is
+    refused when another episode opens instead or the recorder stops first."""
+    from safeplan_sim.recorder import EARLY_WAITING
+    step = lambda e, t, final=False: StepRecord(e, t, 0.5, 0.0, final, False, np.zeros(FEATURE), np.zeros(OBS), 0)  # noqa: E731
+    action = lambda e, t, a=1.0: ActionData(0, e, t, np.array([a]))  # noqa: E731
+    recorder = EpisodeRecorder(tmp_path, custom_data={"task": TASK, "copies": 1}, grace_ns=0)
+    assert recorder.add_record("/proposed_action", action(0, 0, 2.0), 1)
+    assert recorder.add_record("/executed_action", action(0, 0, 3.0), 2)
+    assert recorder.add_record("/proposed_action", action(9, 0), 3)  # an id a step 0 could open: waits too
+    assert recorder.add_record("/step", step(0, 0), 4)
+    assert recorder.refused["out_of_sequence"] == 1 and "episode 0 opened instead" in recorder.last_refusal
+    assert recorder.add_record("/step", step(0, 1, True), 5)
+    [path] = recorder.close_ended(10)
+    episode = load_episode(path, FEATURE, np.zeros(1), OBS)
+    assert episode.actions[:, 0].tolist() == [3.0] and episode.defaults == 0
+    for k in range(EARLY_WAITING):  # episode 1 never starts: the waiting list is bounded, then emptied
+        assert recorder.add_record("/proposed_action" if k % 2 else "/executed_action", action(1, 0, float(k % 5)), 20 + k)
+    assert not recorder.add_record("/intervention", InterventionData(0, 1, 0, 0, -1, 0, np.array([1.0]), np.array([1.0])), 40)
+    assert recorder.refused["out_of_sequence"] == 2 and f"{EARLY_WAITING} messages already wait" in recorder.last_refusal
+    assert recorder.close_all() == [path] and recorder.refused["out_of_sequence"] == 2 + EARLY_WAITING
+    assert "its step record never came" in recorder.last_refusal and recorder.early == {}
 
 
 def test_the_recorder_refuses_exactly_what_the_nodes_decoders_refuse():

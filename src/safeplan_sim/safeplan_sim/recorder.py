@@ -30,7 +30,9 @@ file, and only a step 0 that is not final, for
 
 Any other message for an episode that is not open is dropped (``out_of_sequence``) and
 creates no file: junk ids, future episodes, a forged final step (a file never opens on a
-final step), another topic's message ahead of its step record. Inside an open episode, step
+final step), another topic's message ahead of its step record. The one exception: a step-0
+message (the first action, its intervention) may overtake the step 0 that opens its episode;
+up to EARLY_WAITING per copy wait, and are filed once that opens or refused once another does. Inside an open episode, step
 records follow each other (``replayed_step``: the same step again; ``out_of_order_step``: a
 step that is not the previous one + 1, or after the final step; a skipped-ahead one also
 counts, once per episode, in ``gaps`` (``last_gap`` names it), so lost deliveries show up
@@ -92,6 +94,7 @@ from __future__ import annotations
 import os
 from collections import OrderedDict
 from pathlib import Path
+from types import SimpleNamespace
 
 from .mcap_io import ACTION, EPISODE_TOPICS, SCENE_TOPICS, SCENE_TYPES, STEP, TOPIC_TYPES, EpisodeWriter, StepRecord, encode
 from .record_checks import RECORD_CAUSES, MessageLimits, RecordRefused, check_message
@@ -106,6 +109,8 @@ MAX_SCENE_BYTES = 1 << 20  # one copy's markers of one state; more is refused (`
 SCENE_WAITING = 16  # scene messages per copy that may wait for the step record they belong to
 SCENE_STAMPS = 64  # step stamps remembered per copy to file scene messages by
 FIRST_AHEAD = 4  # a copy's first episode may be at most this many strides (x K) past the highest id opened
+EARLY_WAITING = 8  # step-0 messages per copy that may wait for the step record opening their episode
+_OPENING = SimpleNamespace(step=0, terminated=False, truncated=False)  # the step record that would open an episode
 
 
 def episode_path(folder, episode: int) -> Path:
@@ -185,6 +190,7 @@ class EpisodeRecorder:
         # scene messages are filed by their markers' stamp: a step record's stamp, or an episode's step 0's
         self.step_stamps: dict[int, OrderedDict] = {}  # copy -> stamp_ns -> episode, the latest SCENE_STAMPS
         self.scene_waiting: dict[int, list] = {}  # copy -> [(topic, stamp_ns, cdr, log_time_ns)] before their step
+        self.early: dict[int, list] = {}  # copy -> [(topic, copy, episode, 0, cdr, log_time_ns)] before step 0
         self.static_stored: set[int] = set()  # episodes whose file holds a scene_static message
         self.start_stamp: dict[int, tuple[int, int]] = {}  # copy -> (stamp_ns, episode) of its latest step 0
         self.scene_stored = 0
@@ -280,6 +286,8 @@ class EpisodeRecorder:
             if unopened is not None and unopened[0] == episode:
                 return self._refuse(unopened[1], f"{topic} for episode {episode}: {unopened[2]}")
             if type_name != STEP:
+                if record.step == 0 and self._out_of_sequence(copy, episode, _OPENING) is None:
+                    return self._hold_early(copy, (topic, copy, episode, record.step, cdr, log_time_ns))
                 return self._refuse("out_of_sequence", f"{topic} step {record.step} for episode {episode} of copy "
                                                        f"{copy}, which is not open (only its step 0 opens it)")
             why = self._out_of_sequence(copy, episode, record)
@@ -295,6 +303,8 @@ class EpisodeRecorder:
             writer.write_cdr(topic, cdr, log_time_ns)
         except Exception as error:  # noqa: BLE001 - a full disk or a bad value: counted, never a crash
             return self._refuse("write_error", f"episode {episode}: {type(error).__name__}: {error}")
+        if type_name == STEP and record.step == 0:
+            self._release_early(copy, episode)
         self.last_active[episode] = self.copy_active[copy] = log_time_ns
         if type_name == STEP:
             self.last_step[episode] = record.step
@@ -304,6 +314,26 @@ class EpisodeRecorder:
         else:
             self.topic_step[episode][topic] = record.step
         return True
+
+    def _hold_early(self, copy: int, message: tuple) -> bool:
+        """Keep a step-0 message that overtook the step record opening its episode (up to EARLY_WAITING
+        per copy; beyond, it is refused ``out_of_sequence``); ``_release_early`` files it once that opens."""
+        held = self.early.setdefault(copy, [])
+        if len(held) >= EARLY_WAITING:
+            return self._refuse("out_of_sequence", f"{message[0]} step 0 for episode {message[2]} of copy {copy}, "
+                                                   f"which is not open, and {EARLY_WAITING} messages already wait")
+        held.append(message)
+        return True
+
+    def _release_early(self, copy: int, episode: int) -> None:
+        """File the held messages of ``episode`` (their own log times: readers order by them) and refuse
+        the copy's others, whose episodes can no longer open."""
+        for topic, _, held_episode, step, cdr, log_time_ns in self.early.pop(copy, []):
+            if held_episode == episode:
+                self.add(topic, copy, episode, step, cdr, log_time_ns)
+            else:
+                self._refuse("out_of_sequence", f"{topic} step 0 for episode {held_episode} of copy {copy}: "
+                                                f"episode {episode} opened instead")
 
     def _follows(self, topic: str, type_name: str, record) -> tuple[str, str] | None:
         """(cause, text) when the record does not follow what its open episode holds, else None."""
@@ -452,6 +482,11 @@ class EpisodeRecorder:
             self.incomplete.append(path)
 
     def close_all(self) -> list[Path]:
+        for copy, held in sorted(self.early.items()):
+            for topic, _, episode, *_ in held:
+                self._refuse("out_of_sequence", f"{topic} step 0 for episode {episode} of copy {copy}: its step "
+                                                "record never came")
+        self.early.clear()
         for episode in sorted(self.writers):
             self._close(episode)
         return self.finished
