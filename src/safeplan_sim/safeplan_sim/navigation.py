@@ -244,13 +244,26 @@ class NavigationTask(gym.Env):
     # -- layout -------------------------------------------------------------------------------
     def sample_positions(self, count: int, taken: list, keepout: float) -> list:
         """Rejection-sample ``count`` (2,) positions at least ``keepout`` from each other and from ``taken``."""
-        extent = self.config.placement_extent
+        extent, rng = self.config.placement_extent, self.np_random
         placed = []
-        for _ in range(count):
-            for _attempt in range(1000):
-                candidate = self.np_random.uniform(-extent, extent, size=2)
-                if all(np.hypot(*(candidate - other)) >= keepout for other in taken + placed):
+        others = np.empty((len(taken) + count, 2))  # taken, then each placed one
+        others[:len(taken)] = np.reshape(taken, (-1, 2)) if taken else others[:0]
+        for index in range(len(taken), len(taken) + count):
+            # Up to 1,000 draws, the last kept if none is clear. Drawn in blocks and tested at once, then
+            # the generator is rewound and moved past exactly the draws one at a time would have made.
+            attempts, block = 0, 8
+            while True:
+                state = rng.bit_generator.state
+                candidates = rng.uniform(-extent, extent, size=(min(block, 1000 - attempts), 2))
+                offsets = others[None, :index] - candidates[:, None]
+                clear = (np.hypot(offsets[..., 0], offsets[..., 1]) >= keepout).all(axis=1)
+                if clear.any() or attempts + len(candidates) == 1000:
+                    used = int(clear.argmax()) + 1 if clear.any() else len(candidates)
+                    rng.bit_generator.state = state
+                    candidate = rng.uniform(-extent, extent, size=(used, 2))[-1]
                     break
+                attempts, block = attempts + len(candidates), block * 4
+            others[index] = candidate
             placed.append(candidate)
         return placed
 
