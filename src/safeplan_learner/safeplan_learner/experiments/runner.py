@@ -118,6 +118,8 @@ def run_grid(runs: list[RunSpec], root, workers: int | None = None, backend: str
     try:
         if backend == "ray":
             _run_ray(todo, address, finished)
+        elif todo and min(workers or os.cpu_count() or 1, len(todo)) == 1:
+            _run_here(todo, finished)
         elif todo:
             workers = workers or os.cpu_count() or 1
             pool = multiprocessing.get_context("spawn").Pool(min(workers, len(todo)))
@@ -133,6 +135,18 @@ def run_grid(runs: list[RunSpec], root, workers: int | None = None, backend: str
     finally:
         bar.close()
     return {"ran": len(todo) - len(failed), "skipped": skipped, "corrupt_rerun": corrupt, "failed": failed}
+
+
+def _run_here(todo, finished) -> None:
+    """One worker: the runs in this process, one after another (a spawned worker would import torch
+    and the tasks again first, ~4 s); torch's thread count is restored afterwards."""
+    import torch
+    threads = torch.get_num_threads()
+    try:
+        for job in todo:
+            finished(*_run_job(job))
+    finally:
+        torch.set_num_threads(threads)
 
 
 LOOPBACK = ("127.", "localhost", "[::1]", "::1")
