@@ -31,9 +31,13 @@ from pathlib import Path
 VERIFY_TOLERANCE = 1e-9
 
 
+ACK_TIMEOUT_S = 10.0  # replay waits this long at most for reliable readers to acknowledge the last messages
+
+
 def publish(recording, fast: bool, ros_args: list[str], start_delay: float = 1.0) -> tuple[int, float]:
     """Republish every message on its topic; returns (messages, seconds)."""
     import rclpy
+    from rclpy.duration import Duration
     from safeplan_interfaces.msg import Action, Intervention, PolicyInfo, Step
     from visualization_msgs.msg import MarkerArray
 
@@ -65,6 +69,11 @@ def publish(recording, fast: bool, ros_args: list[str], start_delay: float = 1.0
                 if wait > 0:
                     time.sleep(wait)
             publishers[message.topic].publish(message.cdr)
+        # Reliable readers still owed messages would lose them when the node goes (as `ros2 bag play
+        # --wait-for-all-acked`): wait for every acknowledgement, at most ACK_TIMEOUT_S in all.
+        deadline = time.monotonic() + ACK_TIMEOUT_S
+        for publisher in publishers.values():
+            publisher.wait_for_all_acked(Duration(seconds=max(0.0, deadline - time.monotonic())))
         return len(messages), time.monotonic() - started
     finally:
         node.destroy_node()
