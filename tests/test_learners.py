@@ -138,3 +138,28 @@ def test_ppo_fits_the_cost_critic_only_when_asked(cost_critic):
     ppo.update(ac, ppo.make_optimizers(ac, cfg), batch, cfg, torch.Generator().manual_seed(0), cost_critic=cost_critic)
     moved = {name for name, p in ac.named_parameters() if not torch.equal(p, before[name])}
     assert {name.split(".")[0] for name in moved} == ({"pi", "v", "vc"} if cost_critic else {"pi", "v"})
+
+
+def test_fear_replay_checkpoints_hold_only_its_filled_rows_and_restore_exactly():
+    """Issue 24: a checkpoint held all 100,000 preallocated rows (0.35 s per save); now the filled ones."""
+    from safeplan_learner.algos.fear import Replay
+    rng = np.random.default_rng(0)
+    for added in (0, 3, 7, 12):  # empty, partly filled, full, wrapped past its 7 rows
+        replay = Replay(7, 2, 1)
+        for _ in range(added):
+            replay.add(rng.normal(size=2), rng.normal(size=1), rng.normal(), rng.normal(size=2), float(rng.integers(2)))
+        state = replay.state()
+        assert state["obs"].shape == (min(added, 7), 2) and state["count"] == min(added, 7)
+        restored = Replay(7, 2, 1)
+        restored.load(state)
+        for name in Replay.ARRAYS:
+            assert np.array_equal(getattr(restored, name), getattr(replay, name))
+        assert (restored.pos, restored.count) == (replay.pos, replay.count)
+    old_format = {**{k: torch.from_numpy(getattr(replay, k).copy()) for k in Replay.ARRAYS}, "pos": 5, "count": 7}
+    restored = Replay(7, 2, 1)
+    restored.load(old_format)  # every row, as checkpoints before issue 24 held them
+    assert np.array_equal(restored.obs, replay.obs) and (restored.pos, restored.count) == (5, 7)
+    with pytest.raises(ValueError, match="does not fit a buffer of 7 rows"):
+        Replay(7, 2, 1).load({**replay.state(), "count": 9})
+    with pytest.raises(ValueError, match="replay obs of shape"):
+        Replay(7, 3, 1).load(replay.state())

@@ -62,16 +62,28 @@ class Replay:
         index = rng.integers(0, self.count, size=n)
         return tuple(torch.as_tensor(a[index]) for a in (self.obs, self.actions, self.rewards, self.next_obs, self.terminated))
 
+    ARRAYS = ("obs", "next_obs", "actions", "rewards", "terminated")
+
     def state(self) -> dict:
-        """The arrays as tensors (copies), so a checkpoint holds no numpy objects and loads weights_only."""
-        arrays = ("obs", "next_obs", "actions", "rewards", "terminated")
-        return {**{k: torch.from_numpy(getattr(self, k).copy()) for k in arrays}, "pos": self.pos, "count": self.count}
+        """The filled rows (``count`` of ``size``; the ring fills from row 0) as tensors (copies), so a
+        checkpoint holds no numpy objects, loads weights_only, and is not 100,000 rows of zeros early on."""
+        return {**{k: torch.from_numpy(getattr(self, k)[:self.count].copy()) for k in self.ARRAYS},
+                "pos": self.pos, "count": self.count}
 
     def load(self, state: dict) -> None:
-        for k, v in state.items():
-            if isinstance(v, torch.Tensor):
-                v = v.numpy()
-            setattr(self, k, v.copy() if isinstance(v, np.ndarray) else v)
+        """Restore ``state`` (filled rows only, or every row as checkpoints before issue 24 held) into
+        this buffer's preallocated arrays; ValueError when it does not fit them."""
+        count, pos = int(state["count"]), int(state["pos"])
+        if not (0 <= count <= self.size and 0 <= pos < self.size and (pos == count or count == self.size)):
+            raise ValueError(f"replay state with count {count}, pos {pos} does not fit a buffer of {self.size} rows")
+        for k in self.ARRAYS:
+            rows = np.asarray(state[k].numpy() if isinstance(state[k], torch.Tensor) else state[k])
+            target = getattr(self, k)
+            if rows.shape[1:] != target.shape[1:] or len(rows) not in (count, self.size):
+                raise ValueError(f"replay {k} of shape {rows.shape} does not fit {count} of {target.shape}")
+            target[:] = 0
+            target[:count] = rows[:count]
+        self.pos, self.count = pos, count
 
 
 class IntrinsicFearAgent:

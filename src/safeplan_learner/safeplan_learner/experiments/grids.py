@@ -60,7 +60,7 @@ class Budget:
 
 BUDGETS = {
     "smoke": Budget("smoke", ("goal_nav",), 2000, 1000, 2, 3, 2,
-                    "about 40 seconds on 2 cores (checks the pipeline; the numbers mean nothing)"),
+                    "about 1.5 minutes on 2 cores for `all` (60 runs; checks the pipeline, the numbers mean nothing)"),
     "small": Budget("small", NAV_TASKS, 60_000, 4000, 4, 3, 10,
                     "about 40 minutes on 2 cores for `all` (180 distinct runs; 153 of them took 32 minutes, "
                     "measured before the plan-horizon table and the issue-14 speed-ups; see docs/benchmarks.md)"),
