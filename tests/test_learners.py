@@ -97,6 +97,9 @@ def test_fast_sampling_log_probs_match_torch_distributions(space):
     reference, v_ref, vc_ref = ac.evaluate(obs, actions)
     np.testing.assert_allclose(logp, reference, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(v, v_ref, rtol=1e-6)
+    # act() (evaluation) skips the value heads and makes the very same draws
+    assert np.array_equal(ac.act(obs, torch.Generator().manual_seed(0)), actions)
+    assert not np.array_equal(ac.act(obs, torch.Generator().manual_seed(1)), actions)
 
 
 @pytest.mark.parametrize("space", ["discrete", "continuous"])

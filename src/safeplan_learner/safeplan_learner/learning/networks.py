@@ -63,8 +63,9 @@ class ActorCritic(nn.Module):
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, generator: torch.Generator | None = None) -> np.ndarray:
-        """Sample actions for a (B, obs_dim) batch: (B,) ints or (B, action_dim) floats."""
-        return self.act_and_evaluate(obs, generator)[0]
+        """Sample actions for a (B, obs_dim) batch: (B,) ints or (B, action_dim) floats. The same draws
+        as ``act_and_evaluate``, without the two value heads it does not need."""
+        return self._sample(torch.as_tensor(obs, dtype=torch.float32), generator)[0].numpy()
 
     @torch.no_grad()
     def act_and_evaluate(self, obs: np.ndarray, generator: torch.Generator | None = None):
@@ -73,6 +74,12 @@ class ActorCritic(nn.Module):
         Written without torch.distributions objects: this runs once per collection step.
         """
         obs_t = torch.as_tensor(obs, dtype=torch.float32)
+        actions, logp = self._sample(obs_t, generator)
+        v, vc = self.values(obs_t)
+        return actions.numpy(), logp.double().numpy(), v.double().numpy(), vc.double().numpy()
+
+    def _sample(self, obs_t: torch.Tensor, generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(actions, log-probs) drawn from pi(.|s) with ``generator``."""
         out = self.pi(obs_t)
         if self.discrete:
             log_probs = torch.log_softmax(out, dim=-1)
@@ -84,8 +91,7 @@ class ActorCritic(nn.Module):
             noise = torch.randn(out.shape, generator=generator)
             actions = out + std * noise
             logp = (-0.5 * noise.pow(2) - self.log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
-        v, vc = self.values(obs_t)
-        return actions.numpy(), logp.double().numpy(), v.double().numpy(), vc.double().numpy()
+        return actions, logp
 
     @torch.no_grad()
     def evaluate(self, obs: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
