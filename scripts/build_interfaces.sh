@@ -8,7 +8,7 @@ PKG="$REPO/src/safeplan_interfaces"
 IF_STAMP="$VENV/.safeplan-interfaces-built"
 IF_WANT="$(cd "$PKG" && find . -type f -not -name '*~' | LC_ALL=C sort | xargs sha256sum | cat - "$REPO/requirements.txt" | sha256sum | cut -d' ' -f1)"
 if [ "$(cat "$IF_STAMP" 2>/dev/null)" != "$IF_WANT" ] || ! "$VENV/bin/python" -c 'import safeplan_interfaces.msg' 2>/dev/null; then
-  echo "safeplan: building safeplan_interfaces (about a minute; log: $VENV/interfaces-build.log) ..."
+  echo "safeplan: building safeplan_interfaces (about 20 s; log: $VENV/interfaces-build.log) ..."
   BUILD="$VENV/build/safeplan_interfaces"
   rm -rf "$BUILD" && mkdir -p "$BUILD"
   if ! ( cd "$BUILD" && export AMENT_PREFIX_PATH="$VENV" &&

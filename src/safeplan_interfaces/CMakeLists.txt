@@ -22,5 +22,15 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   DEPENDENCIES std_msgs
 )
 
+# Each type-support library compiles as one unit per target instead of one per message: the
+# headers they all include are parsed once (build 35 s -> 15 s on 2 cores; the same exported
+# symbols, checked with nm). The C generator's files define same-named statics, so it stays as is.
+foreach(suffix IN ITEMS c cpp fastrtps_c fastrtps_cpp introspection_c introspection_cpp)
+  set(target ${PROJECT_NAME}__rosidl_typesupport_${suffix})
+  if(TARGET ${target})
+    set_target_properties(${target} PROPERTIES UNITY_BUILD ON)
+  endif()
+endforeach()
+
 ament_export_dependencies(rosidl_default_runtime)
 ament_package()
