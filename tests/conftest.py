@@ -29,3 +29,31 @@ def ros_context():
     rclpy.init(context=context)
     yield context
     rclpy.try_shutdown(context=context)
+
+
+# Under `--dist worksteal` each worker starts with a contiguous share of the items, in order. The two
+# longest (the smoke experiment report, about 100 s; the colcon build, about 70 s, with the tests that
+# share its module fixture) go to the fronts of different shares, so neither starts last and sets the
+# suite's wall time. Serial runs keep pytest's order.
+LONGEST_FIRST = ("tests/test_experiments.py::test_the_smoke_budget_builds_a_complete_report", "tests/test_colcon.py::")
+
+
+def pytest_collection_modifyitems(config, items):
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0") or 0)
+    if workers < 2:
+        return
+    groups = [[item for item in items if item.nodeid.startswith(prefix)] for prefix in LONGEST_FIRST]
+    moved = {id(item) for group in groups for item in group}
+    rest = [item for item in items if id(item) not in moved]
+    shares, remaining = [], len(items)  # worksteal's first split: len(pending) // nodes_remaining each
+    for index in range(workers):
+        shares.append(remaining // (workers - index))
+        remaining -= shares[-1]
+    ordered, start = [], 0
+    for index, size in enumerate(shares):
+        front = groups[index] if index < len(groups) else []
+        take = max(0, size - len(front))
+        ordered += front + rest[start:start + take]
+        start += take
+    ordered += rest[start:] + [item for group in groups[len(shares):] for item in group]
+    items[:] = ordered
