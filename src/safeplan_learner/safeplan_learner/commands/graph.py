@@ -228,7 +228,7 @@ def run_graph(task: str, algo: str, steps: int, seed: int, out, robots: int = 1,
             bar.set_postfix(epochs=progress.get("epochs", 0), fails=progress.get("recorded_failures", 0),
                             shield=progress.get("recorded_interventions", 0), refresh=False)
             bar.refresh()
-            if progress.get("final_epoch_in") and "sim_node" not in " ".join(runner.stopped):
+            if progress.get("final_epoch_in") and not any(name.endswith("sim_node") for name in runner.stopped):
                 runner.stop("sim_node")  # the last update's data is in: no more steps than training uses
             time.sleep(0.5)
         if learner.returncode != 0:
