@@ -453,3 +453,28 @@ def test_a_batched_action_batch_decides_exactly_as_per_copy_on_action():
     assert batched.shield.counts == single.shield.counts and batched.dropped == single.dropped
     assert batched.shield.counts["replaced"] + batched.shield.counts["proposed_kept"] > 50
     assert np.array_equal(batched.shield.buffer.view().features, single.shield.buffer.view().features)
+
+
+def test_a_failed_episode_teaches_the_failure_memory_from_the_step_stream():
+    """Issue 22: the shield node's F learns from live data. A Step that ends its episode terminated
+    with cost 1 (a failure, docs/tasks.md) moves the visit's last dangerous (b, a) into F, as the
+    trainer does; a truncated or a safe end teaches nothing, and F is absent from a paper shield."""
+    session = ShieldSession(SafetyShield(2, DiscreteActions(3), ShieldConfig(failure_memory=2)))
+    for t, (cost, action) in enumerate([(0.9, 2), (0.8, 1), (0.7, 0)]):  # three dangerous steps
+        session.on_step(step(0, t, cost=cost, feature=(float(t), 0.0)))
+        session.on_action(act(0, t, action))
+    session.on_step(step(0, 3, cost=1.0, terminated=True))  # the failure
+    assert session.failures_remembered == 1
+    assert session.shield.failures.actions[:, 0].tolist() == [1.0, 0.0]  # the last two, in the order they ran
+    counts = session.report()[2]
+    assert (counts["failures_remembered"], counts["failure_rows"]) == (1, 2)
+    for episode, last in ((1, step(1, 1, cost=0.9, truncated=True)), (2, step(2, 1, cost=0.3, terminated=True))):
+        session.on_step(step(episode, 0, cost=0.9))
+        session.on_action(act(episode, 0, 2))
+        session.on_step(last)  # cut by the time limit in danger; ended safely: neither is a failure
+    assert session.failures_remembered == 1 and len(session.shield.failures) == 2
+    paper = new_session()
+    paper.on_step(step(0, 0, cost=0.9))
+    paper.on_action(act(0, 0, 1))
+    paper.on_step(step(0, 1, cost=1.0, terminated=True))
+    assert paper.failures_remembered == 0 and "failures_remembered" not in paper.report()[2]

@@ -127,6 +127,7 @@ class ShieldSession:
         self.episodes_finished = 0
         self.dropped = dict.fromkeys(DROP_CAUSES, 0)
         self.fleet_received = 0  # recoveries of other shields stored in D
+        self.failures_remembered = 0  # failure_memory > 0: failed episodes whose last dangerous (b, a) entered F
         self.fleet_plans_received = 0  # plans of other shields stored in the PlanBuffer (plan_horizon > 1)
         self.plan_overrides = 0  # PLAN_STEP decisions whose executed action is not the proposal
         self.plans_stored = 0  # plans this shield's own recoveries stored (plan_horizon > 1)
@@ -196,7 +197,9 @@ class ShieldSession:
         return self.streams[self._last_stream].current
 
     def on_step(self, step: StepRecord) -> bool:
-        """Take s_{t+1}: store a recovery (lines 12-13), rebuild at episode end (line 17).
+        """Take s_{t+1}: store a recovery (lines 12-13), rebuild at episode end (line 17). A step
+        ending its episode terminated with cost 1 is a failure: with failure_memory > 0 it moves the
+        visit's last dangerous (b, a) into F first (beyond the paper, as the trainer does).
 
         Returns True when this step ended an episode.
         """
@@ -210,6 +213,8 @@ class ShieldSession:
         elif previous is not None and step.episode != previous.episode and not (previous.terminated or previous.truncated):
             self._finish_episode(index)  # the old episode was cut off without a final step
         stream.current, stream.executed = step, None
+        if step.terminated and step.cost >= 1.0 and self.shield.record_failure(index):
+            self.failures_remembered += 1  # a failure (docs/tasks.md): F takes its visit's last dangerous (b, a)
         if step.terminated or step.truncated:
             self._finish_episode(index)
             return True
@@ -487,6 +492,9 @@ class ShieldSession:
                   "episodes": self.episodes_finished, "held_actions": len(self.early),
                   "batches_answered": self.batches_answered, "stream_resyncs": self.order.resyncs,
                   "fleet_received": self.fleet_received, **{f"dropped_{c}": n for c, n in self.dropped.items()}}
+        if self.shield.config.failure_memory:
+            counts.update({"failures_remembered": self.failures_remembered, "failure_rows": len(self.shield.failures),
+                           "failure_vetoes": self.shield.failure_vetoes})
         if self.shield.config.plan_horizon > 1:
             counts.update({"plan_steps": decisions["plan_step"], "plan_overrides": self.plan_overrides,
                            "plans": len(self.shield.plans), "plans_stored": self.plans_stored,
