@@ -32,8 +32,8 @@ Any other message for an episode that is not open is dropped (``out_of_sequence`
 creates no file: junk ids, future episodes, a forged final step (a file never opens on a
 final step), another topic's message ahead of its step record. The one exception: a step-0
 message (the first action, its intervention) may overtake the step 0 that opens its episode;
-up to EARLY_WAITING per copy wait, and are filed once that opens or refused once another does. Inside an open episode, step
-records follow each other (``replayed_step``: the same step again; ``out_of_order_step``: a
+up to EARLY_WAITING per copy wait, and are filed once that opens or refused once another
+does. Inside an open episode, step records follow each other (``replayed_step``: the same step again; ``out_of_order_step``: a
 step that is not the previous one + 1, or after the final step; a skipped-ahead one also
 counts, once per episode, in ``gaps`` (``last_gap`` names it), so lost deliveries show up
 live, and is not stored: stored, it would make the file untrainable); a message on
@@ -303,14 +303,14 @@ class EpisodeRecorder:
             writer.write_cdr(topic, cdr, log_time_ns)
         except Exception as error:  # noqa: BLE001 - a full disk or a bad value: counted, never a crash
             return self._refuse("write_error", f"episode {episode}: {type(error).__name__}: {error}")
-        if type_name == STEP and record.step == 0:
-            self._release_early(copy, episode)
         self.last_active[episode] = self.copy_active[copy] = log_time_ns
         if type_name == STEP:
             self.last_step[episode] = record.step
             if record.terminated or record.truncated:
                 self.ending[episode] = log_time_ns
             self._stamp_stored(copy, episode, record.step, record.stamp_ns)
+            if record.step == 0:
+                self._release_early(copy, episode)
         else:
             self.topic_step[episode][topic] = record.step
         return True
