@@ -18,12 +18,13 @@ if [ "$(cat "$STAMP" 2>/dev/null)" != "$WANT" ]; then
   echo "safeplan: installing into $VENV (log: $VENV/install.log) ..."
   SECONDS=0
   PACKAGES=(-r "$REPO/requirements.txt" -e "$REPO/src/safeplan_shield" -e "$REPO/src/safeplan_sim" -e "$REPO/src/safeplan_learner")
-  # uv (pinned) downloads in parallel: ~30 s against pip's ~150 s here. It byte-compiles at install
+  # uv (pinned in requirements.txt) downloads in parallel: ~30 s against pip's ~150 s here. It byte-compiles at install
   # (on all cores), or else the suite's parallel workers would each compile torch on first import.
   # It gets pip's find-links (where the CPU torch wheel lies); pip does the install if uv cannot.
   LINKS="$("$VENV/bin/python" -m pip config list 2>/dev/null | sed -n "s/^[^.]*\.find-links='\(.*\)'$/\1/p" | head -1)"
   LINKS="${PIP_FIND_LINKS:-$LINKS}"
-  if "$VENV/bin/python" -m pip install --disable-pip-version-check uv==0.13.15 > "$VENV/install.log" 2>&1 &&
+  UV_PIN="$(grep -m1 -E '^uv==' "$REPO/requirements.txt" | cut -d' ' -f1)"
+  if [ -n "$UV_PIN" ] && "$VENV/bin/python" -m pip install --disable-pip-version-check "$UV_PIN" > "$VENV/install.log" 2>&1 &&
      "$VENV/bin/uv" pip install --python "$VENV/bin/python" --compile-bytecode ${LINKS:+--find-links "$LINKS"} "${PACKAGES[@]}" \
        >> "$VENV/install.log" 2>&1; then
     INSTALLER=uv
