@@ -287,7 +287,8 @@ def test_stamped_cmd_vel_round_trips_the_header_and_the_toggle_switches_filterin
     from std_msgs.msg import String
     from std_srvs.srv import SetBool
 
-    node = make_node(ros_context, buffer_path=backward_buffer, state_timeout=60.0, enable_stamped_cmd_vel=True)
+    node = make_node(ros_context, buffer_path=backward_buffer, state_timeout=60.0, enable_stamped_cmd_vel=True,
+                     allow_toggle=True)
     peer = rclpy.create_node("nav2_peer", context=ros_context)
     executor = SingleThreadedExecutor(context=ros_context)
     executor.add_node(node)
@@ -339,6 +340,40 @@ def test_stamped_cmd_vel_round_trips_the_header_and_the_toggle_switches_filterin
         assert set_enabled(True).message == "cmd_vel shield enabled"
         assert send(1.0, sec=44)[0].twist.linear.x == -1.0
         assert node.filter.counts["disabled"] == 1 and node.shield.counts["replaced"] == 2
+    finally:
+        executor.shutdown()
+        peer.destroy_node()
+        node.destroy_node()
+
+
+def test_by_default_the_toggle_cannot_switch_filtering_off(ros_context, backward_buffer):
+    """A service call names no caller, so anyone on the domain could switch the shield off: without
+    allow_toggle:=true an off-request is refused, counted and reported; switching on stays allowed."""
+    from std_srvs.srv import SetBool
+    node = make_node(ros_context, buffer_path=backward_buffer)
+    peer = rclpy.create_node("stranger", context=ros_context)
+    executor = SingleThreadedExecutor(context=ros_context)
+    executor.add_node(node)
+    executor.add_node(peer)
+    toggle = peer.create_client(SetBool, "/cmd_vel_shield/toggle")
+
+    def call(value):
+        future = toggle.call_async(SetBool.Request(data=value))
+        deadline = time.monotonic() + 10
+        while not future.done():
+            assert time.monotonic() < deadline, "no answer from ~/toggle"
+            executor.spin_once(timeout_sec=0.05)
+        return future.result()
+
+    try:
+        deadline = time.monotonic() + 10
+        while not toggle.service_is_ready():
+            assert time.monotonic() < deadline, "~/toggle never appeared"
+            executor.spin_once(timeout_sec=0.05)
+        refused = call(False)
+        assert not refused.success and refused.message.startswith("refused: allow_toggle is false")
+        assert node.filter.enabled and node.toggles_refused == 1 and node.filter.counts["disabled"] == 0
+        assert call(True).success and node.filter.enabled and node.toggles_refused == 1
     finally:
         executor.shutdown()
         peer.destroy_node()

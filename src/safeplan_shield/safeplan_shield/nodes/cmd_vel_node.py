@@ -12,7 +12,8 @@ Put it between teleop or a Nav2 controller and the base with
 Nav2 conventions: ``enable_stamped_cmd_vel`` (Nav2's parameter name; default false as in
 Jazzy) makes both ends geometry_msgs/TwistStamped, the header copied from input to output.
 ``~/toggle`` (std_srvs/SetBool, as collision_monitor's) switches filtering off and on; while
-off, input goes out unchanged (status ``disabled``). ``~/state`` (std_msgs/String, one JSON
+off, input goes out unchanged (status ``disabled``). Switching off needs ``allow_toggle:=true``
+(read-only, default false): a service has no caller identity, so by default nobody can. ``~/state`` (std_msgs/String, one JSON
 object per answered Twist) says what was done: status, reason, episode, step, enabled.
 """
 from __future__ import annotations
@@ -90,6 +91,8 @@ NODE_PARAMETERS = {  # name: (default, description, (low, high) or None, read-on
     "hardware_id": ("", "hardware_id of the /diagnostics status ('' = the namespace, or 'safeplan')", None, False),
     "enable_stamped_cmd_vel": (False, "Nav2's name: geometry_msgs/TwistStamped in and out (header copied), "
                                "else Twist", None, True),
+    "allow_toggle": (False, "let ~/toggle switch filtering off; false: off-requests are refused (any participant "
+                     "on the DDS domain can call a service, and rclpy names no caller)", None, True),
 }
 
 
@@ -118,6 +121,7 @@ class CmdVelShieldNode(Node):
         twist_type = TwistStamped if self._stamped else Twist
         self._out_pub = self.create_publisher(twist_type, "cmd_vel_out", CMD_VEL_DEPTH)
         self._state_pub = self.create_publisher(String, "~/state", STATE_DEPTH)
+        self.toggles_refused = 0  # off-requests refused because allow_toggle is false
         self.create_service(SetBool, "~/toggle", self._on_toggle)
         self._intervention_pub = self.create_publisher(InterventionBatch, "intervention", QUEUE_DEPTH)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_DEPTH)
@@ -193,6 +197,13 @@ class CmdVelShieldNode(Node):
             self.get_logger().warning(f"refused state ({cause})", throttle_duration_sec=5.0)
 
     def _on_toggle(self, request, response):
+        if not request.data and not self.get_parameter("allow_toggle").value:  # switching on is always allowed
+            self.toggles_refused += 1
+            response.success, response.message = False, ("refused: allow_toggle is false, so ~/toggle cannot switch "
+                                                          "filtering off (start with -p allow_toggle:=true)")
+            self.get_logger().warning(response.message)
+            self._report()
+            return response
         self.filter.set_enabled(request.data)
         response.success, response.message = True, f"cmd_vel shield {'enabled' if request.data else 'disabled'}"
         self.get_logger().info(response.message)
@@ -224,7 +235,8 @@ class CmdVelShieldNode(Node):
         stale = self.filter.is_stale(now)
         age = "none" if self.filter.received_at is None else f"{now - self.filter.received_at:.3f}"
         values = {"state_age_s": age, **self.filter.counts, "clamped": self.filter.clamped, **self.shield.counts,
-                  "enabled": self.filter.enabled, "state_resyncs": self.filter.resyncs,
+                  "enabled": self.filter.enabled, "toggles_refused": self.toggles_refused,
+                  "state_resyncs": self.filter.resyncs,
                   "buffer_size": len(self.shield.buffer),
                   **{f"refused_{cause}": n for cause, n in self.filter.refused.items()},
                   **{f"refused_{c}": sum(b.refused[c] for b in self.bound.values()) for c in BOUND_CAUSES},
