@@ -247,7 +247,8 @@ class NavigationTask(gym.Env):
         extent, rng = self.config.placement_extent, self.np_random
         placed = []
         others = np.empty((len(taken) + count, 2))  # taken, then each placed one
-        others[:len(taken)] = np.reshape(taken, (-1, 2)) if taken else others[:0]
+        if taken:
+            others[:len(taken)] = np.reshape(taken, (-1, 2))
         for index in range(len(taken), len(taken) + count):
             # Up to 1,000 draws, the last kept if none is clear. Drawn in blocks and tested at once, then
             # the generator is rewound and moved past exactly the draws one at a time would have made.

@@ -190,7 +190,7 @@ class EpisodeRecorder:
         # scene messages are filed by their markers' stamp: a step record's stamp, or an episode's step 0's
         self.step_stamps: dict[int, OrderedDict] = {}  # copy -> stamp_ns -> episode, the latest SCENE_STAMPS
         self.scene_waiting: dict[int, list] = {}  # copy -> [(topic, stamp_ns, cdr, log_time_ns)] before their step
-        self.early: dict[int, list] = {}  # copy -> [(topic, copy, episode, 0, cdr, log_time_ns)] before step 0
+        self.early: dict[int, list] = {}  # copy -> [(topic, episode, cdr, log_time_ns)]: step-0 messages before step 0
         self.static_stored: set[int] = set()  # episodes whose file holds a scene_static message
         self.start_stamp: dict[int, tuple[int, int]] = {}  # copy -> (stamp_ns, episode) of its latest step 0
         self.scene_stored = 0
@@ -287,7 +287,7 @@ class EpisodeRecorder:
                 return self._refuse(unopened[1], f"{topic} for episode {episode}: {unopened[2]}")
             if type_name != STEP:
                 if record.step == 0 and self._out_of_sequence(copy, episode, _OPENING) is None:
-                    return self._hold_early(copy, (topic, copy, episode, record.step, cdr, log_time_ns))
+                    return self._hold_early(copy, (topic, episode, cdr, log_time_ns))
                 return self._refuse("out_of_sequence", f"{topic} step {record.step} for episode {episode} of copy "
                                                        f"{copy}, which is not open (only its step 0 opens it)")
             why = self._out_of_sequence(copy, episode, record)
@@ -320,7 +320,7 @@ class EpisodeRecorder:
         per copy; beyond, it is refused ``out_of_sequence``); ``_release_early`` files it once that opens."""
         held = self.early.setdefault(copy, [])
         if len(held) >= EARLY_WAITING:
-            return self._refuse("out_of_sequence", f"{message[0]} step 0 for episode {message[2]} of copy {copy}, "
+            return self._refuse("out_of_sequence", f"{message[0]} step 0 for episode {message[1]} of copy {copy}, "
                                                    f"which is not open, and {EARLY_WAITING} messages already wait")
         held.append(message)
         return True
@@ -328,9 +328,9 @@ class EpisodeRecorder:
     def _release_early(self, copy: int, episode: int) -> None:
         """File the held messages of ``episode`` (their own log times: readers order by them) and refuse
         the copy's others, whose episodes can no longer open."""
-        for topic, _, held_episode, step, cdr, log_time_ns in self.early.pop(copy, []):
+        for topic, held_episode, cdr, log_time_ns in self.early.pop(copy, []):
             if held_episode == episode:
-                self.add(topic, copy, episode, step, cdr, log_time_ns)
+                self.add(topic, copy, episode, 0, cdr, log_time_ns)
             else:
                 self._refuse("out_of_sequence", f"{topic} step 0 for episode {held_episode} of copy {copy}: "
                                                 f"episode {episode} opened instead")
@@ -483,7 +483,7 @@ class EpisodeRecorder:
 
     def close_all(self) -> list[Path]:
         for copy, held in sorted(self.early.items()):
-            for topic, _, episode, *_ in held:
+            for topic, episode, *_ in held:
                 self._refuse("out_of_sequence", f"{topic} step 0 for episode {episode} of copy {copy}: its step "
                                                 "record never came")
         self.early.clear()

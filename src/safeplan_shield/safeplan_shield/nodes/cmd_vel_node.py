@@ -13,8 +13,9 @@ Nav2 conventions: ``enable_stamped_cmd_vel`` (Nav2's parameter name; default fal
 Jazzy) makes both ends geometry_msgs/TwistStamped, the header copied from input to output.
 ``~/toggle`` (std_srvs/SetBool, as collision_monitor's) switches filtering off and on; while
 off, input goes out unchanged (status ``disabled``). Switching off needs ``allow_toggle:=true``
-(read-only, default false): a service has no caller identity, so by default nobody can. ``~/state`` (std_msgs/String, one JSON
-object per answered Twist) says what was done: status, reason, episode, step, enabled.
+(read-only, default false): a service has no caller identity, so by default nobody can.
+``~/state`` (std_msgs/String, one JSON object per answered Twist) says what was done: status,
+reason, episode, step, enabled.
 """
 from __future__ import annotations
 
