@@ -28,6 +28,18 @@ file, and only a step 0 that is not final, for
   any later episode of the copy up to FIRST_AHEAD strides past its latest, so one lost
   delivery never locks a copy out.
 
+Resync (as core/step_order.StepOrder's): a copy whose step records are refused
+``out_of_sequence`` although they are ahead of it (lost records left its episode open without
+its final step, or moved its ids past the FIRST_AHEAD bounds) adopts their episode e once
+RESYNC_RECORDS consecutive refused step records of that copy are of e, on its scheme, past its
+latest episode (with none: past the highest id opened), at consecutive steps and none final.
+The copy's open episodes without their final step are closed as incomplete ("no final step:
+its copy moved on to episode e"), e becomes its latest episode and the highest id opened (e has
+no file: its step 0 is gone; e + K's step 0 opens as the next), counted in ``resyncs``
+(``last_resync`` names it). Any other step record of the copy starts the count again. The
+FIRST_AHEAD bounds keep a single junk id from opening a file; a run of consistent records
+moves a copy any distance ahead (the node binds each stream to its first writer).
+
 Any other message for an episode that is not open is dropped (``out_of_sequence``) and
 creates no file: junk ids, future episodes, a forged final step (a file never opens on a
 final step), another topic's message ahead of its step record. The one exception: a step-0
@@ -87,7 +99,9 @@ and readers never decode it), at most MAX_SCENE_BYTES each.
 
 What the recorder cannot tell apart: a valid record forged for exactly the (copy, episode,
 step) the sim's next one will have, arriving first, is stored and the real one refused as
-``replayed_step`` (DDS here has no authentication; docs/security.md).
+``replayed_step`` (DDS here has no authentication; docs/security.md); nor RESYNC_RECORDS forged
+consecutive step records ahead of a copy from its sim's own records (the copy moves on, its running
+episode closes as incomplete): the node binds each stream to its first writer against that.
 """
 from __future__ import annotations
 
@@ -100,8 +114,8 @@ from .mcap_io import ACTION, EPISODE_TOPICS, SCENE_TOPICS, SCENE_TYPES, STEP, TO
 from .record_checks import RECORD_CAUSES, MessageLimits, RecordRefused, check_message
 from .scene_markers import scene_key
 
-__all__ = ["TOPIC_TYPES", "EpisodeRecorder", "REFUSALS", "FIRST_AHEAD", "episode_path", "incomplete_path",
-           "recover_stale"]
+__all__ = ["TOPIC_TYPES", "EpisodeRecorder", "REFUSALS", "FIRST_AHEAD", "RESYNC_RECORDS", "episode_path",
+           "incomplete_path", "recover_stale"]
 
 REFUSALS = ("unknown_topic", *RECORD_CAUSES, "bad_id", "off_scheme", "out_of_sequence", "replayed_step",
             "out_of_order_step", "closed", "too_many_open", "exists", "write_error", "scene_unmatched")
@@ -110,6 +124,7 @@ SCENE_WAITING = 16  # scene messages per copy that may wait for the step record 
 SCENE_STAMPS = 64  # step stamps remembered per copy to file scene messages by
 FIRST_AHEAD = 4  # a copy's first episode may be at most this many strides (x K) past the highest id opened
 EARLY_WAITING = 8  # step-0 messages per copy that may wait for the step record opening their episode
+RESYNC_RECORDS = 3  # consecutive refused step records of one episode ahead of its copy before the copy adopts it
 _OPENING = SimpleNamespace(step=0, terminated=False, truncated=False)  # the step record that would open an episode
 
 
@@ -187,6 +202,9 @@ class EpisodeRecorder:
         self.refused = dict.fromkeys(REFUSALS, 0)
         self.last_refusal = ""
         self.gaps, self.last_gap, self.gapped = 0, "", set()  # episodes with a skipped-ahead step record
+        self.resyncs, self.last_resync = 0, ""  # copies moved on to an episode ahead of them (RESYNC_RECORDS)
+        self.resync_run: dict[int, tuple[int, int, int]] = {}  # copy -> (episode, step, count) of its latest
+        # consecutive refused step records ahead of it
         # scene messages are filed by their markers' stamp: a step record's stamp, or an episode's step 0's
         self.step_stamps: dict[int, OrderedDict] = {}  # copy -> stamp_ns -> episode, the latest SCENE_STAMPS
         self.scene_waiting: dict[int, list] = {}  # copy -> [(topic, stamp_ns, cdr, log_time_ns)] before their step
@@ -234,6 +252,29 @@ class EpisodeRecorder:
                     f"their final step ({', '.join(map(str, unended))})")
         return None
 
+    def _resync(self, copy: int, record, run: tuple[int, int, int] | None) -> str:
+        """Count a step record refused ``out_of_sequence`` towards its copy's resync run, and adopt its episode
+        once RESYNC_RECORDS consecutive ones agree; returns what is added to the refusal's text."""
+        episode, step = record.episode, record.step
+        latest = self.position.get(copy, self.highest)
+        if record.terminated or record.truncated or latest is None or episode <= latest:
+            return ""
+        count = run[2] + 1 if run is not None and (run[0], run[1] + 1) == (episode, step) else 1
+        if count < RESYNC_RECORDS:
+            self.resync_run[copy] = (episode, step, count)
+            return ""
+        left = self.unended(copy)
+        for earlier in left:
+            self._close(earlier, f"no final step: its copy moved on to episode {episode}")
+        self.position[copy] = episode  # taken in sequence, without a file: e + K opens as the copy's next
+        self.highest = max(self.highest, episode)
+        self.unopened.pop(copy, None)
+        self.resyncs += 1
+        self.last_resync = (f"copy {copy} moved on to episode {episode} (from {latest}) after {RESYNC_RECORDS} "
+                            f"consecutive step records ahead of it, up to step {step}"
+                            + (f"; closed as incomplete: {', '.join(map(str, left))}" if left else ""))
+        return f"; resync: {self.last_resync}"
+
     def _open(self, copy: int, episode: int) -> EpisodeWriter | None:
         self.position[copy] = episode  # in sequence, whether or not its file opens
         self.highest = episode if self.highest is None else max(self.highest, episode)
@@ -278,6 +319,7 @@ class EpisodeRecorder:
         if copy >= self.copies or episode % self.copies != copy:
             return self._refuse("off_scheme", f"{topic}: episode {episode} of copy {copy} with {self.copies} copies "
                                               "(copy k runs episodes k, k + K, ...)")
+        run = self.resync_run.pop(copy, None) if type_name == STEP else None  # only a run's next step keeps it
         writer = self.writers.get(episode)
         if writer is None:
             if episode in self.closed_episodes:
@@ -292,7 +334,7 @@ class EpisodeRecorder:
                                                        f"{copy}, which is not open (only its step 0 opens it)")
             why = self._out_of_sequence(copy, episode, record)
             if why is not None:
-                return self._refuse("out_of_sequence", why)
+                return self._refuse("out_of_sequence", why + self._resync(copy, record, run))
             writer = self._open(copy, episode)
             if writer is None:
                 return False
@@ -494,6 +536,6 @@ class EpisodeRecorder:
     def report(self) -> dict:
         """Counts for the node's shutdown summary and /diagnostics."""
         return {"open": len(self.writers), "files": len(self.finished), "incomplete": len(self.incomplete),
-                "recovered": len(self.recovered), "gaps": self.gaps, "refused": self.dropped,
+                "recovered": len(self.recovered), "gaps": self.gaps, "resyncs": self.resyncs, "refused": self.dropped,
                 "scene_messages": self.scene_stored,
                 **{f"refused_{cause}": n for cause, n in self.refused.items()}}
