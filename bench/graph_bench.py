@@ -9,11 +9,12 @@ Measures, in one run on this machine:
     checks every episode's step indices (no gap, no repeat);
   * the in-process trainer's collection rate (ppo_buffer, same network, update skipped) with
     n_envs = K.
-Targets (issue 5): K=1 >= 70% of the 3-hop ring limit; K=16 >= 50% of in-process.
+Every graph figure is measured for each shape in --shapes (commands/graph.SHAPES: loop, composed,
+processes). Targets (issue 24): K=1 >= 0.7 of the 3-hop ring limit; K=16 >= 0.7 of in-process.
 --soak N instead runs K=1 until N steps and checks the step indices and every recorded
 MCAP file.
 
-Usage: python bench/graph_bench.py [--copies 1 16] [--seconds 30] | --soak 100000
+Usage: python bench/graph_bench.py [--copies 1 16] [--seconds 30] [--shapes loop composed processes] | --soak 100000
 Prints a table, then one JSON line as the last line.
 """
 from __future__ import annotations
@@ -31,7 +32,7 @@ import rclpy
 from safeplan_interfaces.msg import StepBatch
 
 from safeplan_learner.algos.registry import resolve
-from safeplan_learner.commands.graph import GraphRunner, plan_graph
+from safeplan_learner.commands.graph import SHAPES, GraphRunner, compose, plan_graph
 from safeplan_learner.learning.trainer import Trainer
 from safeplan_learner.recorded.episodes import finished_episode_files, load_episode
 from safeplan_learner.recorded.rollout_learner import RolloutLearner
@@ -80,13 +81,13 @@ class StepProbe:
             self.count += 1
 
 
-def graph_run(copies: int, seconds: float, warmup: float, task: str, soak_steps: int = 0) -> dict:
-    out = Path(tempfile.mkdtemp(prefix=f"graph-bench-k{copies}-"))
+def graph_run(copies: int, seconds: float, warmup: float, task: str, soak_steps: int = 0, shape: str = "processes") -> dict:
+    out = Path(tempfile.mkdtemp(prefix=f"graph-bench-{shape}-k{copies}-"))
     learner = RolloutLearner(task, resolve("ppo_buffer"), 0, out / "learner")
     learner.save()  # epoch_0000.pt: the policy node's weights
     plan = plan_graph(task, "ppo_buffer", 10**9, 0, out, 1, copies)[1:]
     plan[-1].parameters["min_subscribers"] += 1  # the sim also waits for this probe, so it sees every step 0
-    runner = GraphRunner(plan, out)
+    runner = GraphRunner(compose(plan, SHAPES[shape]) if SHAPES[shape] else plan, out)
     node = rclpy.create_node(f"graph_probe_{copies}")
     probe = StepProbe(node, copies)
     try:
@@ -135,7 +136,7 @@ def graph_run(copies: int, seconds: float, warmup: float, task: str, soak_steps:
                     cut_at_shutdown += 1
                 else:
                     bad.append(str(error))
-    return {"copies": copies, "steps": steps, "seconds": round(elapsed, 2), "steps_per_s": round(steps / elapsed, 1),
+    return {"shape": shape, "copies": copies, "steps": steps, "seconds": round(elapsed, 2), "steps_per_s": round(steps / elapsed, 1),
             "gaps": probe.gaps, "repeats": probe.repeats, "bad_batches": probe.bad_batches, "episode_files": len(files), "bad_files": bad, "cut_at_shutdown": cut_at_shutdown,
             "default_actions": defaults, "exit_codes": codes}
 
@@ -157,32 +158,40 @@ def main(argv=None) -> int:
     parser.add_argument("--seconds", type=float, default=30.0)
     parser.add_argument("--warmup", type=float, default=5.0)
     parser.add_argument("--soak", type=int, default=0, help="run K=1 for this many steps and check indices and files")
+    parser.add_argument("--shapes", nargs="+", default=list(SHAPES), choices=list(SHAPES),
+                        help="graph shapes (safeplan graph --shape): which of a robot's nodes share one graph_container")
     args = parser.parse_args(argv)
     keep_dds_local()
     os.environ.setdefault("ROS_DOMAIN_ID", str(os.getpid() % 100 + 1))
     rclpy.init()
     try:
         if args.soak:
-            result = graph_run(1, 0, args.warmup, args.task, args.soak)
-            ok = result["gaps"] == result["repeats"] == result["bad_batches"] == 0 and not result["bad_files"]
-            print(f"soak K=1: {result['steps']} steps in {result['seconds']} s ({result['steps_per_s']}/s), "
-                  f"gaps {result['gaps']}, repeats {result['repeats']}, {result['episode_files']} files, "
-                  f"{len(result['bad_files'])} bad, {result['default_actions']} safe defaults -> {'PASS' if ok else 'FAIL'}")
-            print(json.dumps({"bench": "graph_soak", **result, "pass": ok}))
+            results = []
+            for shape in args.shapes:
+                result = graph_run(1, 0, args.warmup, args.task, args.soak, shape)
+                result["pass"] = result["gaps"] == result["repeats"] == result["bad_batches"] == 0 and not result["bad_files"]
+                results.append(result)
+                print(f"soak K=1 {shape}: {result['steps']} steps in {result['seconds']} s ({result['steps_per_s']}/s), "
+                      f"gaps {result['gaps']}, repeats {result['repeats']}, {result['episode_files']} files, "
+                      f"{len(result['bad_files'])} bad, {result['default_actions']} safe defaults -> "
+                      f"{'PASS' if result['pass'] else 'FAIL'}")
+            print(json.dumps({"bench": "graph_soak", "runs": results, "pass": all(r["pass"] for r in results)}))
             return 0
         ping_pong, ring3 = ring_limit(2, args.seconds / 2, 101), ring_limit(3, args.seconds / 2, 101)
         rows = []
         for copies in args.copies:
-            graph = graph_run(copies, args.seconds, args.warmup, args.task)
             inproc = in_process_rate(copies, args.task)
-            rows.append({**graph, "in_process_steps_per_s": round(inproc, 1),
-                         "vs_ring3": round(graph["steps_per_s"] / ring3, 3), "vs_in_process": round(graph["steps_per_s"] / inproc, 3)})
+            for shape in args.shapes:
+                graph = graph_run(copies, args.seconds, args.warmup, args.task, shape=shape)
+                rows.append({**graph, "in_process_steps_per_s": round(inproc, 1),
+                             "vs_ring3": round(graph["steps_per_s"] / ring3, 3),
+                             "vs_in_process": round(graph["steps_per_s"] / inproc, 3)})
     finally:
         rclpy.try_shutdown()
     print(f"rclpy limit: ping-pong {ping_pong:.0f} laps/s, 3-process ring {ring3:.0f} laps/s")
-    print(f"{'K':>3} {'graph steps/s':>14} {'in-process':>11} {'vs ring3':>9} {'vs in-proc':>11} {'gaps':>5} {'repeats':>8}")
+    print(f"{'shape':>9} {'K':>3} {'graph steps/s':>14} {'in-process':>11} {'vs ring3':>9} {'vs in-proc':>11} {'gaps':>5} {'repeats':>8}")
     for r in rows:
-        print(f"{r['copies']:>3} {r['steps_per_s']:>14.1f} {r['in_process_steps_per_s']:>11.1f} {r['vs_ring3']:>9.3f} "
+        print(f"{r['shape']:>9} {r['copies']:>3} {r['steps_per_s']:>14.1f} {r['in_process_steps_per_s']:>11.1f} {r['vs_ring3']:>9.3f} "
               f"{r['vs_in_process']:>11.3f} {r['gaps']:>5} {r['repeats']:>8}")
     print(json.dumps({"bench": "graph_throughput", "ping_pong_laps_per_s": round(ping_pong, 1),
                       "ring3_laps_per_s": round(ring3, 1), "rows": rows}))

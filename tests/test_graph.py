@@ -1,4 +1,4 @@
-"""`safeplan graph` end to end: real node processes, the way `ros2 run` starts them."""
+"""`safeplan graph` end to end: real node processes (and graph_container ones), the way `ros2 run` starts them."""
 import json
 import os
 import signal
@@ -33,6 +33,9 @@ def test_one_episode_through_the_whole_graph(tmp_path):
     out = tmp_path / "run"
     summary = run_graph("goal_nav", "ppo_buffer", 500, 0, out, steps_per_epoch=500, quiet=True)
     assert summary["epochs"] == 1 and summary["trained_steps"] == 500 and summary["unclean_exits"] == {}
+    assert summary["shape"] == "loop" and summary["stalled"] is None
+    assert sorted(p.name for p in (out / "logs").iterdir()) == [
+        "learner_node.log", "robot0.container.log", "robot0.recorder_node.log"]
     assert not summary["interrupted"] and summary["episodes"] >= 1
     files = [load_episode(p, 66, np.zeros(1)) for p in sorted((out / "robot0/episodes").glob("episode_*.mcap"))
              if "_incomplete" not in p.stem]  # issue 23: the summary's counts are these files' own
@@ -100,8 +103,12 @@ def check_recorded_scene(path, recording, step_stamps):
 def test_two_robots_feed_one_learner_and_share_recoveries(tmp_path):
     out = tmp_path / "fleet"
     # 2,000 steps: a random survival_nav policy recovers 5-13 times per 1,250 recorded steps, and 1,000 once gave none
-    summary = run_graph("survival_nav", "ppo_buffer", 2000, 1, out, robots=2, steps_per_epoch=2000, quiet=True)
-    assert summary["unclean_exits"] == {} and summary["trained_steps"] >= 2000
+    summary = run_graph("survival_nav", "ppo_buffer", 2000, 1, out, robots=2, steps_per_epoch=2000, quiet=True,
+                        shape="processes")  # the other tests run the default shape (loop: containers)
+    assert summary["unclean_exits"] == {} and summary["trained_steps"] >= 2000 and summary["shape"] == "processes"
+    assert sorted(p.name for p in (out / "logs").iterdir()) == [
+        "learner_node.log", *(f"robot{i}.{n}.log" for i in (0, 1) for n in
+                              ("policy_node", "recorder_node", "shield_node", "sim_node"))]
     for i in (0, 1):
         assert list((out / f"robot{i}/episodes").glob("episode_*.mcap"))
     buffers = [read_buffer_file(out / f"robot{i}/shield_buffer.npz", 64, DiscreteActions(5)) for i in (0, 1)]
@@ -135,6 +142,14 @@ def test_ctrl_c_stops_every_node_and_finalises_files(tmp_path):
     assert (out / "robot0/shield_buffer.npz").is_file() and (out / "learner/checkpoint.pt").is_file()
 
 
+def test_a_graph_that_records_nothing_is_stopped_as_stalled(tmp_path):
+    out = tmp_path / "stalled"  # the first episode file takes longer than 1 s to finish: recorded steps stay 0
+    summary = run_graph("goal_nav", "ppo_buffer", 10**6, 0, out, quiet=True, stall_timeout=1.0)
+    assert summary["stalled"] == f"no recorded step for 1 s at 0 steps (see {out / 'logs'}); stopped"
+    assert summary["unclean_exits"] == {} and not summary["interrupted"] and summary["trained_steps"] == 0
+    assert processes_mentioning(str(out)) == [] and not list(out.rglob("*.tmp"))
+
+
 def test_bad_graph_requests_are_refused_before_anything_starts(tmp_path):
     with pytest.raises(ValueError, match="safeplan graph runs ppo, ppo_lag, ppo_buffer, ppo_lag_buffer"):
         plan_graph("goal_nav", "cpo", 100, 0, tmp_path)
@@ -143,6 +158,11 @@ def test_bad_graph_requests_are_refused_before_anything_starts(tmp_path):
     with pytest.raises(ValueError, match="is not empty"):
         run_graph("goal_nav", "ppo", 100, 0, tmp_path / "busy", quiet=True)
     assert (tmp_path / "busy" / "keep.txt").read_text() == "mine"
+    with pytest.raises(ValueError, match="--shape must be one of loop, composed, processes; got 'one'"):
+        run_graph("goal_nav", "ppo", 100, 0, tmp_path / "shape", quiet=True, shape="one")
+    with pytest.raises(ValueError, match="stall_timeout must be > 0 seconds, got 0"):
+        run_graph("goal_nav", "ppo", 100, 0, tmp_path / "stall", quiet=True, stall_timeout=0)
+    assert not (tmp_path / "shape").exists() and not (tmp_path / "stall").exists()
 
 
 def test_a_k4_episode_on_batched_messages_through_sim_policy_and_shield_nodes():

@@ -25,5 +25,6 @@ setup(
         "safeplan = safeplan_learner.commands.cli:main",
         "policy_node = safeplan_learner.nodes.policy_node:main",
         "learner_node = safeplan_learner.nodes.learner_node:main",
+        "graph_container = safeplan_learner.nodes.container:main",
     ]},
 )

@@ -174,8 +174,12 @@ class SimNode(Node):
         return response
 
 
+def close_sim(node: SimNode) -> None:
+    node.sim.close()
+
+
 def main(args=None) -> int:
-    return run_node(SimNode, "sim_node", args, on_shutdown=lambda node: node.sim.close())
+    return run_node(SimNode, "sim_node", args, on_shutdown=close_sim)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -70,12 +70,14 @@ def _graph(argv) -> int:
     parser.add_argument("--steps-per-epoch", type=int, default=4000, help="env steps per learner update")
     parser.add_argument("--out", default=None, help="run folder (default runs/graph-<task>-<algo>-s<seed>)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--shape", default="loop", help="loop (default): each robot's sim, policy and shield in one "
+                        "process, the recorder in another; composed: all four in one; processes: one per node")
     args = parser.parse_args(argv)
     out = args.out or f"runs/graph-{args.task}-{args.algo}-s{args.seed}"
     from .graph import run_graph
     try:
         summary = run_graph(args.task, args.algo, args.steps, args.seed, out, args.robots, args.copies,
-                            args.steps_per_epoch, args.quiet)
+                            args.steps_per_epoch, args.quiet, args.shape)
     except (ValueError, RuntimeError) as error:
         print(f"safeplan graph: {error}", file=sys.stderr)
         return 2
@@ -97,8 +99,10 @@ def _graph(argv) -> int:
         print(f"  shield buffers:  {', '.join(summary['shield_buffers'])}")
     if summary["unclean_exits"]:
         print(f"  nodes that did not stop cleanly: {summary['unclean_exits']}", file=sys.stderr)
+    if summary["stalled"]:
+        print(f"safeplan graph: stalled: {summary['stalled']}", file=sys.stderr)
     print(json.dumps(summary))
-    return 130 if summary["interrupted"] else (1 if summary["unclean_exits"] else 0)
+    return 130 if summary["interrupted"] else (1 if summary["unclean_exits"] or summary["stalled"] else 0)
 
 
 def main(argv=None) -> int:

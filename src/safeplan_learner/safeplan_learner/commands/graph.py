@@ -4,8 +4,13 @@ Per robot i (namespace /robot<i>): sim_node, policy_node, shield_node (the *_buf
 algorithms) and recorder_node; one learner_node for all. Each is ``<exe> --ros-args
 -r __ns:=... -p name:=value``, the executable resolved like ``ros2 run`` (through the
 ament index when AMENT_PREFIX_PATH names a colcon install, else the venv's console
-script). Children get their own session (Ctrl-C reaches only this launcher, which then
+script). The ``shape`` (SHAPES) chooses which of a robot's nodes run together in one
+``graph_container`` process (nodes/container.py: the same nodes with the same arguments, on
+one executor); the default, ``loop``, holds the sim, policy and shield, the recorder and the
+learner are processes of their own (docs/benchmarks.md, issue 24, measures every shape).
+Children get their own session (Ctrl-C reaches only this launcher, which then
 stops them in order) and die with the launcher (PR_SET_PDEATHSIG), so none is orphaned.
+A graph that records no step for ``stall_timeout`` seconds is stopped and reported ``stalled``.
 
 Folder layout under ``out``: learner/ (checkpoint.pt, checkpoints/, metrics.csv,
 progress.json), robot<i>/episodes/*.mcap, robot<i>/shield_buffer.npz, logs/<node>.log.
@@ -37,7 +42,17 @@ ANNOUNCE_TOPIC = "/checkpoint_announce"
 # 2 with 2 s: a participant that misses another's first announcements waits for the next
 # periodic one (Fast DDS: every 3 s), so this covers one period.
 START_DELAY = 4.0
+# In a container every link is in-process: what it waits for is the learner's announce topic, whose
+# remote participant the sim does not wait on (the policy starts from the initial checkpoint file).
+COMPOSED_START_DELAY = 1.0
+COMPOSED = ("sim_node", "policy_node", "shield_node", "recorder_node")  # what ``compose`` puts in a robot's container
+# Graph shapes: the node kinds each robot's container holds (None: a process per node, as ros2 run starts them).
+# "loop": the sim -> policy -> shield -> sim loop in one process, the recorder (a sink) on another core.
+SHAPES = {"loop": ("sim_node", "policy_node", "shield_node"), "composed": COMPOSED, "processes": None}
+DEFAULT_SHAPE = "loop"
 STOP_ORDER = ("sim_node", "policy_node", "shield_node", "recorder_node", "learner_node")
+# A graph whose recorded steps do not grow for this long is stopped and reported as stalled.
+STALL_TIMEOUT_S = 180.0
 
 
 def find_executable(package: str, executable: str) -> str:
@@ -63,13 +78,49 @@ class NodeProcess:
     parameters: dict = field(default_factory=dict)
     remaps: dict = field(default_factory=dict)
 
-    def command(self) -> list[str]:
-        args = [find_executable(self.package, self.executable), "--ros-args", "-r", f"__ns:={self.namespace}"]
+    def ros_args(self) -> list[str]:
+        args = ["--ros-args", "-r", f"__ns:={self.namespace}"]
         for source, target in self.remaps.items():
             args += ["-r", f"{source}:={target}"]
         for key, value in self.parameters.items():
             args += ["-p", f"{key}:={json.dumps(value) if isinstance(value, (list, str)) else value}"]
         return args
+
+    def command(self) -> list[str]:
+        return [find_executable(self.package, self.executable), *self.ros_args()]
+
+
+@dataclass
+class ContainerProcess:
+    """Several nodes in one graph_container process (nodes/container.py), one executor for all."""
+    name: str  # unique label, e.g. robot0/container
+    members: list[NodeProcess]
+
+    def holds(self, kind: str) -> bool:
+        return any(member.name.endswith(kind) for member in self.members)
+
+    def command(self) -> list[str]:
+        spec = [{"package": m.package, "executable": m.executable, "ros_args": m.ros_args()} for m in self.members]
+        return [find_executable("safeplan_learner", "graph_container"), "--nodes", json.dumps(spec)]
+
+
+def compose(nodes: list[NodeProcess], together: tuple = COMPOSED, start_delay: float = COMPOSED_START_DELAY) -> list:
+    """The plan with each robot's nodes (robot<i>/...) of the kinds ``together`` in one ContainerProcess at the
+    place of the first of them; the others stay processes (the learner always: its updates would stall the
+    executor). Inside a container the links match in-process, so its sim waits ``start_delay``, not START_DELAY."""
+    planned, containers = [], {}
+    for node in nodes:
+        robot, _, _ = node.name.rpartition("/")
+        if not robot or node.executable not in together:
+            planned.append(node)
+            continue
+        if node.executable == "sim_node":
+            node.parameters["start_delay"] = start_delay
+        if robot not in containers:
+            containers[robot] = ContainerProcess(f"{robot}/container", [])
+            planned.append(containers[robot])
+        containers[robot].members.append(node)
+    return planned
 
 
 def plan_graph(task: str, algo: str, steps: int, seed: int, out: Path, robots: int = 1, copies: int = 1,
@@ -128,13 +179,15 @@ def _die_with_parent() -> None:
 class GraphRunner:
     """Start, watch and stop the processes of a plan."""
 
-    def __init__(self, nodes: list[NodeProcess], out: Path):
-        self.nodes, self.out = nodes, Path(out)
+    def __init__(self, nodes: list, out: Path):
+        self.nodes, self.out = nodes, Path(out)  # NodeProcess and ContainerProcess entries
+        self.planned = {node.name: node for node in nodes}
         self.processes: dict[str, subprocess.Popen] = {}
-        self.stopped: dict[str, int] = {}  # name -> exit code of the nodes stopped so far
+        self.stopped: dict[str, int] = {}  # name -> exit code of the processes stopped so far
+        self.sims_stopped = False
         (self.out / "logs").mkdir(parents=True, exist_ok=True)
 
-    def start(self, node: NodeProcess) -> None:
+    def start(self, node) -> None:
         log = (self.out / "logs" / f"{node.name.replace('/', '.')}.log").open("w")
         self.processes[node.name] = subprocess.Popen(node.command(), stdout=log, stderr=subprocess.STDOUT,
                                                      stdin=subprocess.DEVNULL, start_new_session=True,
@@ -163,9 +216,24 @@ class GraphRunner:
                 tail = self.log(name).read_text().strip().splitlines()[-1:] or ["(no output)"]
                 raise RuntimeError(f"{name} exited with code {process.returncode}: {tail[0]} (log: {self.log(name)})")
 
-    def stop(self, kind: str, timeout: float = 15.0) -> None:
-        """SIGINT every node whose name ends with ``kind``, SIGKILL what ignores it; codes go to ``stopped``."""
-        group = [(n, p) for n, p in self.processes.items() if n.endswith(kind) and n not in self.stopped]
+    def _holds(self, name: str, kind: str) -> bool:
+        planned = self.planned[name]
+        return planned.holds(kind) if isinstance(planned, ContainerProcess) else name.endswith(kind)
+
+    def stop_sims(self, timeout: float = 15.0) -> None:
+        """Stop the sims only: sim processes get SIGINT (and are waited for), containers SIGUSR1 (their sims
+        stop, their other nodes run on)."""
+        self.sims_stopped = True
+        for name, process in self.processes.items():
+            if isinstance(self.planned[name], ContainerProcess) and process.poll() is None:
+                process.send_signal(signal.SIGUSR1)
+        self.stop("sim_node", timeout, containers=False)
+
+    def stop(self, kind: str, timeout: float = 15.0, containers: bool = True) -> None:
+        """SIGINT every process holding a node whose name ends with ``kind`` (a container stops all its nodes),
+        SIGKILL what ignores it; codes go to ``stopped``."""
+        group = [(n, p) for n, p in self.processes.items() if n not in self.stopped and self._holds(n, kind)
+                 and (containers or not isinstance(self.planned[n], ContainerProcess))]
         for _, process in group:
             if process.poll() is None:
                 process.send_signal(signal.SIGINT)
@@ -203,10 +271,13 @@ def graph_failure_causes(task: str, paths) -> dict:
 
 
 def run_graph(task: str, algo: str, steps: int, seed: int, out, robots: int = 1, copies: int = 1,
-              steps_per_epoch: int = 4000, quiet: bool = False) -> dict:
+              steps_per_epoch: int = 4000, quiet: bool = False, shape: str = DEFAULT_SHAPE,
+              stall_timeout: float = STALL_TIMEOUT_S) -> dict:
     """Start the graph, show progress until the learner has trained ``steps`` steps (or Ctrl-C), stop it cleanly.
+    ``shape``: a SHAPES key (which of each robot's nodes share one graph_container process, ``compose``).
 
-    Returns a summary; raises ValueError on bad input and RuntimeError when a node dies."""
+    Returns a summary (``stalled``: why it was stopped early, when no step was recorded for ``stall_timeout``
+    seconds); raises ValueError on bad input and RuntimeError when a node dies."""
     from tqdm import tqdm
 
     import safeplan_sim
@@ -214,22 +285,34 @@ def run_graph(task: str, algo: str, steps: int, seed: int, out, robots: int = 1,
     out = Path(out)
     if out.exists() and any(out.iterdir()):
         raise ValueError(f"{out} is not empty; choose another --out (nothing there was touched)")
+    if stall_timeout <= 0:
+        raise ValueError(f"stall_timeout must be > 0 seconds, got {stall_timeout}")
+    if shape not in SHAPES:
+        raise ValueError(f"--shape must be one of {', '.join(SHAPES)}; got {shape!r}")
     nodes = plan_graph(task, algo, steps, seed, out, robots, copies, steps_per_epoch)
-    runner = GraphRunner(nodes, out)
+    runner = GraphRunner(compose(nodes, SHAPES[shape]) if SHAPES[shape] else nodes, out)
     bar = tqdm(total=steps, unit="step", disable=quiet, dynamic_ncols=True, desc=f"graph {algo} on {task}")
-    interrupted, started = False, time.monotonic()
+    interrupted, stalled, started = False, None, time.monotonic()
     try:
         runner.start_all()
         learner = runner.processes["learner_node"]
+        seen, seen_at = -1, time.monotonic()
         while learner.poll() is None:
             runner.check_alive(allow=("learner_node",))
             progress = read_progress(out)
-            bar.n = min(progress.get("recorded_steps", 0), steps)
+            recorded = progress.get("recorded_steps", 0)
+            bar.n = min(recorded, steps)
             bar.set_postfix(epochs=progress.get("epochs", 0), fails=progress.get("recorded_failures", 0),
                             shield=progress.get("recorded_interventions", 0), refresh=False)
             bar.refresh()
-            if progress.get("final_epoch_in") and not any(name.endswith("sim_node") for name in runner.stopped):
-                runner.stop("sim_node")  # the last update's data is in: no more steps than training uses
+            if progress.get("final_epoch_in") and not runner.sims_stopped:
+                runner.stop_sims()  # the last update's data is in: no more steps than training uses
+            if recorded != seen or runner.sims_stopped:
+                seen, seen_at = recorded, time.monotonic()
+            elif time.monotonic() - seen_at > stall_timeout:
+                stalled = (f"no recorded step for {stall_timeout:g} s at {recorded} steps "
+                           f"(see {out / 'logs'}); stopped")
+                break
             time.sleep(0.5)
         if learner.returncode != 0:
             runner.check_alive()
@@ -255,5 +338,6 @@ def run_graph(task: str, algo: str, steps: int, seed: int, out, robots: int = 1,
             "return_mean": trained["return_mean"], "mcap_folders": [str(f) for f in folders],
             "checkpoint": str(out / "learner" / "checkpoint.pt"), "shield_buffers": buffers,
             "failure_causes": files,
-            "wall_s": round(time.monotonic() - started, 1), "interrupted": interrupted,
+            "wall_s": round(time.monotonic() - started, 1), "interrupted": interrupted, "stalled": stalled,
+            "shape": shape,
             "unclean_exits": {name: code for name, code in codes.items() if code not in (0, -signal.SIGINT)}}
