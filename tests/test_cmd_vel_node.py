@@ -372,8 +372,8 @@ def test_by_default_the_toggle_cannot_switch_filtering_off(ros_context, backward
             executor.spin_once(timeout_sec=0.05)
         refused = call(False)
         assert not refused.success and refused.message.startswith("refused: allow_toggle is false")
-        assert node.filter.enabled and node.toggles_refused == 1 and node.filter.counts["disabled"] == 0
-        assert call(True).success and node.filter.enabled and node.toggles_refused == 1
+        assert node.filter.enabled and node.filter.toggles_refused == 1 and node.filter.counts["disabled"] == 0
+        assert call(True).success and node.filter.enabled and node.filter.toggles_refused == 1
     finally:
         executor.shutdown()
         peer.destroy_node()

@@ -2,6 +2,7 @@
 import json
 import re
 
+import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -163,7 +164,7 @@ def test_the_smoke_budget_builds_a_complete_report(tmp_path):
     report = (tmp_path / "report.md").read_text()
     for heading in ("Table I", "Figure 3", "Figure 4", "Table II", "Plan-horizon ablation", "threshold ablation"):
         assert re.search(rf"^## .*{heading}", report, re.M | re.I), heading
-    assert report.count("How to read this:") == 7
+    assert report.count("How to read this:") == 8
     assert report.index("## Table II") < report.index("## Plan-horizon") < report.index("## Danger-threshold")
     assert [line.split("|")[2].strip() for line in report.splitlines()
             if line.startswith("| Goal Navigation | ") and line.count("|") == 10] == ["1", "3", "5", "10"]
@@ -186,6 +187,7 @@ def test_the_smoke_budget_builds_a_complete_report(tmp_path):
             header = line.count("|")
         else:
             assert line.count("|") == header, line
+    check_cells_from_run_tables(tmp_path, report)
     # a second call reruns nothing and rebuilds the same report
     assert run_experiment("all", "smoke", tmp_path, workers=2, quiet=True)["skipped"] == 60
     # more seeds reuse the finished ones; the report then averages over 4
@@ -212,3 +214,34 @@ def test_the_grid_runs_on_a_local_ray_instance_bound_to_loopback(tmp_path, monke
     assert (counts["ran"], counts["failed"]) == (2, [])
     assert all(check_run(tmp_path / "runs" / s.key)[0] == "done" for s in specs)
     assert run_grid(specs, tmp_path, backend="ray", quiet=True)["skipped"] == 2
+
+
+def check_cells_from_run_tables(root, report):
+    """Issue 22: both Table I normalisations and Table II's cells, recomputed from the runs_<table>.csv files alone."""
+    from safeplan_learner.experiments.paper import REPORT_ALGOS, TABLE2_RULES, TASK_NAMES
+    from safeplan_learner.experiments.run_tables import read_run_table
+    runs = read_run_table(root / "runs_table1.csv")
+    assert len(runs) == len({r["key"] for r in runs}) > 0 and {r["task"] for r in runs} == {"goal_nav"}
+
+    def table(heading):
+        lines = report.split(heading, 1)[1].splitlines()
+        return [line for line in lines[2:lines.index("", 2)] if line.startswith("| ")][1:]
+
+    for heading, scale_of, none in (("## Table I: relative", lambda m: max(m.values()), "0.00"),
+                                    ("## Table I by PPO", lambda m: m["ppo"], "n/a")):
+        row = table(heading)[0]
+        assert row.startswith(f"| {TASK_NAMES['goal_nav']} |")
+        means = {a: np.mean([r["train_cumulative_failures"] for r in runs if r["algo"] == a]) for a in REPORT_ALGOS}
+        scale = scale_of(means)
+        shown = [c.strip().strip("*") for c in row.split("|")[2:-1]]
+        expected = [f"{means[a] / scale:.2f}" if scale > 0 else none for a in REPORT_ALGOS]
+        assert [c.split("±")[0].split(" ")[0] for c in shown] == expected, (heading, row)
+    table2_runs = read_run_table(root / "runs_table2.csv")
+    row = table("## Table II")[0]
+    cells = [c.strip() for c in row.split("|")[2:-1]]
+    for i, rule in enumerate(TABLE2_RULES):
+        picked = [r for r in table2_runs if r["overrides"].get("shield.cluster_rule", "sqrt") == rule]
+        assert cells[2 * i].split("±")[0] == f"{np.mean([r['eval_return_mean'] for r in picked]):.2f}"
+        assert cells[2 * i + 1].split("±")[0] == f"{np.mean([r['eval_failure_rate'] for r in picked]):.2f}"
+    assert sorted(p.name for p in root.glob("runs_*.csv")) == [
+        "runs_plan_horizon.csv", "runs_table1.csv", "runs_table2.csv", "runs_threshold.csv"]

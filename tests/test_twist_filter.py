@@ -415,3 +415,15 @@ def test_switched_off_the_twist_goes_out_unchanged_and_a_malformed_one_is_still_
     f.set_enabled(True)
     back = f.on_twist(twist(1.0), now=0.3)
     assert back.decision.reason is Reason.REPLACED and f.state_report(back)["reason"] == "replaced"
+
+
+def test_a_toggle_can_switch_filtering_off_only_when_allowed():
+    f = table_filter(recoveries=[(FEATURE, BACKWARD, 1.0)])
+    assert f.request_enabled(False, allow_off=False) == (
+        False, "refused: allow_toggle is false, so ~/toggle cannot switch filtering off "
+               "(start with -p allow_toggle:=true)")
+    assert f.enabled and f.toggles_refused == 1
+    assert f.request_enabled(True, allow_off=False) == (True, "cmd_vel shield enabled")  # on is always allowed
+    assert f.enabled and f.toggles_refused == 1
+    assert f.request_enabled(False, allow_off=True) == (True, "cmd_vel shield disabled")
+    assert not f.enabled and f.toggles_refused == 1

@@ -136,7 +136,7 @@ def episode_decisions(recording: Recording) -> dict[int, Decision]:
 
 def _end_of(record) -> str:
     if record.terminated:
-        return "FAILURE" if record.cost >= 1.0 else "terminated"
+        return "FAILURE" if record.failed else "terminated"
     return "truncated" if record.truncated else ""
 
 

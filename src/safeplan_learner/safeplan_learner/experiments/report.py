@@ -1,7 +1,8 @@
 """DIR/report.md with PNG figures from a finished grid (no rclpy, no training).
 
 Table I: relative cumulative failures during learning, normalised per task by the largest
-algorithm's mean count (the paper's Table I). Table II and the threshold ablation: test-time
+algorithm's mean count (the paper's Table I), and again by PPO's mean (issue 22). Every table's
+finished runs are also written as one CSV per table (run_tables.py), so each cell can be recomputed. Table II and the threshold ablation: test-time
 reward and failure rate of PPO+Buffer (evaluated with its frozen shield). The plan-horizon
 ablation (beyond the paper, issue 13): PPO+Buffer at shield.plan_horizon H, training failures
 and return beside test reward and failure rate. Figure 3: test-time
@@ -20,6 +21,7 @@ from ..learning.failure_causes import FAILURE_CAUSES
 from ..learning.trainer import METRICS_FILE, read_metrics
 from .grids import PLAN_HORIZONS, THRESHOLDS, Budget, RunSpec
 from .paper import ALGO_NAMES, REPORT_ALGOS, RULE_NAMES, TABLE1, TABLE1_ALGOS, TABLE2, TABLE2_RULES, TASK_NAMES
+from .run_tables import write_run_tables
 from .runner import RESULT, check_run
 
 
@@ -72,7 +74,10 @@ def _fmt(value: float, digits: int = 2) -> str:
     return "n/a" if value != value else f"{value:.{digits}f}"
 
 
-def table1(results, specs, tasks) -> tuple[list[str], dict]:
+def table1(results, specs, tasks, by: str = "largest") -> tuple[list[str], dict]:
+    """Table I's rows: each algorithm's mean cumulative training failures over seeds (± std), divided by the
+    task's largest mean (``by="largest"``, the paper's) or by PPO's (``by="ppo"``; n/a when PPO's is 0 or missing).
+    In brackets the paper's number, normalised the same way (its Table I divided by its PPO cell for "ppo")."""
     lines = ["| Task | " + " | ".join(ALGO_NAMES[a] for a in REPORT_ALGOS) + " |",
              "|---|" + "---|" * len(REPORT_ALGOS)]
     data = {}
@@ -80,15 +85,21 @@ def table1(results, specs, tasks) -> tuple[list[str], dict]:
         seeds = {a: [r["train"]["cumulative_failures"] for r in _by_seed(results, specs, task=task, algo=a)]
                  for a in REPORT_ALGOS}
         means = {a: _mean_std(v)[0] for a, v in seeds.items() if v}
-        relative = relative_failures(means)
-        largest = max(means.values(), default=0.0)
+        if by == "largest":
+            scale = max(means.values(), default=0.0)
+            relative = relative_failures(means)
+            paper_scale = 1.0
+        else:
+            scale = means.get("ppo", 0.0)
+            relative = {a: m / scale for a, m in means.items()} if scale > 0 else {}
+            paper_scale = TABLE1[task][TABLE1_ALGOS.index("ppo")]
         cells = []
         for algo in REPORT_ALGOS:
-            paper = f"{TABLE1[task][TABLE1_ALGOS.index(algo)]:.2f}" if algo in TABLE1_ALGOS else "-"
+            paper = f"{TABLE1[task][TABLE1_ALGOS.index(algo)] / paper_scale:.2f}" if algo in TABLE1_ALGOS else "-"
             if algo not in relative:
                 cells.append(f"n/a ({paper})")
                 continue
-            std = _mean_std(seeds[algo])[1] / largest if largest > 0 else 0.0
+            std = _mean_std(seeds[algo])[1] / scale if scale > 0 else 0.0
             best = relative[algo] == min(relative.values())
             text = f"{relative[algo]:.2f}±{std:.2f} ({paper})"
             cells.append(f"**{text}**" if best else text)
@@ -306,6 +317,7 @@ def write_report(root, tables: dict[str, list[RunSpec]], budget: Budget) -> dict
     root = Path(root)
     every = [s for specs in tables.values() for s in specs]
     results, problems = load_results(root, every)
+    write_run_tables(root, tables, results)
     tasks = list(budget.tasks)
     md = ["# safeplan experiments: the paper's tables and figures, rerun",
           "",
@@ -314,13 +326,19 @@ def write_report(root, tables: dict[str, list[RunSpec]], budget: Budget) -> dict
           f"The paper trains for far longer (see its Section V), so compare trends, not digits.",
           "",
           f"{len(results)} of {len({s.key for s in every})} runs finished. Cells show ours as mean±std over seeds, "
-          "the paper's number in brackets.", ""]
+          "the paper's number in brackets. Every finished run's figures are in runs_<table>.csv beside this "
+          "report, one row per run, from which each cell can be recomputed.", ""]
     data = {}
     if "table1" in tables:
         lines, data["table1"] = table1(results, tables["table1"], tasks)
         md += ["## Table I: relative cumulative failures during learning", "", *lines, "",
                "How to read this: each task's row divides every algorithm's mean cumulative training failures by the "
                "largest one's (1.00 = the most failures); lower is safer, bold is the safest.", ""]
+        by_ppo, data["table1_by_ppo"] = table1(results, tables["table1"], tasks, by="ppo")
+        md += ["## Table I by PPO: cumulative failures during learning relative to PPO", "", *by_ppo, "",
+               "How to read this: the same runs, each mean divided by PPO's mean on that task (1.00 = as many failures "
+               "as PPO, 0.50 = half); in brackets the paper's Table I divided by its PPO cell. Unlike the paper's "
+               "normalisation, one algorithm that fails very often does not compress every other row.", ""]
         md += ["## Failure causes during learning", "", *failure_cause_table(results, tables["table1"], tasks), "",
                "How to read this: every training failure of Table I's runs gets one cause from the step that failed "
                "(mean per run): (a) it started from a safe state, so the danger ring gave no warning; in danger, (b) "

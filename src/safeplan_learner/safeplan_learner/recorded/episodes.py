@@ -139,7 +139,7 @@ def load_episode(path, feature_dim: int, default_action: np.ndarray, obs_dim: in
     return EpisodeRollout(
         path, last.episode, np.array([r.obs for r in records[:-1]]).reshape(final, -1), actions,
         np.array([r.reward for r in records[1:]]), np.array([r.cost for r in records[1:]]), last.obs,
-        last.terminated, last.truncated, bool(last.terminated and last.cost >= 1.0), int(interventions),
+        last.terminated, last.truncated, last.failed, int(interventions),
         sum(t not in executed for t in range(final)), np.array([versions.get(t, -1) for t in range(final)]),
         content_digest(records))
 

@@ -42,7 +42,7 @@ def _trace(path) -> tuple[np.ndarray, list, np.ndarray, int]:
         raise ValueError(f"{file.path}: not a complete episode (steps 0..T with a final step)")
     costs = np.array([steps[t].cost for t in range(final)], dtype=float)
     failed = np.zeros(final, dtype=bool)
-    if final and steps[final].terminated and steps[final].cost >= 1.0:
+    if final and steps[final].failed:
         failed[-1] = True
     shown = [reasons.get(t) for t in range(final)]
     replaced = sum(r is Reason.REPLACED for r in shown)

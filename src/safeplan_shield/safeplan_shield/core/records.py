@@ -7,6 +7,9 @@ from typing import NamedTuple
 import numpy as np
 
 
+FAILURE_COST = 1.0  # c_t at or above it on a terminated step: the episode failed (docs/tasks.md)
+
+
 class StepRecord(NamedTuple):
     """One copy's s_t (Algorithm 1): what the sim publishes and what an episode file stores."""
 
@@ -20,3 +23,8 @@ class StepRecord(NamedTuple):
     obs: np.ndarray  # (obs_dim,)
     copy: int = 0
     stamp_ns: int = 0  # when the sim produced s_t (the Step header's stamp; 0 when unknown)
+
+    @property
+    def failed(self) -> bool:
+        """The episode ended in a failure here: terminated with c_t >= FAILURE_COST."""
+        return bool(self.terminated and self.cost >= FAILURE_COST)

@@ -213,7 +213,7 @@ class ShieldSession:
         elif previous is not None and step.episode != previous.episode and not (previous.terminated or previous.truncated):
             self._finish_episode(index)  # the old episode was cut off without a final step
         stream.current, stream.executed = step, None
-        if step.terminated and step.cost >= 1.0 and self.shield.record_failure(index):
+        if step.failed and self.shield.record_failure(index):
             self.failures_remembered += 1  # a failure (docs/tasks.md): F takes its visit's last dangerous (b, a)
         if step.terminated or step.truncated:
             self._finish_episode(index)

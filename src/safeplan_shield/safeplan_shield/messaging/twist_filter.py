@@ -161,6 +161,7 @@ class TwistFilter:
         self.refused = dict.fromkeys(REFUSAL_CAUSES, 0)
         self.counts = {"stale": 0, "safe": 0, "shielded": 0, "refused": 0, "disabled": 0}
         self.enabled = True
+        self.toggles_refused = 0  # off-requests refused (request_enabled without allow_off)
         self._order = StepOrder(skip_ahead=True)  # state order, with resync after RESYNC_AFTER consistent states
         self.episodes_finished = 0
         self.last_stored: list = []
@@ -186,6 +187,17 @@ class TwistFilter:
 
     def set_enabled(self, enabled: bool) -> None:
         self.enabled = bool(enabled)
+
+    def request_enabled(self, enabled: bool, allow_off: bool) -> tuple[bool, str]:
+        """A ``~/toggle`` request: switching on always succeeds; switching off only when ``allow_off`` (the node's
+        allow_toggle), else it is refused, counted in ``toggles_refused``, and filtering stays on.
+        Returns (success, message)."""
+        if not enabled and not allow_off:
+            self.toggles_refused += 1
+            return False, ("refused: allow_toggle is false, so ~/toggle cannot switch filtering off "
+                           "(start with -p allow_toggle:=true)")
+        self.set_enabled(enabled)
+        return True, f"cmd_vel shield {'enabled' if enabled else 'disabled'}"
 
     # -- state ----------------------------------------------------------------------
     def is_stale(self, now: float) -> bool:

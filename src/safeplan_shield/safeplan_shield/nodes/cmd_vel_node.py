@@ -122,7 +122,6 @@ class CmdVelShieldNode(Node):
         twist_type = TwistStamped if self._stamped else Twist
         self._out_pub = self.create_publisher(twist_type, "cmd_vel_out", CMD_VEL_DEPTH)
         self._state_pub = self.create_publisher(String, "~/state", STATE_DEPTH)
-        self.toggles_refused = 0  # off-requests refused because allow_toggle is false
         self.create_service(SetBool, "~/toggle", self._on_toggle)
         self._intervention_pub = self.create_publisher(InterventionBatch, "intervention", QUEUE_DEPTH)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_DEPTH)
@@ -198,16 +197,12 @@ class CmdVelShieldNode(Node):
             self.get_logger().warning(f"refused state ({cause})", throttle_duration_sec=5.0)
 
     def _on_toggle(self, request, response):
-        if not request.data and not self.get_parameter("allow_toggle").value:  # switching on is always allowed
-            self.toggles_refused += 1
-            response.success, response.message = False, ("refused: allow_toggle is false, so ~/toggle cannot switch "
-                                                          "filtering off (start with -p allow_toggle:=true)")
+        response.success, response.message = self.filter.request_enabled(request.data,
+                                                                          self.get_parameter("allow_toggle").value)
+        if response.success:  # one severity per call site: rclpy's logger refuses a site that changes it
+            self.get_logger().info(response.message)
+        else:
             self.get_logger().warning(response.message)
-            self._report()
-            return response
-        self.filter.set_enabled(request.data)
-        response.success, response.message = True, f"cmd_vel shield {'enabled' if request.data else 'disabled'}"
-        self.get_logger().info(response.message)
         self._report()
         return response
 
@@ -236,7 +231,7 @@ class CmdVelShieldNode(Node):
         stale = self.filter.is_stale(now)
         age = "none" if self.filter.received_at is None else f"{now - self.filter.received_at:.3f}"
         values = {"state_age_s": age, **self.filter.counts, "clamped": self.filter.clamped, **self.shield.counts,
-                  "enabled": self.filter.enabled, "toggles_refused": self.toggles_refused,
+                  "enabled": self.filter.enabled, "toggles_refused": self.filter.toggles_refused,
                   "state_resyncs": self.filter.resyncs,
                   "buffer_size": len(self.shield.buffer),
                   **{f"refused_{cause}": n for cause, n in self.filter.refused.items()},
