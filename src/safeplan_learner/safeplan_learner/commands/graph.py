@@ -53,6 +53,7 @@ DEFAULT_SHAPE = "loop"
 STOP_ORDER = ("sim_node", "policy_node", "shield_node", "recorder_node", "learner_node")
 # A graph whose recorded steps do not grow for this long is stopped and reported as stalled.
 STALL_TIMEOUT_S = 180.0
+POLL_S = 0.1  # how often the launcher reads progress.json (the sims stop this soon after the last update's data)
 
 
 def find_executable(package: str, executable: str) -> str:
@@ -313,7 +314,7 @@ def run_graph(task: str, algo: str, steps: int, seed: int, out, robots: int = 1,
                 stalled = (f"no recorded step for {stall_timeout:g} s at {recorded} steps "
                            f"(see {out / 'logs'}); stopped")
                 break
-            time.sleep(0.5)
+            time.sleep(POLL_S)
         if learner.returncode != 0:
             runner.check_alive()
     except KeyboardInterrupt:
