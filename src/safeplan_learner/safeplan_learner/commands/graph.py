@@ -54,6 +54,7 @@ STOP_ORDER = ("sim_node", "policy_node", "shield_node", "recorder_node", "learne
 # A graph whose recorded steps do not grow for this long is stopped and reported as stalled.
 STALL_TIMEOUT_S = 180.0
 POLL_S = 0.1  # how often the launcher reads progress.json (the sims stop this soon after the last update's data)
+BAR_S = 0.5  # how often the progress bar is redrawn (a log file gets a line each time)
 
 
 def find_executable(package: str, executable: str) -> str:
@@ -297,15 +298,17 @@ def run_graph(task: str, algo: str, steps: int, seed: int, out, robots: int = 1,
     try:
         runner.start_all()
         learner = runner.processes["learner_node"]
-        seen, seen_at = -1, time.monotonic()
+        seen, seen_at, shown_at = -1, time.monotonic(), 0.0
         while learner.poll() is None:
             runner.check_alive(allow=("learner_node",))
             progress = read_progress(out)
             recorded = progress.get("recorded_steps", 0)
-            bar.n = min(recorded, steps)
-            bar.set_postfix(epochs=progress.get("epochs", 0), fails=progress.get("recorded_failures", 0),
-                            shield=progress.get("recorded_interventions", 0), refresh=False)
-            bar.refresh()
+            if time.monotonic() - shown_at >= BAR_S:
+                shown_at = time.monotonic()
+                bar.n = min(recorded, steps)
+                bar.set_postfix(epochs=progress.get("epochs", 0), fails=progress.get("recorded_failures", 0),
+                                shield=progress.get("recorded_interventions", 0), refresh=False)
+                bar.refresh()
             if progress.get("final_epoch_in") and not runner.sims_stopped:
                 runner.stop_sims()  # the last update's data is in: no more steps than training uses
             if recorded != seen or runner.sims_stopped:
