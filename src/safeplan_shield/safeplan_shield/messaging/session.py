@@ -260,44 +260,39 @@ class ShieldSession:
         limit key on it, and the message's self-declared ``source`` field is then ignored. A
         refused one is counted by cause (``rejected_fleet`` when malformed, ``fleet_not_allowed``,
         ``fleet_rate_limited``, ``fleet_out_of_bounds``) and a ValueError raised."""
-        try:
-            record = recovery_record(msg, self.shield.feature_dim, self.shield.action_space.dim)
-        except ValueError:
-            self.dropped["rejected_fleet"] += 1
-            raise
-        source = int(record.source) if source is None else source
-        if source == own_source:
-            return False
-        self._admit_fleet(source, now)
-        try:
-            self.add_shared(record.feature, record.action, record.reward)
-        except ValueError as error:
-            self.dropped["fleet_out_of_bounds"] += 1
-            raise DroppedInput("fleet_out_of_bounds", f"source {source}: {error}") from None
-        self.fleet_received += 1
-        return True
+        stored, _ = self._store_fleet(msg, recovery_record, own_source, now, source,
+                                      lambda r: self.add_shared(r.feature, r.action, r.reward))
+        self.fleet_received += stored
+        return stored
 
     def on_fleet_plan_data(self, msg, own_source: int, now: float | None = None, source=None) -> int | None:
         """Store another shield's RecoveryPlan message (plan_horizon > 1); returns its plan id, or
         None for one of ours (source ``own_source``). Trust as ``on_fleet_data``, with the same
         causes and the source's same token bucket (one token per plan); out of bounds also covers
         a length above plan_horizon, and a ValueError is raised for every refused plan."""
+        stored, plan = self._store_fleet(msg, recovery_plan_record, own_source, now, source,
+                                         lambda r: self.add_shared_plan(r.feature, r.actions, r.plan_return))
+        self.fleet_plans_received += stored
+        return plan
+
+    def _store_fleet(self, msg, decode, own_source: int, now: float | None, source, store):
+        """The skeleton both fleet messages share: ``decode(msg, d, action_dim)`` (malformed: ``rejected_fleet``),
+        one of ours is not stored, the allowlist and rate limit (``_admit_fleet``), then ``store(record)``, whose
+        ValueError counts as ``fleet_out_of_bounds``. Returns (stored, what ``store`` returned or None)."""
         try:
-            record = recovery_plan_record(msg, self.shield.feature_dim, self.shield.action_space.dim)
+            record = decode(msg, self.shield.feature_dim, self.shield.action_space.dim)
         except ValueError:
             self.dropped["rejected_fleet"] += 1
             raise
         source = int(record.source) if source is None else source
         if source == own_source:
-            return None
+            return False, None
         self._admit_fleet(source, now)
         try:
-            plan = self.add_shared_plan(record.feature, record.actions, record.plan_return)
+            return True, store(record)
         except ValueError as error:
             self.dropped["fleet_out_of_bounds"] += 1
             raise DroppedInput("fleet_out_of_bounds", f"source {source}: {error}") from None
-        self.fleet_plans_received += 1
-        return plan
 
     def _admit_fleet(self, source, now: float | None) -> None:
         """The allowlist and the per-source rate limit; counts and raises DroppedInput on a refusal."""
