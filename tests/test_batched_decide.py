@@ -266,17 +266,9 @@ def test_mismatched_lengths_are_refused():
 def recorded(tmp_path_factory):
     """Every shield call of a short goal_nav ppo_buffer run (1 recording pretrain epoch, then 1
     shielded epoch, 16 copies; a wide danger radius so that many steps are in danger), in order."""
+    from call_log import logged
     from safeplan_learner.commands.train import train
     calls, shields = [], []
-
-    def logged(name):
-        original = getattr(SafetyShield, name)
-
-        def call(self, *args, **kwargs):
-            shields.append(self)
-            calls.append((name, tuple(np.array(a, copy=True) if isinstance(a, np.ndarray) else a for a in args), dict(kwargs)))
-            return original(self, *args, **kwargs)
-        return call
 
     def logged_batch(self, proposals, features, costs, streams=None):
         """The trainer decides a step's copies with one decide_batch: logged as its K decide() calls."""
@@ -290,7 +282,7 @@ def recorded(tmp_path_factory):
     original_batch = SafetyShield.decide_batch
     with pytest.MonkeyPatch.context() as patch:
         for name in ("decide", "record", "end_episode", "end_stream"):
-            patch.setattr(SafetyShield, name, logged(name))
+            patch.setattr(SafetyShield, name, logged(SafetyShield, name, calls, shields))
         patch.setattr(SafetyShield, "decide_batch", logged_batch)
         train("goal_nav", "ppo_buffer", 3200, 0, tmp_path_factory.mktemp("run") / "run", quiet=True,
               overrides={"train.steps_per_epoch": 1600, "train.n_envs": 16, "train.record_during_pretrain": True,

@@ -257,21 +257,13 @@ def recorded(tmp_path_factory):
     epoch, 1 shielded epoch, 16 copies, a wide danger radius), and the run's counts. release_prob 0.3
     adds releases to the mix. D of so short a run holds one action ("forward"), and with one action
     in A a veto has nothing to replace the proposal with: it is kept (counted in failure_unvetoed)."""
+    from call_log import logged
     from safeplan_learner.commands.train import train
     calls, shields = [], []
 
-    def logged(name):
-        original = getattr(SafetyShield, name)
-
-        def call(self, *args, **kwargs):
-            shields.append(self)
-            calls.append((name, tuple(np.array(a, copy=True) if isinstance(a, np.ndarray) else a for a in args), dict(kwargs)))
-            return original(self, *args, **kwargs)
-        return call
-
     with pytest.MonkeyPatch.context() as patch:
         for name in ("decide_batch", "record", "end_episode", "end_stream", "record_failure"):
-            patch.setattr(SafetyShield, name, logged(name))
+            patch.setattr(SafetyShield, name, logged(SafetyShield, name, calls, shields))
         train("goal_nav", "ppo_buffer", 3200, 0, tmp_path_factory.mktemp("run") / "run", quiet=True,
               overrides={"train.steps_per_epoch": 1600, "train.n_envs": 16, "train.record_during_pretrain": True,
                          "task.danger_radius": 0.8, "shield.failure_memory": 3, "shield.release_prob": 0.3})
