@@ -21,6 +21,7 @@
     plan_horizon: 1           # beyond the paper: store and follow recovery plans of up to H actions (1 = off, the paper)
     failure_memory: 0         # beyond the paper: remember the last N dangerous (b, a) of each failure; such a kept proposal is replaced (0 = off)
     failure_capacity: 1024    # failure_memory > 0: rows the failure memory holds at most (oldest out first)
+    failure_veto: kept        # failure_memory > 0: kept (veto kept proposals held in F) or all (also the replacement)
     feature_dim: 64
     action_kind: discrete     # discrete | continuous
     n_actions: 5

@@ -68,6 +68,30 @@ def test_a_replacement_that_failed_is_not_chosen_for_a_vetoed_proposal():
     c = shield.decide(4, [0.0], DANGER).cluster
     assert shield.decide(2, [0.0], DANGER) == (0, Reason.REPLACED, c, 3)  # 1 (the best) and 2 failed here
     assert shield.decide(4, [0.0], DANGER) == (1, Reason.REPLACED, c, 3)  # not in A: the paper's best, F or not
+    assert shield.replacement_vetoes == 0
+
+
+def test_with_failure_veto_all_a_replacement_that_failed_here_is_redirected():
+    shield = SafetyShield(1, DiscreteActions(5), ShieldConfig(failure_memory=3, failure_veto="all"))
+    for action, reward in (1, 3.0), (2, 2.0), (0, 1.0):
+        shield.record([0.0], action, reward, DANGER, SAFE)
+    shield.end_episode(0)
+    c = shield.decide(4, [0.0], DANGER).cluster
+    assert shield.decide(4, [0.0], DANGER) == (1, Reason.REPLACED, c, 3)  # nothing failed yet: the paper's best
+    fail(shield, [([0.0], 1)])
+    c = shield.decide(4, [0.0], DANGER).cluster
+    assert shield.decide(4, [0.0], DANGER) == (2, Reason.REPLACED, c, 3)  # 1 failed here: the next best, 2
+    assert shield.replacement_vetoes == 2 and shield.summary()["replacement_vetoes"] == 2
+    fail(shield, [([0.0], 2), ([0.0], 0)])  # every action of A has failed here: A's best after all
+    c = shield.decide(4, [0.0], DANGER).cluster
+    assert shield.decide(4, [0.0], DANGER) == (1, Reason.REPLACED, c, 3) and shield.replacement_vetoes == 2
+    assert shield.decide(3, [5.0], SAFE).reason is Reason.NOT_IN_DANGER
+
+
+def test_failure_veto_is_kept_or_all():
+    assert ShieldConfig().failure_veto == "kept"
+    with pytest.raises(ValueError, match="failure_veto must be one of kept, all; got 'both'"):
+        ShieldConfig(failure_veto="both").validate()
 
 
 def test_which_rows_enter_f_the_last_n_dangerous_steps_of_the_failed_visit():
@@ -213,10 +237,11 @@ def test_failures_outside_the_bounds_are_dropped_on_load_and_version_2_files_hol
 
 
 # -- decide_batch = decide ---------------------------------------------------------------------------
-def random_shield(rng, rule, continuous, match):
+def random_shield(rng, rule, continuous, match, veto="kept"):
     space = GridActions((-1.0, -1.0), (1.0, 1.0), bins=3) if continuous else DiscreteActions(4)
     shield = SafetyShield(2, space, ShieldConfig(cluster_rule=rule, failure_memory=2, action_match=match,
-                                                 match_tolerance=0.3, seed=int(rng.integers(0, 1000))))
+                                                 match_tolerance=0.3, seed=int(rng.integers(0, 1000)),
+                                                 failure_veto=veto))
     action = (lambda: rng.uniform(-1, 1, size=2)) if continuous else (lambda: int(rng.integers(0, 4)))
     feature = lambda: rng.integers(-2, 3, size=2).astype(float) * 0.3  # noqa: E731 (few values: shared clusters)
     for episode in range(40):
@@ -227,11 +252,13 @@ def random_shield(rng, rule, continuous, match):
     return shield, action, feature
 
 
+@pytest.mark.parametrize("veto", ["kept", "all"])
 @pytest.mark.parametrize("rule", ["sqrt", "pow_8_10", "brute_force"])
 @pytest.mark.parametrize("space", ["discrete", "grid", "distance"])
-def test_decide_batch_decides_as_decide_with_failure_memory_on(rule, space):
+def test_decide_batch_decides_as_decide_with_failure_memory_on(rule, space, veto):
     rng = np.random.default_rng(7)
-    shield, action, feature = random_shield(rng, rule, space != "discrete", "distance" if space == "distance" else "grid")
+    shield, action, feature = random_shield(rng, rule, space != "discrete", "distance" if space == "distance" else "grid",
+                                            veto)
     assert len(shield.failures) and shield._failure_index.vetoes
     twin = copy.deepcopy(shield)
     reasons = set()
@@ -247,7 +274,9 @@ def test_decide_batch_decides_as_decide_with_failure_memory_on(rule, space):
             assert tuple(a)[1:] == tuple(b)[1:] and np.array_equal(a.action, b.action) and type(a.action) is type(b.action)
         reasons |= {d.reason for d in one_by_one}
         assert shield.counts == twin.counts and shield.failure_vetoes == twin.failure_vetoes
+        assert shield.replacement_vetoes == twin.replacement_vetoes
     assert shield.failure_vetoes > 0 and Reason.PROPOSED_KEPT in reasons
+    assert (shield.replacement_vetoes > 0) == (veto == "all")
 
 
 # -- a recorded training stream ------------------------------------------------------------------------

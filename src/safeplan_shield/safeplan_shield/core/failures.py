@@ -20,6 +20,8 @@ next one, as new tuples of D do.
 A vetoed proposal is replaced (REPLACED) by the max-reward tuple of A whose action matches
 no F entry of the cluster (lowest stored index on ties). When every action of A matches one
 (A offers nothing that has not failed here), the proposal is kept: nothing better is known.
+With ``failure_veto`` "all", a replacement whose action an F entry of the cluster holds is
+redirected the same way (to A's best allowed tuple; A's best when none is allowed).
 """
 from __future__ import annotations
 

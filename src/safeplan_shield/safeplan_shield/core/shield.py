@@ -24,7 +24,10 @@ failure memory F (at most ``failure_capacity`` rows, oldest out first). In Algor
 proposal in A that an F entry of the same cluster of D holds (same action by the matching
 rule) is not kept: the max-reward tuple of A whose action no F entry of the cluster holds is
 executed (REPLACED; ``failure_vetoes`` counts these), or, when A has none, the proposal is
-kept after all. F is consulted by the one-step rule only (not by plans), is labelled by D's
+kept after all. With ``failure_veto`` "all" (default "kept") the replacement is vetoed too: when
+an F entry of the cluster holds A's best action, A's best action that none holds is executed
+instead (``replacement_vetoes``), or A's best when every action failed here. F is consulted by
+the one-step rule only (not by plans), is labelled by D's
 clusters at every rebuild, and is saved and loaded with D.
 
 Multi-step recovery plans (beyond the paper, its stated future work; ``plan_horizon`` H > 1)
@@ -99,6 +102,7 @@ class ShieldConfig:
     plan_horizon: int = 1  # beyond the paper (1 = off, the paper): H > 1 stores and follows recovery plans of up to H actions
     failure_memory: int = 0  # beyond the paper (0 = off): N > 0 remembers the last N dangerous (b, a) of each failure; such a kept proposal is replaced
     failure_capacity: int = 1024  # failure_memory > 0: the failure memory F holds at most this many rows (oldest out first)
+    failure_veto: str = "kept"  # failure_memory > 0: "kept" vetoes kept proposals held in F; "all" also the replacement
     feature_low: float = -1000.0  # b_t entries outside [feature_low, feature_high] are refused; tasks declare theirs
     feature_high: float = 1000.0  # (navigation [-1, 1]); the defaults only guard unscaled library use
 
@@ -113,6 +117,8 @@ class ShieldConfig:
         for name in ("action_bins", "refit_rows", "refresh_rows", "max_iter"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.failure_veto not in FAILURE_VETOES:
+            raise ValueError(f"failure_veto must be one of {', '.join(FAILURE_VETOES)}; got {self.failure_veto!r}")
         if self.action_match not in ACTION_MATCHES:
             raise ValueError(f"action_match must be one of {', '.join(ACTION_MATCHES)}; got {self.action_match!r}")
         if not (_is_number(self.match_tolerance) and np.isfinite(self.match_tolerance) and 0.0 < self.match_tolerance <= 1.0):
@@ -135,6 +141,7 @@ class ShieldConfig:
 
 
 ACTION_MATCHES = ("grid", "distance")
+FAILURE_VETOES = ("kept", "all")
 
 # Closed bounds (low, high; None = unbounded) of the numeric fields, as validate() checks them.
 # The shield node's parameter ranges are built from these. A ROS range is closed, so the open
@@ -261,6 +268,7 @@ class SafetyShield:
         self.failures = FailureMemory(self.feature_dim, action_space, self.config.failure_capacity)
         self.failure_vetoes = 0  # kept proposals replaced because F holds them
         self.failure_unvetoed = 0  # F held them, but every action of A is in F: kept
+        self.replacement_vetoes = 0  # failure_veto "all": replacements redirected because F holds A's best action
 
     # -- Algorithm 1 ---------------------------------------------------------------
     def decide(self, action, feature, cost, stream: int = 0) -> ShieldDecision:
@@ -696,6 +704,12 @@ class SafetyShield:
                 self.failure_unvetoed += 1
             return ShieldDecision(self._natural(proposed), Reason.PROPOSED_KEPT, cluster, candidates)
         best = self._best_candidate(cluster)
+        if (self.config.failure_veto == "all" and self._failure_index.vetoes
+                and self._vetoed(self._actions[best], cluster)):
+            allowed = self._best_allowed(cluster, start, stop)  # -1: every action of A failed here, keep the best
+            if allowed >= 0:
+                self.replacement_vetoes += 1
+                best = allowed
         return ShieldDecision(self._natural(self._actions[best]), Reason.REPLACED, cluster, candidates)
 
     def _locate(self, feature: np.ndarray) -> tuple[int, int, int]:
@@ -953,6 +967,6 @@ class SafetyShield:
         plans = {"plans": len(self.plans), "plan_abandoned": dict(self.plan_abandoned)} if self._planning else {}
         if self._remembering:
             plans.update(failure_memory=len(self.failures), failure_vetoes=self.failure_vetoes,
-                         failure_unvetoed=self.failure_unvetoed)
+                         failure_unvetoed=self.failure_unvetoed, replacement_vetoes=self.replacement_vetoes)
         return {"buffer_size": len(self.buffer), "clusters": self.n_clusters, **self.counts, **plans,
                 "config": asdict(self.config)}

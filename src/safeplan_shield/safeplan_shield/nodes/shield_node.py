@@ -60,7 +60,8 @@ _HELP.update(danger_threshold="c_hat: the state is dangerous when cost >= this (
              plan_horizon="beyond the paper: store and follow multi-step recovery plans of up to H actions (1 = off, the paper)",
              failure_memory="beyond the paper: remember the last N dangerous (b, a) of each failed episode; such a kept "
                             "proposal is replaced (0 = off, the paper; a terminated Step with cost 1 is a failure)",
-             failure_capacity="failure_memory > 0: the failure memory holds at most this many rows (oldest out first)")
+             failure_capacity="failure_memory > 0: the failure memory holds at most this many rows (oldest out first)",
+             failure_veto="failure_memory > 0: kept (veto kept proposals held in F) or all (also the shield's replacement)")
 # The open ends of closed ROS ranges, refused by ShieldConfig.validate().
 _OPEN_ENDS = {"danger_threshold": "(0, 1]: 0 is refused", "match_tolerance": "(0, 1]: 0 is refused",
               "release_prob": "[0, 1): 1 is refused"}
