@@ -71,6 +71,7 @@ SHIELD_PARAMETERS = {
     "plan_horizon": ("beyond the paper: recovery plans of up to H steps (1 = the paper's one-step method)", True),
     "failure_memory": ("beyond the paper: remember the last N dangerous (b, a) of each failure (0 = off)", True),
     "failure_capacity": ("failure_memory > 0: at most this many remembered rows", True),
+    "failure_veto": ("failure_memory > 0: kept (veto kept proposals held in F) or all (also the replacement)", False),
 }
 _OPEN_ENDS = {"danger_threshold": "(0, 1]: 0 is refused", "match_tolerance": "(0, 1]: 0 is refused",
               "release_prob": "[0, 1): 1 is refused", "state_timeout": "(0, 3600]: 0 is refused",
