@@ -87,7 +87,7 @@ def graph_run(copies: int, seconds: float, warmup: float, task: str, soak_steps:
     learner.save()  # epoch_0000.pt: the policy node's weights
     plan = plan_graph(task, "ppo_buffer", 10**9, 0, out, 1, copies)[1:]
     plan[-1].parameters["min_subscribers"] += 1  # the sim also waits for this probe, so it sees every step 0
-    runner = GraphRunner(compose(plan, SHAPES[shape]) if SHAPES[shape] else plan, out)
+    runner = GraphRunner(compose(plan, SHAPES[shape]), out)
     node = rclpy.create_node(f"graph_probe_{copies}")
     probe = StepProbe(node, copies)
     try:

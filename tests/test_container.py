@@ -66,7 +66,7 @@ def test_compose_puts_each_robots_nodes_of_the_shape_in_one_container(tmp_path):
                 planned.package, planned.executable, planned.namespace, planned.remaps)
     spec = json.loads(composed[1].command()[2])
     assert parse_spec(json.dumps(spec))[0].ros_args == tuple(composed[1].members[0].ros_args())
-    assert SHAPES["processes"] is None
+    assert SHAPES["processes"] is None and compose(plan, SHAPES["processes"]) == plan
 
 
 def graph_nodes(probe, namespace: str) -> set[str]:

@@ -144,7 +144,8 @@ def test_ctrl_c_stops_every_node_and_finalises_files(tmp_path):
 
 def test_a_graph_that_records_nothing_is_stopped_as_stalled(tmp_path):
     out = tmp_path / "stalled"  # the first episode file takes longer than 1 s to finish: recorded steps stay 0
-    summary = run_graph("goal_nav", "ppo_buffer", 10**6, 0, out, quiet=True, stall_timeout=1.0)
+    # (500 steps: without the stall stop the graph ends normally, stalled None, and the test fails, not hangs)
+    summary = run_graph("goal_nav", "ppo_buffer", 500, 0, out, steps_per_epoch=500, quiet=True, stall_timeout=1.0)
     assert summary["stalled"] == f"no recorded step for 1 s at 0 steps (see {out / 'logs'}); stopped"
     assert summary["unclean_exits"] == {} and not summary["interrupted"] and summary["trained_steps"] == 0
     assert processes_mentioning(str(out)) == [] and not list(out.rglob("*.tmp"))

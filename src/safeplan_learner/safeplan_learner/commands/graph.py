@@ -106,10 +106,14 @@ class ContainerProcess:
         return [find_executable("safeplan_learner", "graph_container"), "--nodes", json.dumps(spec)]
 
 
-def compose(nodes: list[NodeProcess], together: tuple = COMPOSED, start_delay: float = COMPOSED_START_DELAY) -> list:
+def compose(nodes: list[NodeProcess], together: tuple | None = COMPOSED,
+            start_delay: float = COMPOSED_START_DELAY) -> list:
     """The plan with each robot's nodes (robot<i>/...) of the kinds ``together`` in one ContainerProcess at the
     place of the first of them; the others stay processes (the learner always: its updates would stall the
-    executor). Inside a container the links match in-process, so its sim waits ``start_delay``, not START_DELAY."""
+    executor). Inside a container the links match in-process, so its sim waits ``start_delay``, not START_DELAY.
+    ``together`` None (SHAPES["processes"]): the plan as it is."""
+    if together is None:
+        return list(nodes)
     planned, containers = [], {}
     for node in nodes:
         robot, _, _ = node.name.rpartition("/")
@@ -292,7 +296,7 @@ def run_graph(task: str, algo: str, steps: int, seed: int, out, robots: int = 1,
     if shape not in SHAPES:
         raise ValueError(f"--shape must be one of {', '.join(SHAPES)}; got {shape!r}")
     nodes = plan_graph(task, algo, steps, seed, out, robots, copies, steps_per_epoch)
-    runner = GraphRunner(compose(nodes, SHAPES[shape]) if SHAPES[shape] else nodes, out)
+    runner = GraphRunner(compose(nodes, SHAPES[shape]), out)
     bar = tqdm(total=steps, unit="step", disable=quiet, dynamic_ncols=True, desc=f"graph {algo} on {task}")
     interrupted, stalled, started = False, None, time.monotonic()
     try:

@@ -89,7 +89,7 @@ def _stop_sims(signum, frame):
 
 
 class Container:
-    """The members' nodes on one executor; ``stop(kind)`` takes nodes out with their shutdown hooks."""
+    """The members' nodes on one executor; ``stop(indices)`` takes nodes out with their shutdown hooks."""
 
     def __init__(self, members: list[Member]):
         from safeplan_shield.nodes.node_main import make_executor
