@@ -8,7 +8,9 @@ Measures, in one run on this machine:
     /robot0/step (StepBatch: K env steps per message, copies checked in order) that also
     checks every episode's step indices (no gap, no repeat);
   * the in-process trainer's collection rate (ppo_buffer, same network, update skipped) with
-    n_envs = K.
+    n_envs = K;
+  * a floor for each shape (floor_rate): one bare ring lap per vectorised step (the 3-process ring
+    for ``processes``, a 3-node ring in one process for the containers) plus the in-process time.
 Every graph figure is measured for each shape in --shapes (commands/graph.SHAPES: loop, composed,
 processes). Targets (issue 24): K=1 >= 0.7 of the 3-hop ring limit; K=16 >= 0.7 of in-process.
 --soak N instead runs K=1 until N steps and checks the step indices and every recorded
@@ -39,6 +41,23 @@ from safeplan_learner.recorded.rollout_learner import RolloutLearner
 from safeplan_shield.nodes.ros_env import keep_dds_local
 
 HERE = Path(__file__).resolve().parent
+
+
+def ring_limit_in_process(hops: int, seconds: float, size: int) -> float:
+    """Laps/s of a ring of ``hops`` nodes in one process on one executor (a graph_container's hops)."""
+    out = subprocess.run([sys.executable, str(HERE / "ring_node.py"), f"ring_in{hops}", "--in-process", str(hops),
+                          "--start", str(seconds), "--size", str(size)], capture_output=True, text=True, timeout=seconds + 60)
+    line = [x for x in out.stdout.splitlines() if x.startswith("laps_per_s=")]
+    if not line:
+        raise RuntimeError(f"in-process ring failed: {out.stderr.strip().splitlines()[-1:]}")
+    return float(line[0].split("=")[1])
+
+
+def floor_rate(copies: int, ring_laps: float, in_process: float) -> float:
+    """An optimistic bound on a graph's steps/s: each vectorised step pays one bare ring lap (its 3 hops,
+    one-copy messages) plus the in-process trainer's time for K steps, and nothing else (no validation,
+    no policy_info / intervention / scene messages, no recorder)."""
+    return copies / (1.0 / ring_laps + copies / in_process)
 
 
 def ring_limit(hops: int, seconds: float, size: int) -> float:
@@ -178,23 +197,29 @@ def main(argv=None) -> int:
             print(json.dumps({"bench": "graph_soak", "runs": results, "pass": all(r["pass"] for r in results)}))
             return 0
         ping_pong, ring3 = ring_limit(2, args.seconds / 2, 101), ring_limit(3, args.seconds / 2, 101)
+        ring3_in = ring_limit_in_process(3, args.seconds / 2, 101)
         rows = []
         for copies in args.copies:
             inproc = in_process_rate(copies, args.task)
             for shape in args.shapes:
                 graph = graph_run(copies, args.seconds, args.warmup, args.task, shape=shape)
-                rows.append({**graph, "in_process_steps_per_s": round(inproc, 1),
+                floor = floor_rate(copies, ring3 if shape == "processes" else ring3_in, inproc)
+                rows.append({**graph, "in_process_steps_per_s": round(inproc, 1), "floor_steps_per_s": round(floor, 1),
+                             "vs_floor": round(graph["steps_per_s"] / floor, 3),
                              "vs_ring3": round(graph["steps_per_s"] / ring3, 3),
                              "vs_in_process": round(graph["steps_per_s"] / inproc, 3)})
     finally:
         rclpy.try_shutdown()
-    print(f"rclpy limit: ping-pong {ping_pong:.0f} laps/s, 3-process ring {ring3:.0f} laps/s")
-    print(f"{'shape':>9} {'K':>3} {'graph steps/s':>14} {'in-process':>11} {'vs ring3':>9} {'vs in-proc':>11} {'gaps':>5} {'repeats':>8}")
+    print(f"rclpy limit: ping-pong {ping_pong:.0f} laps/s, 3-process ring {ring3:.0f} laps/s, "
+          f"3-node ring in one process {ring3_in:.0f} laps/s")
+    print(f"{'shape':>9} {'K':>3} {'graph steps/s':>14} {'in-process':>11} {'floor':>8} {'vs floor':>9} {'vs ring3':>9} "
+          f"{'vs in-proc':>11} {'gaps':>5} {'repeats':>8}")
     for r in rows:
-        print(f"{r['shape']:>9} {r['copies']:>3} {r['steps_per_s']:>14.1f} {r['in_process_steps_per_s']:>11.1f} {r['vs_ring3']:>9.3f} "
+        print(f"{r['shape']:>9} {r['copies']:>3} {r['steps_per_s']:>14.1f} {r['in_process_steps_per_s']:>11.1f} "
+              f"{r['floor_steps_per_s']:>8.1f} {r['vs_floor']:>9.3f} {r['vs_ring3']:>9.3f} "
               f"{r['vs_in_process']:>11.3f} {r['gaps']:>5} {r['repeats']:>8}")
     print(json.dumps({"bench": "graph_throughput", "ping_pong_laps_per_s": round(ping_pong, 1),
-                      "ring3_laps_per_s": round(ring3, 1), "rows": rows}))
+                      "ring3_laps_per_s": round(ring3, 1), "ring3_in_process_laps_per_s": round(ring3_in, 1), "rows": rows}))
     return 0
 
 

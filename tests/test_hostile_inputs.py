@@ -373,7 +373,7 @@ def test_sim_node_fuzz(ros_context):
                                                                        min_subscribers=1))
     applied = []
     for env in sim_node.sim.envs:
-        env.step = (lambda original: lambda action: (applied.append(action), original(action))[1])(env.step)
+        env.advance = (lambda original: lambda action: (applied.append(action), original(action))[1])(env.advance)
     peer = Peer(ros_context, sim_node)
     try:
         executed = peer.pub(ActionBatch, "executed_action")
@@ -524,7 +524,7 @@ def test_a_k4_graph_survives_one_hostile_message_on_every_topic(ros_context):
     applied = []
     for env in sim_node.sim.envs:
         env.config.max_episode_steps = 12
-        env.step = (lambda original: lambda action: (applied.append(action), original(action))[1])(env.step)
+        env.advance = (lambda original: lambda action: (applied.append(action), original(action))[1])(env.advance)
     peer = Peer(ros_context, sim_node, shield, policy, cmd_vel)
     try:
         last = []

@@ -107,3 +107,42 @@ def test_continuous_tasks_reject_bad_shapes_and_apply_finite_actions():
     assert sim.dropped == drops(malformed=2)
     with pytest.raises(ValueError, match="copies"):
         LockstepSim("goal_nav", copies=0)
+
+
+def per_copy_advance(sim, values):
+    """The reference: every copy stepped alone with env.step (the code before the vectorised step)."""
+    batch = []
+    for k, value in enumerate(values):
+        current = sim.current[k]
+        if current.terminated or current.truncated:
+            batch.append(sim._start(k))
+            continue
+        obs, reward, terminated, truncated, info = sim.envs[k].step(value)
+        batch.append(sim._record(k, current.episode, current.step + 1, reward, info, obs, terminated, truncated))
+    return batch
+
+
+@pytest.mark.parametrize("task, copies", [("goal_nav", 3), ("survival_nav", 4), ("pen", 2)])
+def test_the_vectorised_step_gives_exactly_each_copys_own_env_step(task, copies):
+    """Copies end at different steps (failures and a per-copy time limit), so the steps mix all-copy
+    vectorised steps, subsets and resets; every record equals the per-copy reference bit for bit."""
+    fast, slow = (LockstepSim(task, copies=copies, seed=7, overrides={"max_episode_steps": 9}) for _ in range(2))
+    slow._advance_all = lambda values: per_copy_advance(slow, values)
+    for sim in (fast, slow):
+        sim.envs[-1].config.max_episode_steps = 5
+    rng = np.random.default_rng(0)
+    a, b = fast.reset(), slow.reset()
+    space = fast.envs[0].action_space
+    resets = 0
+    for t in range(30):
+        values = ([int(v) for v in rng.integers(0, space.n, copies)] if hasattr(space, "n")
+                  else list(rng.uniform(space.low, space.high, (copies,) + space.shape)))
+        a, b = (fast.apply_default() if t % 7 == 6 else fast.apply(answer(a, values)),
+                slow.apply_default() if t % 7 == 6 else slow.apply(answer(b, values)))
+        resets += sum(r.step == 0 for r in a)
+        for x, y in zip(a, b):
+            assert x[:6] == y[:6] and x.copy == y.copy
+            np.testing.assert_array_equal(x.obs, y.obs)
+            np.testing.assert_array_equal(x.feature, y.feature)
+    assert resets >= copies  # every copy ended an episode at least once
+    assert fast.defaults_applied == slow.defaults_applied == 4

@@ -23,6 +23,10 @@ step 0, while the other copies take their step. So every final record is publish
 recorder and the learner need it) and each batch still holds exactly K entries.
 
 Episode ids are unique across copies: copy k runs episodes k, k + K, k + 2K, ...
+
+The copies that take an action are stepped together by vector.VectorTask (navigation: one
+batched observation for all of them, as the in-process trainer steps its copies), so every
+record equals that copy's own env.step result exactly.
 """
 from __future__ import annotations
 
@@ -33,6 +37,7 @@ import numpy as np
 from safeplan_shield.messaging.messages import ActionRecord, StepRecord
 
 from .registry import make_task
+from .vector import VectorTask
 
 DROP_CAUSES = ("malformed", "stale", "duplicate")
 
@@ -58,6 +63,7 @@ class LockstepSim:
         if copies < 1:
             raise ValueError(f"copies must be >= 1, got {copies}")
         self.envs = [make_task(task, **(overrides or {})).unwrapped for _ in range(copies)]
+        self._vector = VectorTask(self.envs)  # all K copies; a step where some reset builds one of the others
         self.copies, self.seed = copies, seed
         self.current: list[StepRecord | None] = [None] * copies
         self.dropped = dict.fromkeys(DROP_CAUSES, 0)
@@ -133,8 +139,7 @@ class LockstepSim:
             return None
         self._previous = self.keys()
         self.batches_applied += 1
-        return [self._advance(k, self._value(self.envs[k], a.action) if not is_final(self.current[k]) else None)
-                for k, a in enumerate(actions)]
+        return self._advance_all([self._value(env, a.action) for env, a in zip(self.envs, actions)])
 
     def apply_default(self) -> list[StepRecord]:
         """No valid answer came in time: apply the safe default to every copy; returns the next batch."""
@@ -142,14 +147,22 @@ class LockstepSim:
             raise RuntimeError("apply_default before the first reset")
         self.defaults_applied += 1
         self._previous = self.keys()
-        return [self._advance(k, safe_default_action(self.envs[k])) for k in range(self.copies)]
+        return self._advance_all([safe_default_action(env) for env in self.envs])
 
-    def _advance(self, k: int, value) -> StepRecord:
-        current = self.current[k]
-        if is_final(current):
-            return self._start(k)  # the final record took no action: the copy's next episode starts
-        obs, reward, terminated, truncated, info = self.envs[k].step(value)
-        return self._record(k, current.episode, current.step + 1, reward, info, obs, terminated, truncated)
+    def _advance_all(self, values: list) -> list[StepRecord]:
+        """The next batch: each copy whose record is final starts its next episode (it took no action);
+        the others take their entry of ``values`` in one vectorised step."""
+        moving = [k for k in range(self.copies) if not is_final(self.current[k])]
+        if moving:
+            vector = self._vector if len(moving) == self.copies else VectorTask([self.envs[k] for k in moving])
+            actions = [values[k] for k in moving]
+            step = vector.step(np.array(actions) if not vector.discrete else np.array(actions, dtype=np.int64))
+            for i, k in enumerate(moving):
+                current = self.current[k]
+                self._record(k, current.episode, current.step + 1, step.rewards[i],
+                             {"cost": step.costs[i], "feature": step.features[i]}, step.obs[i],
+                             step.terminated[i], step.truncated[i])
+        return [self.current[k] if k in moving else self._start(k) for k in range(self.copies)]
 
     def close(self) -> None:
         for env in self.envs:

@@ -54,7 +54,6 @@ class VectorTask:
         self.config = first.config
         # Observations computed for all K at once (navigation); K = 1 gains nothing over env.step itself.
         self.batched = isinstance(first, NavigationTask) and len(envs) > 1
-        self._max_steps = int(first.config.max_episode_steps)
         self._qpos, self._qvel = np.empty((self.n, 3)), np.empty((self.n, 3))
         self._points = self._radii = None
 
@@ -106,8 +105,9 @@ class VectorTask:
             qpos[k], qvel[k] = env.data.qpos[0:3], env.data.qvel[0:3]
         out = envs[0].observe_batch(qpos, qvel, self._points, self._radii, layout)
         steps = np.array([env._steps for env in envs])
+        limits = np.array([env.config.max_episode_steps for env in envs])  # each copy's, as env.step reads it
         terminated = out.failure
-        truncated = (steps >= self._max_steps) & ~terminated
+        truncated = (steps >= limits) & ~terminated
         return VectorStep(out.obs, rewards, terminated, truncated, out.cost, out.failure.copy(), out.feature)
 
     def _step_looped(self, actions) -> VectorStep:
