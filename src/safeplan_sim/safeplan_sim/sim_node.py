@@ -38,7 +38,8 @@ from safeplan_shield.nodes.node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC
 from safeplan_interfaces.msg import ActionBatch, InterventionBatch, StepBatch
 
 from safeplan_shield.nodes.bound_topics import BoundSubscription
-from safeplan_shield.messaging.messages import QUEUE_DEPTH, action_batch_max_bytes, action_batch_records, step_batch_message
+from safeplan_shield.messaging.cdr import encode_step_batch
+from safeplan_shield.messaging.messages import QUEUE_DEPTH, action_batch_max_bytes, action_batch_records
 
 from .lockstep import LockstepSim
 from .mcap_io import REASON_NAMES
@@ -81,7 +82,8 @@ class SimNode(Node):
         self._diagnostics = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_DEPTH)
         # bound to its first DDS writer (the shield, or the policy when unshielded): a second writer is refused
         self._action_bound = BoundSubscription(self, ActionBatch, "executed_action", self._on_action, QUEUE_DEPTH,
-                                               action_batch_max_bytes(self.sim.copies, self.sim.action_dim))
+                                               action_batch_max_bytes(self.sim.copies, self.sim.action_dim),
+                                               decode=False)  # its CDR is read by messaging/cdr.py
         self._action_sub = self._action_bound.subscription
         self.create_service(Trigger, "~/reset", self._on_reset)
         drawn = self.get_parameter("scene_copies").value
@@ -117,7 +119,7 @@ class SimNode(Node):
 
     def _publish(self, records) -> None:
         now = self.get_clock().now()
-        self._step_pub.publish(step_batch_message(records, now.to_msg()))
+        self._step_pub.publish(encode_step_batch(records, now.nanoseconds))  # CDR written directly (messaging/cdr.py)
         self._published_at = time.monotonic()
         if self.scene.drawn:
             wait = self._decision_bound.subscription.get_publisher_count() > 0
@@ -158,9 +160,9 @@ class SimNode(Node):
              **{f"refused_{c}": n for c, n in self._action_bound.refused.items()},
              "action_publisher": self._action_bound.binding.describe()}))
 
-    def _on_action(self, msg: ActionBatch) -> None:
+    def _on_action(self, data: bytes) -> None:
         try:
-            actions = action_batch_records(msg, self.sim.action_dim, self.sim.copies)
+            actions = action_batch_records(data, self.sim.action_dim, self.sim.copies)
         except ValueError:
             self.sim.dropped["malformed"] += 1
             return

@@ -38,7 +38,8 @@ from safeplan_shield.nodes.bound_topics import BOUND_CAUSES, BoundSubscription
 from safeplan_shield.nodes.node_main import run_node
 from safeplan_shield.nodes.node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
 from safeplan_shield.core.step_order import ORDER_CAUSES, StepOrder
-from safeplan_shield.messaging.messages import (QUEUE_DEPTH, ActionRecord, PolicyInfoRecord, action_batch_message, step_batch_max_bytes,
+from safeplan_shield.messaging.cdr import encode_action_batch
+from safeplan_shield.messaging.messages import (QUEUE_DEPTH, ActionRecord, PolicyInfoRecord, step_batch_max_bytes,
                                       policy_info_batch_message, step_batch_records)
 
 from ..learning.checkpoint_trust import DEFAULT_MAX_ANNOUNCED_BYTES, CheckpointGate, CheckpointRefused, shown
@@ -87,7 +88,7 @@ class PolicyNode(Node):
         self.bound = {
             "step": BoundSubscription(self, StepBatch, "step", self._on_step, QUEUE_DEPTH,
                                       step_batch_max_bytes(MAX_COPIES, self.runner.feature_dim, self.runner.obs_dim),
-                                      on_rebind=lambda _: self.order.rebind()),
+                                      on_rebind=lambda _: self.order.rebind(), decode=False),  # read by messaging/cdr.py
             "checkpoint_announce": BoundSubscription(self, String, "checkpoint_announce", self._on_checkpoint, ANNOUNCE_QOS,
                                                      MAX_ANNOUNCE_BYTES)}
         self.malformed = 0
@@ -99,8 +100,8 @@ class PolicyNode(Node):
         self.get_logger().info(f"policy ready for {value('task')}"
                                + (f", checkpoints from {shown(folder)}" if folder is not None else ""))
 
-    def answer(self, msg: StepBatch) -> tuple[list[ActionRecord], list[PolicyInfoRecord]]:
-        """The proposals and policy info for one StepBatch; ValueError when it is malformed."""
+    def answer(self, msg) -> tuple[list[ActionRecord], list[PolicyInfoRecord]]:
+        """The proposals and policy info for one StepBatch (a message or its CDR bytes); ValueError when it is malformed."""
         records = step_batch_records(msg, self.runner.feature_dim, obs_dim=self.runner.obs_dim)
         if not records:
             raise ValueError("step batch holds no copies")
@@ -123,7 +124,7 @@ class PolicyNode(Node):
                 [PolicyInfoRecord(r.episode, r.step, float(lp), float(vv), float(c), version, r.copy)
                  for r, lp, vv, c in zip(records, logp, v, vc)])
 
-    def _on_step(self, msg: StepBatch) -> None:
+    def _on_step(self, msg) -> None:
         try:
             actions, infos = self.answer(msg)
         except OrderError as error:
@@ -133,9 +134,9 @@ class PolicyNode(Node):
             self.malformed += 1
             self.get_logger().warning(f"dropped step batch: {error}", throttle_duration_sec=5.0)
             return
-        stamp = self.get_clock().now().to_msg()
-        self._proposed.publish(action_batch_message(actions, stamp))
-        self._info.publish(policy_info_batch_message(infos, stamp))
+        now = self.get_clock().now()
+        self._proposed.publish(encode_action_batch(actions, now.nanoseconds))  # CDR written directly (messaging/cdr.py)
+        self._info.publish(policy_info_batch_message(infos, now.to_msg()))
 
     def _on_checkpoint(self, msg: String) -> None:
         try:

@@ -22,6 +22,7 @@ from safeplan_interfaces.msg import (Action, ActionBatch, Intervention, Interven
 
 from ..core.records import StepRecord
 from ..core.shield import Reason
+from .cdr import decode_action_batch, decode_step_batch
 
 # Every safeplan data topic is reliable, volatile, keep last QUEUE_DEPTH (publishers and
 # subscribers). With one batched message per vectorised step, this is QUEUE_DEPTH steps.
@@ -162,8 +163,11 @@ def step_batch_message(records: Sequence[StepRecord], stamp=None) -> StepBatch:
     return batch
 
 
-def step_batch_records(msg: StepBatch, feature_dim: int, copies: int | None = None,
+def step_batch_records(msg: StepBatch | bytes, feature_dim: int, copies: int | None = None,
                        obs_dim: int | None = None) -> list[StepRecord]:
+    """A StepBatch (or its CDR bytes, read by cdr.decode_step_batch) -> its K StepRecords, validated."""
+    if isinstance(msg, (bytes, bytearray, memoryview)):
+        return decode_step_batch(msg, feature_dim, copies, obs_dim)
     _in_copy_order(msg.steps, "step", copies)
     return [step_record(s, feature_dim, obs_dim) for s in msg.steps]
 
@@ -185,7 +189,10 @@ def action_batch_message(records: Sequence[ActionRecord], stamp=None) -> ActionB
     return batch
 
 
-def action_batch_records(msg: ActionBatch, action_dim: int, copies: int | None = None) -> list[ActionRecord]:
+def action_batch_records(msg: ActionBatch | bytes, action_dim: int, copies: int | None = None) -> list[ActionRecord]:
+    """An ActionBatch (or its CDR bytes, read by cdr.decode_action_batch) -> its K ActionRecords, validated."""
+    if isinstance(msg, (bytes, bytearray, memoryview)):
+        return decode_action_batch(msg, action_dim, copies)
     _in_copy_order(msg.actions, "action", copies)
     return [action_record(a, action_dim) for a in msg.actions]
 

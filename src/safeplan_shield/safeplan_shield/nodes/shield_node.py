@@ -38,8 +38,9 @@ from std_srvs.srv import Trigger
 from ..core.actions import DiscreteActions, GridActions
 from .node_main import run_node
 from .bound_topics import BOUND_CAUSES, BoundSubscription
+from ..messaging.cdr import encode_action_batch
 from ..messaging.messages import (QUEUE_DEPTH, ActionRecord, InterventionRecord, RecoveryPlanRecord, RecoveryRecord,
-                       action_batch_max_bytes, action_batch_message, intervention_batch_message, recovery_max_bytes,
+                       action_batch_max_bytes, intervention_batch_message, recovery_max_bytes,
                        recovery_message, recovery_plan_message, step_batch_max_bytes)
 from .node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
 from ..core.persistence import remove_stale_temporaries
@@ -92,10 +93,11 @@ class ShieldNode(Node):
         self._intervention_pub = self.create_publisher(InterventionBatch, "intervention", QUEUE_DEPTH)
         dims = (self.shield.feature_dim, self.shield.action_space.dim)
         self.bound = {
-            "step": BoundSubscription(self, StepBatch, "step", self._on_step, QUEUE_DEPTH,
-                                      step_batch_max_bytes(copies, dims[0]), on_rebind=lambda _: self.session.order.rebind()),
+            "step": BoundSubscription(self, StepBatch, "step", self._on_step, QUEUE_DEPTH,  # CDR read by messaging/cdr.py
+                                      step_batch_max_bytes(copies, dims[0]), on_rebind=lambda _: self.session.order.rebind(),
+                                      decode=False),
             "proposed_action": BoundSubscription(self, ActionBatch, "proposed_action", self._on_action, QUEUE_DEPTH,
-                                                 action_batch_max_bytes(copies, dims[1]))}
+                                                 action_batch_max_bytes(copies, dims[1]), decode=False)}
         self.create_service(Trigger, "~/reset_bindings", self._reset_bindings)
         self.fleet_id = random.getrandbits(48)
         self._fleet_pub = self._fleet_plan_pub = None
@@ -240,7 +242,7 @@ class ShieldNode(Node):
             self.get_logger().info(f"saved {len(self.shield.buffer)} recoveries{plans} to {path}")
 
     # -- callbacks --------------------------------------------------------------------
-    def _on_step(self, msg: StepBatch) -> None:
+    def _on_step(self, msg) -> None:  # a StepBatch's CDR bytes
         try:
             ended, answer = self.session.on_step_batch(msg)
         except DroppedInput as error:
@@ -259,7 +261,7 @@ class ShieldNode(Node):
         if answer is not None:
             self._publish(answer)
 
-    def _on_action(self, msg: ActionBatch) -> None:
+    def _on_action(self, msg) -> None:  # an ActionBatch's CDR bytes
         answer = self.session.on_action_batch(msg)  # dropped entries are counted there
         if answer is not None:
             self._publish(answer)
@@ -303,9 +305,10 @@ class ShieldNode(Node):
 
     def _publish(self, answer) -> None:
         """One ActionBatch (all K copies) and one InterventionBatch (the copies decided)."""
-        stamp = self.get_clock().now().to_msg()
-        self._executed_pub.publish(action_batch_message(
-            [ActionRecord(e.episode, e.step, e.action_row, e.copy) for e in answer], stamp))
+        now = self.get_clock().now()
+        stamp = now.to_msg()
+        self._executed_pub.publish(encode_action_batch(  # CDR written directly (messaging/cdr.py)
+            [ActionRecord(e.episode, e.step, e.action_row, e.copy) for e in answer], now.nanoseconds))
         self._intervention_pub.publish(intervention_batch_message(
             [InterventionRecord(e.episode, e.step, e.decision.reason, e.decision.cluster, e.decision.candidates,
                                 e.proposed, e.action_row, e.copy, e.decision.plan_id, e.decision.plan_step)
