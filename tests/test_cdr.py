@@ -7,13 +7,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from rclpy.serialization import deserialize_message, serialize_message
-from safeplan_interfaces.msg import Action, ActionBatch, Step, StepBatch
+from safeplan_interfaces.msg import Action, ActionBatch, InterventionBatch, PolicyInfoBatch, Step, StepBatch
 
 from safeplan_shield.core.records import StepRecord
 from safeplan_shield.messaging.cdr import (Undecodable, decode_action_batch, decode_step_batch, encode_action_batch,
-                                           encode_step_batch)
-from safeplan_shield.messaging.messages import (ActionRecord, action_batch_message, action_batch_records,
-                                                step_batch_message, step_batch_records)
+                                           encode_intervention_batch, encode_policy_info_batch, encode_step_batch,
+                                           intervention_entries)
+from safeplan_shield.messaging.messages import (ActionRecord, InterventionRecord, PolicyInfoRecord, action_batch_message,
+                                                action_batch_records, intervention_batch_message,
+                                                policy_info_batch_message, step_batch_message, step_batch_records)
 from builtin_interfaces.msg import Time
 
 floats = st.floats(allow_nan=False, allow_infinity=False, width=64)
@@ -142,3 +144,48 @@ def test_a_bool_byte_other_than_0_or_1_is_undecodable():
     with pytest.raises(Undecodable, match="bool byte must be 0 or 1"):
         decode_step_batch(bytes(data), 2)
     assert deserialize_message(bytes(data), StepBatch).steps[0].terminated is True
+
+
+@st.composite
+def intervention_batches(draw):
+    from safeplan_shield.core.shield import Reason
+    k, dim = draw(st.integers(0, 5)), draw(st.integers(0, 4))
+    vector = st.lists(floats, min_size=dim, max_size=dim).map(np.array)
+    records = []
+    for copy in range(k):
+        planned = draw(st.booleans())
+        records.append(InterventionRecord(
+            draw(st.integers(0, 2**64 - 1)), draw(st.integers(0, 2**32 - 1)), draw(st.sampled_from(list(Reason))),
+            draw(st.integers(-1, 2**31 - 1)), draw(st.integers(0, 2**32 - 1)), draw(vector), draw(vector), copy,
+            draw(st.integers(0, 2**31 - 1)) if planned else -1, draw(st.integers(0, 2**31 - 1)) if planned else -1))
+    return records, draw(stamps)
+
+
+@settings(max_examples=60, deadline=None)
+@given(intervention_batches())
+def test_intervention_batches_read_back_as_rclpy_reads_them(case):
+    records, stamp = case
+    ours = encode_intervention_batch(records, stamp)
+    reference = intervention_batch_message(records, time_of(stamp))
+    assert deserialize_message(ours, InterventionBatch) == reference
+    expected = [(i.copy, i.episode, i.step, i.reason, i.cluster, i.candidates, i.plan_id, i.plan_step)
+                for i in reference.interventions]
+    assert intervention_entries(ours) == intervention_entries(serialize_message(reference)) == expected
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 2**64 - 1), st.integers(0, 2**32 - 1), floats, floats, floats,
+                          st.integers(0, 2**32 - 1)), max_size=5), stamps)
+def test_policy_info_batches_read_back_as_rclpy_reads_them(rows, stamp):
+    records = [PolicyInfoRecord(*row, copy=k) for k, row in enumerate(rows)]
+    assert deserialize_message(encode_policy_info_batch(records, stamp), PolicyInfoBatch) == \
+        policy_info_batch_message(records, time_of(stamp))
+
+
+def test_intervention_entries_refuse_truncated_bytes():
+    from safeplan_shield.core.shield import Reason
+    data = encode_intervention_batch([InterventionRecord(1, 2, Reason.REPLACED, 3, 4, np.zeros(1), np.ones(1), 0)], 5)
+    assert intervention_entries(data) == [(0, 1, 2, 2, 3, 4, -1, -1)]
+    for cut in range(len(data)):
+        with pytest.raises(Undecodable):
+            intervention_entries(data[:cut])

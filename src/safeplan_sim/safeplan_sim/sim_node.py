@@ -38,7 +38,7 @@ from safeplan_shield.nodes.node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC
 from safeplan_interfaces.msg import ActionBatch, InterventionBatch, StepBatch
 
 from safeplan_shield.nodes.bound_topics import BoundSubscription
-from safeplan_shield.messaging.cdr import encode_step_batch
+from safeplan_shield.messaging.cdr import encode_step_batch, intervention_entries
 from safeplan_shield.messaging.messages import QUEUE_DEPTH, action_batch_max_bytes, action_batch_records
 
 from .lockstep import LockstepSim
@@ -93,7 +93,8 @@ class SimNode(Node):
             self._scene_pub = self.create_publisher(MarkerArray, "scene", QUEUE_DEPTH)
             self._scene_static_pub = self.create_publisher(MarkerArray, "scene_static", static_qos(self.scene.drawn))
             self._decision_bound = BoundSubscription(self, InterventionBatch, "intervention", self._on_decisions,
-                                                     QUEUE_DEPTH, action_batch_max_bytes(self.sim.copies, self.sim.action_dim))
+                                                     QUEUE_DEPTH, action_batch_max_bytes(self.sim.copies, self.sim.action_dim),
+                                                     decode=False)
         self._published_at = None
         self._ready_since = None
         self.create_timer(0.005, self._tick)
@@ -131,11 +132,11 @@ class SimNode(Node):
         for frame in frames:  # one copy's markers a message, as CDR bytes
             (publisher or self._scene_pub).publish(encode_marker_array([frame]))
 
-    def _on_decisions(self, msg: InterventionBatch) -> None:
+    def _on_decisions(self, data: bytes) -> None:
         try:
-            entries = [(i.copy, i.episode, i.step, REASON_NAMES[i.reason], i.cluster, i.candidates, i.plan_id,
-                        i.plan_step) for i in msg.interventions]
-        except IndexError:  # an unknown reason: not drawn (the shield's own checks are the recorder's)
+            entries = [(copy, episode, step, REASON_NAMES[reason], *rest)
+                       for copy, episode, step, reason, *rest in intervention_entries(data)]
+        except (IndexError, ValueError):  # an unknown reason or malformed bytes: not drawn (display only)
             return
         self._publish_frames(self.scene.decide(entries, time.monotonic()))
 

@@ -38,9 +38,9 @@ from safeplan_shield.nodes.bound_topics import BOUND_CAUSES, BoundSubscription
 from safeplan_shield.nodes.node_main import run_node
 from safeplan_shield.nodes.node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
 from safeplan_shield.core.step_order import ORDER_CAUSES, StepOrder
-from safeplan_shield.messaging.cdr import encode_action_batch
+from safeplan_shield.messaging.cdr import encode_action_batch, encode_policy_info_batch
 from safeplan_shield.messaging.messages import (QUEUE_DEPTH, ActionRecord, PolicyInfoRecord, step_batch_max_bytes,
-                                      policy_info_batch_message, step_batch_records)
+                                      step_batch_records)
 
 from ..learning.checkpoint_trust import DEFAULT_MAX_ANNOUNCED_BYTES, CheckpointGate, CheckpointRefused, shown
 from ..recorded.policy_runner import PolicyRunner
@@ -134,9 +134,9 @@ class PolicyNode(Node):
             self.malformed += 1
             self.get_logger().warning(f"dropped step batch: {error}", throttle_duration_sec=5.0)
             return
-        now = self.get_clock().now()
-        self._proposed.publish(encode_action_batch(actions, now.nanoseconds))  # CDR written directly (messaging/cdr.py)
-        self._info.publish(policy_info_batch_message(infos, now.to_msg()))
+        stamp_ns = self.get_clock().now().nanoseconds  # both written as CDR directly (messaging/cdr.py)
+        self._proposed.publish(encode_action_batch(actions, stamp_ns))
+        self._info.publish(encode_policy_info_batch(infos, stamp_ns))
 
     def _on_checkpoint(self, msg: String) -> None:
         try:

@@ -1,4 +1,7 @@
-"""StepBatch and ActionBatch <-> CDR bytes, written and read without rclpy message objects (no rclpy).
+"""The batch messages <-> CDR bytes, written and read without rclpy message objects (no rclpy).
+
+StepBatch and ActionBatch are written and read (validated); InterventionBatch and PolicyInfoBatch
+are written, and an InterventionBatch's entries are read for display (the sim's scene).
 
 The sim, policy and shield nodes publish these bytes as they are and subscribe in raw mode (rclpy
 publishes and takes serialised messages), so a step's messages never become Python Step, Header
@@ -20,6 +23,7 @@ a count larger than the bytes) raise ``Undecodable``, a ValueError too.
 """
 from __future__ import annotations
 
+import math
 import struct
 from typing import Sequence
 
@@ -29,8 +33,9 @@ from ..core.records import StepRecord
 
 _LE = b"\x00\x01\x00\x00"  # CDR_LE, no options
 _U32, _I32_U32, _U64 = struct.Struct("<I"), struct.Struct("<iI"), struct.Struct("<Q")
-_STEP_SCALARS = struct.Struct("<IQI")  # copy (at 4-aligned), episode (8-aligned), step: read piecewise
-_F64_2, _BOOL_2 = struct.Struct("<dd"), struct.Struct("<BB")
+_F64_2, _BOOL_2 = struct.Struct("<dd"), struct.Struct("<BB")  # writing
+_REASON_CLUSTER = struct.Struct("<B3xiI")  # reason (right after step, 4-aligned), cluster, candidates
+_PLAN, _VALUES_VERSION = struct.Struct("<ii"), struct.Struct("<dddI")
 _EMPTY_FRAME = _U32.pack(1) + b"\0"  # frame_id "": length 1 (its NUL)
 NS = 1_000_000_000
 
@@ -101,114 +106,169 @@ def encode_action_batch(records: Sequence, stamp_ns: int) -> bytes:
     return bytes(w.out)
 
 
+def encode_intervention_batch(records: Sequence, stamp_ns: int) -> bytes:
+    """messages.intervention_batch_message(records, stamp) as CDR (records: messages.InterventionRecord)."""
+    from .messages import REASON_CODES  # messages imports this module
+    w = _Writer()
+    w.stamp(stamp_ns)
+    w.align(4)
+    w.out += _U32.pack(len(records))
+    for r in records:
+        w.ids(r.copy, r.episode, r.step)
+        w.out += _REASON_CLUSTER.pack(REASON_CODES[r.reason], int(r.cluster), int(r.candidates))
+        w.doubles(r.proposed)
+        w.doubles(r.executed)
+        w.align(4)
+        w.out += _PLAN.pack(int(r.plan_id), int(r.plan_step))
+    return bytes(w.out)
+
+
+def encode_policy_info_batch(records: Sequence, stamp_ns: int) -> bytes:
+    """messages.policy_info_batch_message(records, stamp) as CDR (records: messages.PolicyInfoRecord)."""
+    w = _Writer()
+    w.stamp(stamp_ns)
+    w.align(4)
+    w.out += _U32.pack(len(records))
+    for r in records:
+        w.ids(r.copy, r.episode, r.step)
+        w.align(8)
+        w.out += _VALUES_VERSION.pack(float(r.log_prob), float(r.value), float(r.cost_value), int(r.version))
+    return bytes(w.out)
+
+
 # --- reading ------------------------------------------------------------------------------------
-class _Reader:
-    __slots__ = ("data", "pos")
-
-    def __init__(self, data):
-        data = bytes(data)
-        if len(data) < 4 or data[:2] != _LE[:2]:
-            raise Undecodable("not a little-endian CDR message (encapsulation "
-                              f"{data[:2].hex() or 'missing'}, expected 0001)")
-        self.data, self.pos = data, 4
-
-    def align(self, size: int) -> None:
-        self.pos += -(self.pos - 4) % size
-
-    def take(self, st: struct.Struct, size: int = 0) -> tuple:
-        if size:
-            self.align(size)
-        end = self.pos + st.size
-        if end > len(self.data):
-            raise Undecodable(f"truncated: {len(self.data)} bytes, a field needs {end}")
-        values = st.unpack_from(self.data, self.pos)
-        self.pos = end
-        return values
-
-    def stamp_ns(self) -> int:
-        sec, nanosec = self.take(_I32_U32, 4)
-        (length,) = self.take(_U32)
-        end = self.pos + length
-        if length < 1 or end > len(self.data) or self.data[end - 1] != 0:
-            raise Undecodable(f"frame_id: a string of length {length} without its NUL in the bytes")
-        self.pos = end
-        return sec * NS + nanosec
-
-    def count(self, item_bytes: int) -> int:
-        (n,) = self.take(_U32, 4)
-        if n * item_bytes > len(self.data) - self.pos:
-            raise Undecodable(f"a sequence of {n} entries does not fit in the {len(self.data) - self.pos} bytes left")
-        return n
-
-    def ids(self) -> tuple[int, int, int]:
-        (copy,) = self.take(_U32, 4)
-        (episode,) = self.take(_U64, 8)
-        (step,) = self.take(_U32)
-        return copy, episode, step
-
-    def doubles(self, field: str, size: int | None) -> np.ndarray:
-        n = self.count(8)
-        if n:
-            self.align(8)
-            if self.pos + 8 * n > len(self.data):
-                raise Undecodable(f"truncated: {field} needs {self.pos + 8 * n} bytes, the message has {len(self.data)}")
-        array = np.frombuffer(self.data, "<f8", n, self.pos).astype(np.float64)
-        self.pos += 8 * n
-        if size is not None and n != size:
-            raise ValueError(f"{field} must have {size} values, got {n}")
-        if not np.isfinite(array).all():
-            raise ValueError(f"{field} must be finite, got NaN or Inf")
-        return array
-
-    def flags(self) -> tuple[bool, bool]:
-        values = self.take(_BOOL_2)
-        if max(values) > 1:
-            raise Undecodable(f"a bool byte must be 0 or 1, got {max(values)}")
-        return bool(values[0]), bool(values[1])
+# Offsets are the body's (after the encapsulation header). struct.error (a read past the end) becomes
+# Undecodable in _decode; every length is checked against the bytes before it is used.
+_HEADER, _COPY, _EPISODE_STEP = struct.Struct("<iII"), struct.Struct("<I"), struct.Struct("<QI")
+_COST_FLAGS = struct.Struct("<ddBB")
 
 
-def _in_copy_order(copy: int, k: int, kind: str) -> None:
-    if copy != k:
-        raise ValueError(f"{kind} batch entry {k} is for copy {copy}: copies must be 0..K-1 in order")
+def _body(data) -> bytearray:
+    """The message body as one writable copy (the records' arrays are views of it)."""
+    if len(data) < 4 or bytes(data[:2]) != _LE[:2]:
+        raise Undecodable(f"not a little-endian CDR message (encapsulation {bytes(data[:2]).hex() or 'missing'}, "
+                          "expected 0001)")
+    return bytearray(data[4:])
 
 
-def _entries(reader: _Reader, kind: str, copies: int | None, min_bytes: int) -> int:
-    reader.stamp_ns()  # the batch's own header: nothing of it is a record's
-    n = reader.count(min_bytes)
+def _header(body: bytearray, pos: int) -> tuple[int, int]:
+    """(the stamp in ns, the offset after it) of a std_msgs/Header at 4-aligned ``pos``."""
+    sec, nanosec, length = _HEADER.unpack_from(body, pos)
+    end = pos + 12 + length
+    if length < 1 or end > len(body) or body[end - 1] != 0:
+        raise Undecodable(f"frame_id: a string of length {length} without its NUL in the bytes")
+    return sec * NS + nanosec, end
+
+
+def _count(body: bytearray, kind: str, copies: int | None, min_bytes: int) -> tuple[int, int]:
+    """(the batch's entry count, the offset of its first entry) after the batch header at 0."""
+    pos = _header(body, 0)[1]
+    pos += -pos % 4
+    (n,) = _COPY.unpack_from(body, pos)
+    if n * min_bytes > len(body) - pos - 4:
+        raise Undecodable(f"a sequence of {n} entries does not fit in the {len(body) - pos - 4} bytes left")
     if copies is not None and n != copies:
         raise ValueError(f"{kind} batch must hold {copies} copies, got {n}")
-    return n
+    return n, pos + 4
+
+
+def _ids(body: bytearray, pos: int, k: int, kind: str) -> tuple[int, int, int, int]:
+    """(copy, episode, step, the offset after them) at ``pos``; the copy must be k."""
+    pos += -pos % 4
+    (copy,) = _COPY.unpack_from(body, pos)
+    if copy != k:
+        raise ValueError(f"{kind} batch entry {k} is for copy {copy}: copies must be 0..K-1 in order")
+    pos += 4
+    pos += -pos % 8
+    episode, step = _EPISODE_STEP.unpack_from(body, pos)
+    return copy, episode, step, pos + 12
+
+
+def _doubles(body: bytearray, pos: int, field: str, size: int | None) -> tuple[np.ndarray, int]:
+    """(a float64 sequence at ``pos`` as a (n,) view, the offset after it); its size and finiteness checked."""
+    pos += -pos % 4
+    (n,) = _COPY.unpack_from(body, pos)
+    pos += 4
+    if n:
+        pos += -pos % 8
+    if pos + 8 * n > len(body):
+        raise Undecodable(f"truncated: {field} needs {pos + 8 * n} bytes, the message has {len(body)}")
+    if size is not None and n != size:
+        raise ValueError(f"{field} must have {size} values, got {n}")
+    array = np.frombuffer(body, "<f8", n, pos)
+    if not np.isfinite(array).all():
+        raise ValueError(f"{field} must be finite, got NaN or Inf")
+    return array, pos + 8 * n
+
+
+def _decode(read, data, *args) -> list:
+    try:
+        return read(_body(data), *args)
+    except struct.error:
+        raise Undecodable(f"truncated: a field lies past the end of the {len(data)} bytes") from None
+
+
+def _step_entries(body: bytearray, feature_dim: int, copies: int | None, obs_dim: int | None) -> list[StepRecord]:
+    n, pos = _count(body, "step", copies, 44)  # an entry's fixed part is at least 44 bytes
+    records = []
+    for k in range(n):
+        stamp, pos = _header(body, pos + (-pos % 4))
+        copy, episode, step, pos = _ids(body, pos, k, "step")
+        pos += -pos % 8
+        reward, cost, terminated, truncated = _COST_FLAGS.unpack_from(body, pos)
+        if terminated > 1 or truncated > 1:
+            raise Undecodable(f"a bool byte must be 0 or 1, got {max(terminated, truncated)}")
+        if not math.isfinite(cost):
+            raise ValueError(f"cost must be finite, got {cost}")
+        if not 0.0 <= cost <= 1.0:
+            raise ValueError(f"cost must be in [0, 1], got {cost}")
+        if not math.isfinite(reward):
+            raise ValueError(f"reward must be finite, got {reward}")
+        feature, pos = _doubles(body, pos + 18, "feature", feature_dim)
+        obs, pos = _doubles(body, pos, "observation", obs_dim)
+        records.append(StepRecord(episode, step, reward, cost, bool(terminated), bool(truncated), feature, obs, copy, stamp))
+    return records
+
+
+def _action_entries(body: bytearray, action_dim: int, copies: int | None) -> list:
+    from .messages import ActionRecord  # messages imports this module
+    n, pos = _count(body, "action", copies, 20)  # at least 20 bytes each
+    records = []
+    for k in range(n):
+        copy, episode, step, pos = _ids(body, pos, k, "action")
+        action, pos = _doubles(body, pos, "action", action_dim)
+        records.append(ActionRecord(episode, step, action, copy))
+    return records
 
 
 def decode_step_batch(data, feature_dim: int, copies: int | None = None, obs_dim: int | None = None) -> list[StepRecord]:
     """StepBatch CDR bytes -> the K StepRecords, exactly messages.step_batch_records of the same message."""
-    reader = _Reader(data)
-    records = []
-    for k in range(_entries(reader, "step", copies, 44)):  # an entry's fixed part is at least 44 bytes
-        stamp = reader.stamp_ns()
-        copy, episode, step = reader.ids()
-        _in_copy_order(copy, k, "step")
-        reward, cost = reader.take(_F64_2, 8)
-        terminated, truncated = reader.flags()
-        if not np.isfinite(cost):
-            raise ValueError(f"cost must be finite, got {cost}")
-        if not 0.0 <= cost <= 1.0:
-            raise ValueError(f"cost must be in [0, 1], got {cost}")
-        if not np.isfinite(reward):
-            raise ValueError(f"reward must be finite, got {reward}")
-        feature = reader.doubles("feature", feature_dim)
-        obs = reader.doubles("observation", obs_dim)
-        records.append(StepRecord(episode, step, reward, cost, terminated, truncated, feature, obs, copy, stamp))
-    return records
+    return _decode(_step_entries, data, feature_dim, copies, obs_dim)
 
 
 def decode_action_batch(data, action_dim: int, copies: int | None = None) -> list:
     """ActionBatch CDR bytes -> the K ActionRecords, exactly messages.action_batch_records of the same message."""
-    from .messages import ActionRecord  # messages imports this module
-    reader = _Reader(data)
-    records = []
-    for k in range(_entries(reader, "action", copies, 20)):  # at least 20 bytes each
-        copy, episode, step = reader.ids()
-        _in_copy_order(copy, k, "action")
-        records.append(ActionRecord(episode, step, reader.doubles("action", action_dim), copy))
-    return records
+    return _decode(_action_entries, data, action_dim, copies)
+
+
+def _intervention_entries(body: bytearray) -> list[tuple]:
+    n, pos = _count(body, "intervention", None, 32)  # at least 32 bytes each
+    entries = []
+    for k in range(n):
+        pos += -pos % 4
+        (copy,) = _COPY.unpack_from(body, pos)
+        copy, episode, step, pos = _ids(body, pos, copy, "intervention")  # any copy order: display only
+        reason, cluster, candidates = _REASON_CLUSTER.unpack_from(body, pos)
+        pos = _doubles(body, pos + 12, "proposed", None)[1]
+        pos = _doubles(body, pos, "executed", None)[1]
+        pos += -pos % 4
+        plan_id, plan_step = _PLAN.unpack_from(body, pos)
+        entries.append((copy, episode, step, reason, cluster, candidates, plan_id, plan_step))
+        pos += 8
+    return entries
+
+
+def intervention_entries(data) -> list[tuple]:
+    """InterventionBatch CDR bytes -> (copy, episode, step, reason code, cluster, candidates, plan_id,
+    plan_step) per entry, for display: only the structure and the action vectors' finiteness are checked."""
+    return _decode(_intervention_entries, data)

@@ -38,9 +38,9 @@ from std_srvs.srv import Trigger
 from ..core.actions import DiscreteActions, GridActions
 from .node_main import run_node
 from .bound_topics import BOUND_CAUSES, BoundSubscription
-from ..messaging.cdr import encode_action_batch
+from ..messaging.cdr import encode_action_batch, encode_intervention_batch
 from ..messaging.messages import (QUEUE_DEPTH, ActionRecord, InterventionRecord, RecoveryPlanRecord, RecoveryRecord,
-                       action_batch_max_bytes, intervention_batch_message, recovery_max_bytes,
+                       action_batch_max_bytes, recovery_max_bytes,
                        recovery_message, recovery_plan_message, step_batch_max_bytes)
 from .node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
 from ..core.persistence import remove_stale_temporaries
@@ -305,14 +305,13 @@ class ShieldNode(Node):
 
     def _publish(self, answer) -> None:
         """One ActionBatch (all K copies) and one InterventionBatch (the copies decided)."""
-        now = self.get_clock().now()
-        stamp = now.to_msg()
-        self._executed_pub.publish(encode_action_batch(  # CDR written directly (messaging/cdr.py)
-            [ActionRecord(e.episode, e.step, e.action_row, e.copy) for e in answer], now.nanoseconds))
-        self._intervention_pub.publish(intervention_batch_message(
+        stamp_ns = self.get_clock().now().nanoseconds  # both written as CDR directly (messaging/cdr.py)
+        self._executed_pub.publish(encode_action_batch(
+            [ActionRecord(e.episode, e.step, e.action_row, e.copy) for e in answer], stamp_ns))
+        self._intervention_pub.publish(encode_intervention_batch(
             [InterventionRecord(e.episode, e.step, e.decision.reason, e.decision.cluster, e.decision.candidates,
                                 e.proposed, e.action_row, e.copy, e.decision.plan_id, e.decision.plan_step)
-             for e in answer if e.decision is not None], stamp))
+             for e in answer if e.decision is not None], stamp_ns))
 
 
 def _shutdown(node: ShieldNode) -> None:
