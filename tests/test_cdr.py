@@ -7,12 +7,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from rclpy.serialization import deserialize_message, serialize_message
-from safeplan_interfaces.msg import Action, ActionBatch, InterventionBatch, PolicyInfoBatch, Step, StepBatch
+from safeplan_interfaces.msg import (Action, ActionBatch, Intervention, InterventionBatch, PolicyInfo, PolicyInfoBatch,
+                                     Step, StepBatch)
 
 from safeplan_shield.core.records import StepRecord
 from safeplan_shield.messaging.cdr import (Undecodable, decode_action_batch, decode_step_batch, encode_action_batch,
                                            encode_intervention_batch, encode_policy_info_batch, encode_step_batch,
-                                           intervention_entries)
+                                           intervention_entries, split_batch)
 from safeplan_shield.messaging.messages import (ActionRecord, InterventionRecord, PolicyInfoRecord, action_batch_message,
                                                 action_batch_records, intervention_batch_message,
                                                 policy_info_batch_message, step_batch_message, step_batch_records)
@@ -189,3 +190,28 @@ def test_intervention_entries_refuse_truncated_bytes():
     for cut in range(len(data)):
         with pytest.raises(Undecodable):
             intervention_entries(data[:cut])
+
+
+@settings(max_examples=40, deadline=None)
+@given(step_batches(), action_batches(), intervention_batches())
+def test_a_batch_splits_into_the_messages_rclpy_serialises_for_its_entries(steps, actions, interventions):
+    cases = [("step", step_batch_message(steps[0], time_of(steps[3])), "steps", Step),
+             ("action", action_batch_message(actions[0], time_of(actions[2])), "actions", Action),
+             ("intervention", intervention_batch_message(*interventions[:1], time_of(interventions[1])), "interventions",
+              Intervention)]
+    for kind, batch, field, entry_type in cases:
+        entries = getattr(batch, field)
+        split = split_batch(serialize_message(batch), kind)
+        assert [s[:3] for s in split] == [(e.copy, e.episode, e.step) for e in entries]
+        for (_, _, _, final, data), entry in zip(split, entries):
+            assert deserialize_message(data, entry_type) == entry  # each entry's own message, whatever its offset
+            assert final == (kind == "step" and (entry.terminated or entry.truncated))
+
+
+def test_a_policy_info_batch_splits_into_its_entries_messages():
+    records = [PolicyInfoRecord(7 + k, k, -0.5, 1.0, 2.0, 3, copy=k) for k in range(3)]
+    batch = policy_info_batch_message(records, time_of(5))
+    split = split_batch(encode_policy_info_batch(records, 5), "policy_info")
+    assert [deserialize_message(s[4], PolicyInfo) for s in split] == list(batch.infos)
+    with pytest.raises(Undecodable):
+        split_batch(encode_policy_info_batch(records, 5)[:-3], "policy_info")

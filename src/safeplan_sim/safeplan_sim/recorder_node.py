@@ -2,10 +2,11 @@
 
 Subscribes ``step`` (StepBatch), ``proposed_action`` and ``executed_action`` (ActionBatch),
 ``intervention`` (InterventionBatch) and ``policy_info`` (PolicyInfoBatch), all reliable,
-volatile, keep last QUEUE_DEPTH; all remap with ``--ros-args -r``. Each batch is split by
-copy: rclpy deserialises the batch and serialises each copy's Step / Action /
-Intervention / PolicyInfo (both in C, several times faster than mcap-ros2's pure-Python
-encoder), and the rclpy-free core stores those bytes in the copy's episode file. A batch
+volatile, keep last QUEUE_DEPTH; all remap with ``--ros-args -r``. Each batch arrives as
+CDR bytes and is split by copy without decoding (messaging/cdr.split_batch: each entry becomes
+its own Step / Action / Intervention / PolicyInfo message, re-aligned where its offset needs it),
+and the rclpy-free core validates and stores those bytes in the copy's episode file. A batch
+whose bytes are not a well-formed batch is refused as ``undecodable`` by the transport checks; one
 out of copy order (entries[k].copy != k) is dropped whole and counted. Files go to the
 ``folder`` parameter and are finished on shutdown.
 
@@ -33,10 +34,10 @@ import sys
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.serialization import serialize_message
 from safeplan_interfaces.msg import ActionBatch, InterventionBatch, PolicyInfoBatch, StepBatch
 from visualization_msgs.msg import MarkerArray
 
+from safeplan_shield.messaging.cdr import split_batch
 from safeplan_shield.nodes.bound_topics import BOUND_CAUSES, BoundSubscription
 from safeplan_shield.messaging.messages import QUEUE_DEPTH, action_batch_max_bytes, step_batch_max_bytes
 from safeplan_shield.nodes.node_main import run_node
@@ -48,9 +49,9 @@ from .registry import foxglove_layout
 
 QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=QUEUE_DEPTH, reliability=ReliabilityPolicy.RELIABLE,
                  durability=DurabilityPolicy.VOLATILE)
-BATCHES = {"step": (StepBatch, "steps"), "proposed_action": (ActionBatch, "actions"),
-           "executed_action": (ActionBatch, "actions"), "intervention": (InterventionBatch, "interventions"),
-           "policy_info": (PolicyInfoBatch, "infos")}
+BATCHES = {"step": (StepBatch, "step"), "proposed_action": (ActionBatch, "action"),  # (type, cdr.ENTRY_LAYOUTS key)
+           "executed_action": (ActionBatch, "action"), "intervention": (InterventionBatch, "intervention"),
+           "policy_info": (PolicyInfoBatch, "policy_info")}
 
 
 class RecorderNode(Node):
@@ -87,8 +88,8 @@ class RecorderNode(Node):
         copies, most = value("copies"), 4096  # sizes per entry the byte bounds allow (the task's are checked after)
         bounds = {"step": step_batch_max_bytes(copies, most, most)}
         self.bound = {name: BoundSubscription(  # each bound to its first DDS writer: a second one is refused
-            self, kind, name, self._on_batch(topics[name], field, name == "step"), QOS,
-            bounds.get(name, action_batch_max_bytes(copies, most))) for name, (kind, field) in BATCHES.items()}
+            self, kind, name, self._on_batch(name, topics[name], entry), QOS,
+            bounds.get(name, action_batch_max_bytes(copies, most)), decode=False) for name, (kind, entry) in BATCHES.items()}
         static_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=min(copies, QUEUE_DEPTH),  # one per copy
                                 reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
         for name in SCENE_TOPICS:  # stored as they come: the core walks their CDR, nothing decodes them
@@ -126,21 +127,24 @@ class RecorderNode(Node):
         self._diagnostics.publish(diagnostic_array(self, f"{self.get_fully_qualified_name()}: recorder", warn,
                                                    message, counts))
 
-    def _on_batch(self, topic: str, field: str, steps: bool):
+    def _on_batch(self, name: str, topic: str, entry: str):
         add = self.recorder.add
 
-        def on_batch(batch) -> None:
+        def on_batch(data: bytes) -> None:
             now = self._now()
-            items = getattr(batch, field)
-            if any(item.copy != k for k, item in enumerate(items)):
+            try:
+                items = split_batch(data, entry)
+            except ValueError:
+                self.bound[name].refuse("undecodable")
+                return
+            if any(item[0] != k for k, item in enumerate(items)):
                 self.bad_batches += 1
                 self.get_logger().warning(f"{topic}: batch out of copy order, dropped", throttle_duration_sec=5.0)
                 return
             gaps, refused = self.recorder.gaps, self.recorder.dropped
             try:
-                for item in items:
-                    add(topic, item.copy, item.episode, item.step, serialize_message(item), now,
-                        steps and (item.terminated or item.truncated))
+                for copy, episode, step, final, cdr in items:
+                    add(topic, copy, episode, step, cdr, now, final)
             except Exception as error:  # noqa: BLE001 - no message may stop the recorder
                 self.bad_batches += 1
                 self.get_logger().error(f"{topic}: batch not recorded: {type(error).__name__}: {error}",

@@ -172,11 +172,11 @@ def _count(body: bytearray, kind: str, copies: int | None, min_bytes: int) -> tu
     return n, pos + 4
 
 
-def _ids(body: bytearray, pos: int, k: int, kind: str) -> tuple[int, int, int, int]:
-    """(copy, episode, step, the offset after them) at ``pos``; the copy must be k."""
+def _ids(body: bytearray, pos: int, k: int | None, kind: str) -> tuple[int, int, int, int]:
+    """(copy, episode, step, the offset after them) at ``pos``; the copy must be k (None: any)."""
     pos += -pos % 4
     (copy,) = _COPY.unpack_from(body, pos)
-    if copy != k:
+    if k is not None and copy != k:
         raise ValueError(f"{kind} batch entry {k} is for copy {copy}: copies must be 0..K-1 in order")
     pos += 4
     pos += -pos % 8
@@ -255,9 +255,7 @@ def _intervention_entries(body: bytearray) -> list[tuple]:
     n, pos = _count(body, "intervention", None, 32)  # at least 32 bytes each
     entries = []
     for k in range(n):
-        pos += -pos % 4
-        (copy,) = _COPY.unpack_from(body, pos)
-        copy, episode, step, pos = _ids(body, pos, copy, "intervention")  # any copy order: display only
+        copy, episode, step, pos = _ids(body, pos, None, "intervention")  # any copy order: display only
         reason, cluster, candidates = _REASON_CLUSTER.unpack_from(body, pos)
         pos = _doubles(body, pos + 12, "proposed", None)[1]
         pos = _doubles(body, pos, "executed", None)[1]
@@ -272,3 +270,79 @@ def intervention_entries(data) -> list[tuple]:
     """InterventionBatch CDR bytes -> (copy, episode, step, reason code, cluster, candidates, plan_id,
     plan_step) per entry, for display: only the structure and the action vectors' finiteness are checked."""
     return _decode(_intervention_entries, data)
+
+
+# --- splitting a batch into its entries' own messages (the recorder) ----------------------------
+# Each entry type's fields in order: "h" a std_msgs/Header, "1"/"4"/"8" a primitive of that size,
+# "s" a float64 sequence.
+ENTRY_LAYOUTS = {"step": "h484881" "1ss", "action": "484s", "intervention": "4841" "44ss44", "policy_info": "4848884"}
+
+
+def _entry(body: bytearray, pos: int, layout: str, out: _Writer | None) -> int:
+    """Walk one entry at ``pos`` (the offset after it is returned); with ``out``, copy its fields into
+    ``out`` with the alignment they need there (nothing is interpreted but lengths)."""
+    for field in layout:
+        if field == "h":
+            pos += -pos % 4
+            start = pos
+            pos = _header(body, pos)[1]
+            if out is not None:
+                out.align(4)
+                out.out += body[start:pos]
+        elif field == "s":
+            pos += -pos % 4
+            (n,) = _COPY.unpack_from(body, pos)
+            pos += 4
+            if n:
+                pos += -pos % 8
+            if pos + 8 * n > len(body):
+                raise Undecodable(f"truncated: a sequence needs {pos + 8 * n} bytes, the message has {len(body)}")
+            if out is not None:
+                out.align(4)
+                out.out += _U32.pack(n)
+                if n:
+                    out.align(8)
+                    out.out += body[pos:pos + 8 * n]
+            pos += 8 * n
+        else:
+            size = int(field)
+            pos += -pos % size
+            if pos + size > len(body):
+                raise Undecodable(f"truncated: a field needs {pos + size} bytes, the message has {len(body)}")
+            if out is not None:
+                out.align(size)
+                out.out += body[pos:pos + size]
+            pos += size
+    return pos
+
+
+def _split(body: bytearray, kind: str) -> list[tuple[int, int, int, bool, bytes]]:
+    layout = ENTRY_LAYOUTS[kind]
+    n, pos = _count(body, kind, None, 20)
+    entries = []
+    for _ in range(n):
+        pos += -pos % 4
+        start = pos
+        end = _entry(body, pos, layout, None)
+        if start % 8 == 0:  # the same alignment as at a message's start: the entry's bytes are its message's body
+            data = _LE + bytes(body[start:end])
+        else:
+            out = _Writer()
+            _entry(body, start, layout, out)
+            data = bytes(out.out)
+        copy, episode, step, after = _ids(body, _header(body, start)[1] if layout[0] == "h" else start, None, kind)
+        final = False
+        if kind == "step":  # reward and cost (8-aligned), then the terminated and truncated bytes
+            after += -after % 8
+            final = any(body[after + 16:after + 18])
+        entries.append((copy, episode, step, final, data))
+        pos = end
+    return entries
+
+
+def split_batch(data, kind: str) -> list[tuple[int, int, int, bool, bytes]]:
+    """A batch's CDR bytes -> (copy, episode, step, final, the entry as its own CDR message) per entry, in
+    order; ``kind`` is an ENTRY_LAYOUTS key. Nothing but the structure is checked: each entry's own
+    message is validated where it is stored (the recorder's record_checks). ``final``: a step entry
+    whose terminated or truncated byte is set."""
+    return _decode(_split, data, kind)

@@ -61,7 +61,7 @@ class BoundSubscription:
     def _on_message(self, *args) -> None:
         data, info = args[0] if len(args) == 1 else args
         if len(data) > self.max_bytes:
-            return self._refuse("oversized")
+            return self.refuse("oversized")
         sequence = info.get("publication_sequence_number") if isinstance(info, dict) else None
         writers = self.writers()
         if len(writers) != 1 or writers[0] != self.binding.bound:  # the graph may lag the message: look again
@@ -75,7 +75,7 @@ class BoundSubscription:
         try:
             msg = deserialize_message(data, self.msg_type) if self.decode else bytes(data)
         except Exception:  # noqa: BLE001 - bytes that do not decode are refused, whatever rclpy raises
-            return self._refuse("undecodable")
+            return self.refuse("undecodable")
         if self.binding.just_bound:
             self.node.get_logger().info(f"{self.topic}: bound to {self.binding.describe()}")
             if self.on_rebind is not None:
@@ -83,7 +83,8 @@ class BoundSubscription:
         self.callback(msg)
         return None
 
-    def _refuse(self, cause: str) -> None:
+    def refuse(self, cause: str) -> None:
+        """Count and log a refusal (also the callback's, e.g. ``undecodable`` bytes it reads itself)."""
         self.refused[cause] += 1
         self.node.get_logger().warning(f"{self.topic}: refused a message ({cause})", throttle_duration_sec=5.0)
 
