@@ -155,18 +155,28 @@ class NumpyActorCritic:
 
     def act(self, obs: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, float, float, float]:
         """(action row, log-prob, V, V_c) for one (obs_dim,) observation."""
-        out = self._forward(self.pi, obs)
+        row, logp = self._draw(self._forward(self.pi, obs), rng)
+        return row, logp, float(self._forward(self.v, obs)[0]), float(self._forward(self.vc, obs)[0])
+
+    def _draw(self, out: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+        """(action row (action_dim,) float64, log-prob) drawn with ``rng`` from one (n,) policy output."""
         if self.discrete:
             shifted = out - out.max()
             log_probs = shifted - np.log(np.exp(shifted).sum())
             cumulative = np.cumsum(np.exp(log_probs))  # inverse-CDF sampling (rng.choice costs ~30 us)
             action = min(int(np.searchsorted(cumulative, rng.random() * cumulative[-1], side="right")), out.shape[0] - 1)
-            row, logp = np.array([float(action)]), float(log_probs[action])
-        else:
-            noise = rng.standard_normal(out.shape[0])
-            row = out + np.exp(self.log_std) * noise
-            logp = float((-0.5 * noise ** 2 - self.log_std - 0.5 * np.log(2 * np.pi)).sum())
-        return row, logp, float(self._forward(self.v, obs)[0]), float(self._forward(self.vc, obs)[0])
+            return np.array([float(action)]), float(log_probs[action])
+        noise = rng.standard_normal(out.shape[0])
+        return out + np.exp(self.log_std) * noise, float((-0.5 * noise ** 2 - self.log_std - 0.5 * np.log(2 * np.pi)).sum())
+
+    def sample_rows(self, obs: np.ndarray, rngs) -> np.ndarray:
+        """Actions for (K, obs_dim) observations, row k drawn with its own generator ``rngs[k]`` (K of them):
+        (K,) int64 (discrete) or (K, action_dim) float64. Row k is exactly ``act(obs[k], rngs[k])``'s action
+        whatever K is: each row gets its own forward pass, since the rows of one (K, obs_dim) BLAS product
+        can differ in their last bits with K (OpenBLAS, odd K)."""
+        rows = [self._draw(self._forward(self.pi, row), rng)[0] for row, rng in zip(obs, rngs, strict=True)]
+        actions = np.stack(rows) if rows else np.empty((0, 1 if self.discrete else self.log_std.shape[0]))
+        return actions[:, 0].astype(np.int64) if self.discrete else actions
 
 
     def act_batch(self, obs: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
