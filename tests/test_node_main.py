@@ -58,3 +58,34 @@ def test_the_stop_handler_records_and_never_raises_into_running_code():
     assert node_main._interrupt(signal.SIGTERM, None) is None
     assert node_main._STOP == {signal.SIGTERM}
     node_main._STOP.clear()
+
+
+class FakeClock:
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self):
+        return self.now
+
+
+def test_a_stopped_node_drains_until_nothing_arrives_for_the_idle_time():
+    clock, taken = FakeClock(), [0]
+    arrivals = [3, 1, 2, 0, 0, 0, 0, 0, 0, 0, 0]  # messages taken per spin of 1 s
+
+    def spin_once():
+        clock.now += 1
+        taken[0] += arrivals.pop(0)
+
+    assert node_main.spin_until_idle(spin_once, lambda: taken[0], idle_s=3, max_s=100, clock=clock)
+    assert taken[0] == 6 and len(arrivals) == 11 - 6 and clock.now == 6  # 3 busy spins, then 3 idle: 3 s without one
+
+
+def test_a_writer_that_never_stops_cannot_hold_the_drain_past_its_cap():
+    clock, taken = FakeClock(), [0]
+
+    def spin_once():
+        clock.now += 1
+        taken[0] += 1
+
+    assert not node_main.spin_until_idle(spin_once, lambda: taken[0], idle_s=3, max_s=20, clock=clock)
+    assert taken[0] == 20 and clock.now == 20

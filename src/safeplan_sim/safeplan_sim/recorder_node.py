@@ -85,6 +85,7 @@ class RecorderNode(Node):
             self.get_logger().warning(f"a killed recording was kept as {path} (incomplete; replay reads it, the "
                                       "learner skips it)")
         self.bad_batches = 0
+        self.messages_taken = 0  # every batch and scene message handed to it (run_node's drain on Ctrl-C)
         copies, most = value("copies"), 4096  # sizes per entry the byte bounds allow (the task's are checked after)
         bounds = {"step": step_batch_max_bytes(copies, most, most)}
         self.bound = {name: BoundSubscription(  # each bound to its first DDS writer: a second one is refused
@@ -131,6 +132,7 @@ class RecorderNode(Node):
         add = self.recorder.add
 
         def on_batch(data: bytes) -> None:
+            self.messages_taken += 1
             now = self._now()
             try:
                 items = split_batch(data, entry)
@@ -158,6 +160,7 @@ class RecorderNode(Node):
 
     def _on_scene(self, topic: str):
         def on_scene(cdr: bytes) -> None:
+            self.messages_taken += 1
             refused = self.recorder.dropped
             self.recorder.add_scene(topic, cdr, self._now())
             if self.recorder.dropped != refused:
@@ -178,7 +181,8 @@ def _finish(node) -> None:
 
 
 def main(args=None) -> int:
-    return run_node(RecorderNode, "recorder_node", args, on_shutdown=_finish)
+    # On Ctrl-C it first takes what its readers still hold (a recorder behind the sim finishes those episodes)
+    return run_node(RecorderNode, "recorder_node", args, on_shutdown=_finish, drain=lambda node: node.messages_taken)
 
 if __name__ == "__main__":
     sys.exit(main())
