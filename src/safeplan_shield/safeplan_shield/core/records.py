@@ -1,5 +1,6 @@
-"""The step record every path shares (no rclpy, no message types): the live topics (messages.py),
-the shield session, the sim, and the episode files (safeplan_sim.mcap_io)."""
+"""The step and action records every path shares (no rclpy, no message types): the live topics
+(messaging/messages.py, messaging/cdr.py), the shield session, the sim, and the episode files
+(safeplan_sim.mcap_io)."""
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -28,3 +29,12 @@ class StepRecord(NamedTuple):
     def failed(self) -> bool:
         """The episode ended in a failure here: terminated with c_t >= FAILURE_COST."""
         return bool(self.terminated and self.cost >= FAILURE_COST)
+
+
+class ActionRecord(NamedTuple):
+    """One copy's answer to its s_t: a proposed or executed a_t (an ActionBatch entry)."""
+
+    episode: int
+    step: int
+    action: np.ndarray  # (action_dim,)
+    copy: int = 0

@@ -29,7 +29,10 @@ from typing import Sequence
 
 import numpy as np
 
-from ..core.records import StepRecord
+from safeplan_interfaces.msg import Intervention
+
+from ..core.records import ActionRecord, StepRecord
+from ..core.shield import Reason
 
 _LE = b"\x00\x01\x00\x00"  # CDR_LE, no options
 _U32, _I32_U32, _U64 = struct.Struct("<I"), struct.Struct("<iI"), struct.Struct("<Q")
@@ -38,6 +41,8 @@ _REASON_CLUSTER = struct.Struct("<B3xiI")  # reason (right after step, 4-aligned
 _PLAN, _VALUES_VERSION = struct.Struct("<ii"), struct.Struct("<dddI")
 _EMPTY_FRAME = _U32.pack(1) + b"\0"  # frame_id "": length 1 (its NUL)
 NS = 1_000_000_000
+REASON_CODES = {reason: getattr(Intervention, reason.name) for reason in Reason}  # Intervention.msg's constants
+REASONS = {code: reason for reason, code in REASON_CODES.items()}
 
 
 class Undecodable(ValueError):
@@ -108,7 +113,6 @@ def encode_action_batch(records: Sequence, stamp_ns: int) -> bytes:
 
 def encode_intervention_batch(records: Sequence, stamp_ns: int) -> bytes:
     """messages.intervention_batch_message(records, stamp) as CDR (records: messages.InterventionRecord)."""
-    from .messages import REASON_CODES  # messages imports this module
     w = _Writer()
     w.stamp(stamp_ns)
     w.align(4)
@@ -231,7 +235,6 @@ def _step_entries(body: bytearray, feature_dim: int, copies: int | None, obs_dim
 
 
 def _action_entries(body: bytearray, action_dim: int, copies: int | None) -> list:
-    from .messages import ActionRecord  # messages imports this module
     n, pos = _count(body, "action", copies, 20)  # at least 20 bytes each
     records = []
     for k in range(n):

@@ -20,9 +20,9 @@ import numpy as np
 from safeplan_interfaces.msg import (Action, ActionBatch, Intervention, InterventionBatch, PolicyInfo,
                                      PolicyInfoBatch, Recovery, RecoveryPlan, Step, StepBatch)
 
-from ..core.records import StepRecord
+from ..core.records import ActionRecord, StepRecord
 from ..core.shield import Reason
-from .cdr import decode_action_batch, decode_step_batch
+from .cdr import REASON_CODES, REASONS, decode_action_batch, decode_step_batch
 
 # Every safeplan data topic is reliable, volatile, keep last QUEUE_DEPTH (publishers and
 # subscribers). With one batched message per vectorised step, this is QUEUE_DEPTH steps.
@@ -48,15 +48,6 @@ def recovery_max_bytes(feature_dim: int, action_values: int) -> int:
     return _HEADER_BYTES + 8 * (int(feature_dim) + int(action_values))
 
 
-REASON_CODES = {reason: getattr(Intervention, reason.name) for reason in Reason}
-REASONS = {code: reason for reason, code in REASON_CODES.items()}
-
-
-class ActionRecord(NamedTuple):
-    episode: int
-    step: int
-    action: np.ndarray  # (action_dim,)
-    copy: int = 0
 
 
 class RecoveryRecord(NamedTuple):
