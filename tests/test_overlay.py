@@ -186,3 +186,20 @@ def test_rendered_frames_show_the_decision_on_the_robot_and_leave_manipulation_b
     fetch = lines["fetch"]
     assert fetch.endswith(" 1") and "(64, 64, 3)" in fetch  # the image part is the bare render: caption only
     assert lines["video"] == "6 ftyp"
+
+
+def test_a_danger_disk_is_never_taken_for_a_model_geom_whatever_its_slot_held():
+    """mjv_initGeom keeps a slot's objtype and objid: a scene whose memory held the robot there once
+    made the suite see two robots (and recolour paint the disk). The disk is UNKNOWN / -1 now."""
+    from safeplan_sim.overlay import add_danger_zones, recolour
+    env = safeplan_sim.make_task("goal_nav").unwrapped
+    env.reset(seed=0)
+    robot = env.model.geom("robot").id
+    scene = scene_of(env)
+    slot = scene.geoms[scene.ngeom]
+    slot.objtype, slot.objid = mujoco.mjtObj.mjOBJ_GEOM, robot  # what a reused scene's memory can hold
+    assert add_danger_zones(scene, [[0.0, 0.0]], [0.1], 0.05) == 1
+    disk = scene.geoms[scene.ngeom - 1]
+    assert (disk.objtype, disk.objid) == (mujoco.mjtObj.mjOBJ_UNKNOWN, -1)
+    assert recolour(scene, (robot,), (225, 30, 30)) == 1  # the robot only
+    env.close()

@@ -122,6 +122,9 @@ def add_danger_zones(scene: mujoco.MjvScene, centres, radii, width: float, rgba=
         mujoco.mjv_initGeom(geom, mujoco.mjtGeom.mjGEOM_CYLINDER, np.array([radius + width, 0.002, 0.0]),
                             np.array([x, y, z]), np.eye(3).ravel(), np.asarray(rgba, np.float32))
         geom.category = mujoco.mjtCatBit.mjCAT_DECOR
+        # mjv_initGeom (3.3.7) leaves objtype and objid as the slot held them: a reused scene's old values
+        # would make this disk pass for a model geom (recolour would paint it)
+        geom.objtype, geom.objid = mujoco.mjtObj.mjOBJ_UNKNOWN, -1
         scene.ngeom += 1
         added += 1
     return added
