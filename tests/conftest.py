@@ -31,11 +31,12 @@ def ros_context():
     rclpy.try_shutdown(context=context)
 
 
-# Under `--dist worksteal` each worker starts with a contiguous share of the items, in order. The two
-# longest (the smoke experiment report, about 100 s; the colcon build, about 70 s, with the tests that
-# share its module fixture) go to the fronts of different shares, so neither starts last and sets the
-# suite's wall time. Serial runs keep pytest's order.
-LONGEST_FIRST = ("tests/test_experiments.py::test_the_smoke_budget_builds_a_complete_report", "tests/test_colcon.py::")
+# Under `--dist worksteal` each worker starts with a contiguous share of the items, in order. The three
+# longest (the smoke experiment report, about 100 s; the colcon build, about 50 s, with the tests that
+# share its module fixture; the two-robot graph, about 25 s) go to the fronts of different shares, so none
+# starts last and sets the suite's wall time. Serial runs keep pytest's order.
+LONGEST_FIRST = ("tests/test_experiments.py::test_the_smoke_budget_builds_a_complete_report", "tests/test_colcon.py::",
+                 "tests/test_graph.py::test_two_robots_feed_one_learner_and_share_recoveries")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -29,6 +29,7 @@ def processes_mentioning(text: str) -> list[str]:
     return found
 
 
+@pytest.mark.alone  # it bounds the steps simulated past the last update's data: load would stretch the stop
 def test_one_episode_through_the_whole_graph(tmp_path):
     out = tmp_path / "run"
     summary = run_graph("goal_nav", "ppo_buffer", 500, 0, out, steps_per_epoch=500, quiet=True)
