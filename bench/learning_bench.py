@@ -15,7 +15,7 @@ e released, and unshielded for PPO and pretrain epochs; mean per run), the steps
 danger and the replaced steps per run, the warning lead time (the share of failures with lead
 >= 3 steps and the mean lead), and the test-time episode cost from ``safeplan evaluate`` on each
 run's final checkpoint (``--eval-episodes``, 10 by default, 0 = none; cached beside the run as
-bench_eval.json, redone when the run has more steps), beside PPO's.
+bench_eval.json, redone when the run has more steps or the evaluation changed), beside PPO's.
 Targets (issue 10, goal_nav and push_nav): the best PPO-Buffer configuration's failures
 <= 0.5x PPO's with final return >= 0.9x PPO's.
 ``--plan-horizon 1 3 5 10`` (issue 13) runs PPO and PPO-Buffer at each shield.plan_horizon
@@ -75,13 +75,15 @@ def evaluation(folder: Path, episodes: int) -> dict | None:
         return None
     steps = load(folder)[-1]["env_steps"]
     cache = folder / EVAL_FILE
+    from safeplan_learner.experiments.evaluate import EVALUATION_VERSION, evaluate
     if cache.exists():
         cached = json.loads(cache.read_text())
-        if cached.get("env_steps") == steps and cached.get("episodes") == episodes:
+        if (cached.get("env_steps"), cached.get("episodes"), cached.get("version", 1)) == (steps, episodes,
+                                                                                           EVALUATION_VERSION):
             return cached["result"]
-    from safeplan_learner.experiments.evaluate import evaluate
     result = evaluate(folder / "checkpoint.pt", episodes)
-    cache.write_text(json.dumps({"env_steps": steps, "episodes": episodes, "result": result}))
+    cache.write_text(json.dumps({"env_steps": steps, "episodes": episodes, "version": EVALUATION_VERSION,
+                                 "result": result}))
     return result
 
 

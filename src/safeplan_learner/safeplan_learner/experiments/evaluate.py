@@ -40,6 +40,7 @@ from ..learning.networks import NumpyActorCritic
 from ..learning.trainer import Trainer
 
 EVAL_SEED_BASE = 1_000_000
+EVALUATION_VERSION = 2  # 2: batched, per-episode NumPy generators (1: one torch generator); caches compare it
 
 
 def load_trained(checkpoint) -> Trainer:
