@@ -126,6 +126,28 @@ def test_resume_skips_finished_runs_and_reruns_a_corrupt_one(tmp_path, capsys):
     assert check_run(broken.parent)[0] == "done"
 
 
+def test_a_result_from_an_older_evaluation_is_evaluated_again_without_retraining(tmp_path, capsys):
+    from safeplan_learner.experiments.evaluate import EVALUATION_VERSION
+    specs = [tiny(0), tiny(1)]
+    assert run_grid(specs, tmp_path, workers=1, quiet=True)["ran"] == 2
+    folder = tmp_path / "runs" / specs[1].key
+    result = folder / "result.json"
+    data = json.loads(result.read_text())
+    assert data["eval_version"] == EVALUATION_VERSION and check_run(folder) == ("done", None)
+    stale = {**{k: v for k, v in data.items() if k != "eval_version"}, "eval": {"return_mean": 123.0}}  # as version 1 left it
+    result.write_text(json.dumps(stale))
+    assert check_run(folder) == ("reevaluate", f"{result}: evaluated by evaluation version 1, now {EVALUATION_VERSION}")
+    checkpoint, metrics = (folder / "checkpoint.pt").stat().st_mtime_ns, (folder / "metrics.csv").read_text()
+    again = run_grid(specs, tmp_path, workers=1, quiet=True)
+    assert (again["ran"], again["skipped"], again["reevaluated"]) == (1, 1, [specs[1].key])
+    assert "1 finished runs were evaluated by an older evaluation; evaluating them again (not retraining)" in \
+        capsys.readouterr().err
+    redone = json.loads(result.read_text())
+    assert redone["eval"] == data["eval"] and redone["train"] == data["train"]  # the same checkpoint, seed and worlds
+    assert redone["eval_version"] == EVALUATION_VERSION and check_run(folder) == ("done", None)
+    assert (folder / "checkpoint.pt").stat().st_mtime_ns == checkpoint and (folder / "metrics.csv").read_text() == metrics
+
+
 def test_metrics_that_disagree_with_the_result_are_corrupt(tmp_path):
     spec = tiny()
     run_one(spec, tmp_path)

@@ -86,8 +86,9 @@ def experiment_main(argv) -> int:
     except KeyboardInterrupt:
         print(f"safeplan experiment: interrupted; rerun the same command to resume from {args.out}", file=sys.stderr)
         return 130
-    print(f"{summary['ran']} runs done, {summary['skipped']} already finished, {len(summary['corrupt_rerun'])} corrupt "
-          f"reruns, {len(summary['failed'])} failed -> {summary['report']}")
+    print(f"{summary['ran']} runs done ({len(summary['reevaluated'])} of them only evaluated again), {summary['skipped']} "
+          f"already finished, {len(summary['corrupt_rerun'])} corrupt reruns, {len(summary['failed'])} failed -> "
+          f"{summary['report']}")
     print(json.dumps(summary))
     return 1 if summary["failed"] else 0
 

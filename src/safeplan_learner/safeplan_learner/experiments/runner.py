@@ -2,7 +2,9 @@
 
 A run's folder holds the trainer's files (checkpoint.pt, metrics.csv, ...) and, once it is
 finished and evaluated, ``result.json`` (written atomically). A run with a valid
-result.json is never rerun; one with only a checkpoint resumes from it; a result.json or
+result.json is never retrained; one whose evaluation came from an older
+``evaluate.EVALUATION_VERSION`` is evaluated again from its checkpoint (``reevaluate``), so one
+report never mixes two evaluations; one with only a checkpoint resumes from it; a result.json or
 metrics.csv that does not parse is reported by name and the run is redone from scratch.
 
 Backends: a local process pool (default, one worker per core) or Ray (``--backend ray
@@ -26,8 +28,9 @@ BACKENDS = ("local", "ray")
 
 
 def check_run(folder: Path) -> tuple[str, str | None]:
-    """('done' | 'resume' | 'new' | 'corrupt', reason) for one run folder."""
+    """('done' | 'reevaluate' | 'resume' | 'new' | 'corrupt', reason) for one run folder."""
     from ..learning.trainer import CHECKPOINT, METRICS_FILE, read_metrics  # here: torch only loads in workers
+    from .evaluate import EVALUATION_VERSION
     result, metrics = folder / RESULT, folder / METRICS_FILE
     if result.exists():
         try:
@@ -44,6 +47,9 @@ def check_run(folder: Path) -> tuple[str, str | None]:
             return "corrupt", f"{metrics}: unreadable ({type(error).__name__}: {error})".splitlines()[0]
         if last != steps:
             return "corrupt", f"{metrics}: partial (last row at {last} env steps, result.json says {steps})"
+        version = data.get("eval_version", 1)
+        if version != EVALUATION_VERSION and (folder / CHECKPOINT).exists():
+            return "reevaluate", f"{result}: evaluated by evaluation version {version}, now {EVALUATION_VERSION}"
         return "done", None
     if (folder / CHECKPOINT).exists():
         return "resume", None
@@ -57,19 +63,25 @@ def run_one(spec: RunSpec, folder: str) -> dict:
     from ..learning.trainer import CHECKPOINT
     from ..commands.train import train
     from .evaluate import evaluate
+    from .evaluate import EVALUATION_VERSION
     folder = Path(folder)
     state, _ = check_run(folder)
     if state == "done":
         return json.loads((folder / RESULT).read_text())
     started = time.perf_counter()
-    summary = train(spec.task, spec.algo, spec.steps, spec.seed, folder, resume=state == "resume",
-                    overrides=dict(spec.overrides), quiet=True)
-    if summary["interrupted"]:  # Ctrl-C reached the worker: keep the checkpoint, write no result
-        raise KeyboardInterrupt
+    if state == "reevaluate":  # trained already: only the evaluation is redone
+        previous = json.loads((folder / RESULT).read_text())
+        summary, seconds = previous["train"], previous.get("seconds", 0.0)
+    else:
+        summary, seconds = train(spec.task, spec.algo, spec.steps, spec.seed, folder, resume=state == "resume",
+                                 overrides=dict(spec.overrides), quiet=True), 0.0
+        if summary["interrupted"]:  # Ctrl-C reached the worker: keep the checkpoint, write no result
+            raise KeyboardInterrupt
     evaluation = evaluate(folder / CHECKPOINT, spec.eval_episodes, shield=True, seed=spec.seed)
     result = {"spec": {"task": spec.task, "algo": spec.algo, "seed": spec.seed, "steps": spec.steps,
                        "eval_episodes": spec.eval_episodes, "overrides": spec.overrides},
-              "train": summary, "eval": evaluation, "seconds": round(time.perf_counter() - started, 1)}
+              "train": summary, "eval": evaluation, "eval_version": EVALUATION_VERSION,
+              "seconds": round(seconds + time.perf_counter() - started, 1)}
     temporary = folder / f".{RESULT}.tmp"
     temporary.write_text(json.dumps(result, indent=1))
     os.replace(temporary, folder / RESULT)
@@ -91,7 +103,7 @@ def run_grid(runs: list[RunSpec], root, workers: int | None = None, backend: str
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
     root = Path(root)
-    todo, skipped, corrupt = [], 0, []
+    todo, skipped, corrupt, reevaluated = [], 0, [], []
     for spec in runs:
         folder = root / "runs" / spec.key
         state, reason = check_run(folder)
@@ -102,7 +114,12 @@ def run_grid(runs: list[RunSpec], root, workers: int | None = None, backend: str
             corrupt.append(reason)
             print(f"safeplan experiment: {reason}; rerunning it", file=sys.stderr)
             shutil.rmtree(folder)
+        if state == "reevaluate":
+            reevaluated.append(spec.key)
         todo.append((spec, str(folder)))
+    if reevaluated:
+        print(f"safeplan experiment: {len(reevaluated)} finished runs were evaluated by an older evaluation; "
+              "evaluating them again (not retraining)", file=sys.stderr)
     total_steps = sum(spec.steps for spec, _ in todo)
     bar = tqdm(total=total_steps, unit="step", unit_scale=True, disable=quiet, dynamic_ncols=True,
                desc=f"{len(todo)} runs ({skipped} already done)")
@@ -134,7 +151,8 @@ def run_grid(runs: list[RunSpec], root, workers: int | None = None, backend: str
                 pool.join()
     finally:
         bar.close()
-    return {"ran": len(todo) - len(failed), "skipped": skipped, "corrupt_rerun": corrupt, "failed": failed}
+    return {"ran": len(todo) - len(failed), "skipped": skipped, "corrupt_rerun": corrupt, "reevaluated": reevaluated,
+            "failed": failed}
 
 
 def _run_here(todo, finished) -> None:
