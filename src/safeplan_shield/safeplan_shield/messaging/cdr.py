@@ -81,13 +81,19 @@ class _Writer:
             self.out += array.tobytes()
 
 
-def encode_step_batch(records: Sequence[StepRecord], stamp_ns: int) -> bytes:
-    """messages.step_batch_message(records, stamp) as CDR: the batch stamped ``stamp_ns`` and each entry
-    with its record's stamp_ns, or ``stamp_ns`` when the record has none."""
+def _batch(stamp_ns: int, count: int) -> _Writer:
+    """A writer holding a batch's header (stamped ``stamp_ns``, empty frame_id) and its entry count."""
     w = _Writer()
     w.stamp(stamp_ns)
     w.align(4)
-    w.out += _U32.pack(len(records))
+    w.out += _U32.pack(count)
+    return w
+
+
+def encode_step_batch(records: Sequence[StepRecord], stamp_ns: int) -> bytes:
+    """messages.step_batch_message(records, stamp) as CDR: the batch stamped ``stamp_ns`` and each entry
+    with its record's stamp_ns, or ``stamp_ns`` when the record has none."""
+    w = _batch(stamp_ns, len(records))
     for r in records:
         w.stamp(r.stamp_ns or stamp_ns)
         w.ids(r.copy, r.episode, r.step)
@@ -101,10 +107,7 @@ def encode_step_batch(records: Sequence[StepRecord], stamp_ns: int) -> bytes:
 
 def encode_action_batch(records: Sequence, stamp_ns: int) -> bytes:
     """messages.action_batch_message(records, stamp) as CDR (records: messages.ActionRecord)."""
-    w = _Writer()
-    w.stamp(stamp_ns)
-    w.align(4)
-    w.out += _U32.pack(len(records))
+    w = _batch(stamp_ns, len(records))
     for r in records:
         w.ids(r.copy, r.episode, r.step)
         w.doubles(r.action)
@@ -113,10 +116,7 @@ def encode_action_batch(records: Sequence, stamp_ns: int) -> bytes:
 
 def encode_intervention_batch(records: Sequence, stamp_ns: int) -> bytes:
     """messages.intervention_batch_message(records, stamp) as CDR (records: messages.InterventionRecord)."""
-    w = _Writer()
-    w.stamp(stamp_ns)
-    w.align(4)
-    w.out += _U32.pack(len(records))
+    w = _batch(stamp_ns, len(records))
     for r in records:
         w.ids(r.copy, r.episode, r.step)
         w.out += _REASON_CLUSTER.pack(REASON_CODES[r.reason], int(r.cluster), int(r.candidates))
@@ -129,10 +129,7 @@ def encode_intervention_batch(records: Sequence, stamp_ns: int) -> bytes:
 
 def encode_policy_info_batch(records: Sequence, stamp_ns: int) -> bytes:
     """messages.policy_info_batch_message(records, stamp) as CDR (records: messages.PolicyInfoRecord)."""
-    w = _Writer()
-    w.stamp(stamp_ns)
-    w.align(4)
-    w.out += _U32.pack(len(records))
+    w = _batch(stamp_ns, len(records))
     for r in records:
         w.ids(r.copy, r.episode, r.step)
         w.align(8)
@@ -326,13 +323,10 @@ def _split(body: bytearray, kind: str) -> list[tuple[int, int, int, bool, bytes]
     for _ in range(n):
         pos += -pos % 4
         start = pos
-        end = _entry(body, pos, layout, None)
-        if start % 8 == 0:  # the same alignment as at a message's start: the entry's bytes are its message's body
-            data = _LE + bytes(body[start:end])
-        else:
-            out = _Writer()
-            _entry(body, start, layout, out)
-            data = bytes(out.out)
+        # 8-aligned: the same alignment as at a message's start, so the entry's bytes are its message's body
+        out = None if start % 8 == 0 else _Writer()
+        end = _entry(body, start, layout, out)
+        data = _LE + bytes(body[start:end]) if out is None else bytes(out.out)
         copy, episode, step, after = _ids(body, _header(body, start)[1] if layout[0] == "h" else start, None, kind)
         final = False
         if kind == "step":  # reward and cost (8-aligned), then the terminated and truncated bytes
