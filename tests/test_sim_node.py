@@ -157,3 +157,24 @@ def test_recorder_node_writes_one_mcap_per_episode_from_a_live_sim(graph, tmp_pa
     assert metadata["custom_data"]["task"] == "goal_nav"
     copies = recorder.describe_parameter("copies").integer_range[0]
     assert (copies.from_value, copies.to_value) == (1, 2**63 - 1)
+
+
+def test_intervention_bytes_that_are_no_batch_are_counted_undecodable_and_not_drawn(graph):
+    from safeplan_interfaces.msg import InterventionBatch
+
+    from safeplan_shield.core.shield import Reason
+    from safeplan_shield.messaging.cdr import encode_intervention_batch
+    from safeplan_shield.messaging.messages import InterventionRecord
+    context, add, spin_until = graph
+    node = add(sim(context, task="goal_nav", action_timeout=30.0))
+    peer = add(rclpy.create_node("bad_shield", context=context))
+    decisions = peer.create_publisher(InterventionBatch, "intervention", 10)
+    spin_until(lambda: decisions.get_subscription_count() == 1)
+    drawn = []
+    node.scene.decide = lambda entries, now: drawn.append(entries) or []
+    good = encode_intervention_batch([InterventionRecord(0, 0, Reason.REPLACED, 1, 2, [0.0], [1.0], 0)], 5)
+    decisions.publish(good[:-6])  # cut inside the entry: not an InterventionBatch
+    spin_until(lambda: node._decision_bound.refused["undecodable"] == 1)
+    decisions.publish(good)
+    spin_until(lambda: drawn)
+    assert drawn == [[(0, 0, 0, "replaced", 1, 2, -1, -1)]] and node._decision_bound.refused["undecodable"] == 1

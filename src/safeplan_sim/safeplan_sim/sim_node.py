@@ -136,7 +136,10 @@ class SimNode(Node):
         try:
             entries = [(copy, episode, step, REASON_NAMES[reason], *rest)
                        for copy, episode, step, reason, *rest in intervention_entries(data)]
-        except (IndexError, ValueError):  # an unknown reason or malformed bytes: not drawn (display only)
+        except ValueError:  # bytes that are not an InterventionBatch: counted, not drawn
+            self._decision_bound.refuse("undecodable")
+            return
+        except IndexError:  # an unknown reason: not drawn (display only; the recorder's checks count it)
             return
         self._publish_frames(self.scene.decide(entries, time.monotonic()))
 
