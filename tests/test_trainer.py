@@ -298,3 +298,48 @@ def test_evaluate_runs_the_runs_shield_config_with_its_plans(tmp_path):
     assert result["interventions"] <= result["length_mean"] * 2 and saved_plans >= 0
     plain = evaluate(tmp_path / "run" / "checkpoint.pt", 1, shield=False)
     assert "plan_steps" not in plain and "plan_horizon" not in plain
+
+
+def _algo_dir(tmp_path, monkeypatch, text: str):
+    from safeplan_learner.algos import registry
+    path = tmp_path / "ppo_buffer_plus.yaml"
+    path.write_text(text)
+    monkeypatch.setattr(registry, "algo_file", lambda algo: path)
+    return path
+
+
+def test_a_task_entry_applies_over_the_sections_and_under_the_overrides(tmp_path, monkeypatch):
+    _algo_dir(tmp_path, monkeypatch, "shield:\n  release_prob: 0.2\ntasks:\n  push_nav:\n"
+              "    train.learn_action: proposed\n    shield.release_prob: 0.3\n")
+    assert resolve("ppo_buffer_plus").train.learn_action == "executed"  # no task: the sections only
+    assert resolve("ppo_buffer_plus", task="goal_nav").shield.release_prob == 0.2  # a task without an entry
+    run = resolve("ppo_buffer_plus", task="push_nav")
+    assert (run.train.learn_action, run.shield.release_prob) == ("proposed", 0.3)
+    run = resolve("ppo_buffer_plus", {"shield.release_prob": 0.0}, task="push_nav")
+    assert (run.train.learn_action, run.shield.release_prob) == ("proposed", 0.0)  # --set wins
+
+
+@pytest.mark.parametrize("text, message", [
+    ("tasks:\n  moon_nav:\n    train.gamma: 0.9\n", r"\[tasks\]: unknown task 'moon_nav'; valid tasks: goal_nav, "),
+    ("tasks:\n  - goal_nav\n", r"\[tasks\]: must map task names to \{section.key: value\}, got list"),
+    ("tasks:\n  goal_nav: 3\n", r"\[tasks.goal_nav\]: must map section.key to a value"),
+    ("tasks:\n  goal_nav:\n    gamma: 0.9\n", r"override 'gamma' must be section.key"),
+    ("tasks:\n  goal_nav:\n    train.gama: 0.9\n", r"\[train\]: unknown key\(s\) gama"),
+    ("task_overrides:\n  goal_nav: {}\n", r": unknown section\(s\) task_overrides; valid: train, algo, lagrange, shield, task, tasks"),
+])
+def test_a_bad_tasks_section_is_refused_with_its_place(tmp_path, monkeypatch, text, message):
+    _algo_dir(tmp_path, monkeypatch, text)
+    with pytest.raises(ValueError, match=message):
+        resolve("ppo_buffer_plus", task="goal_nav")
+
+
+def test_train_resolves_the_task_entry(tmp_path, monkeypatch):
+    from safeplan_learner.commands.train import train
+    from safeplan_learner.learning.trainer import Trainer
+    _algo_dir(tmp_path, monkeypatch, "tasks:\n  goal_nav:\n    train.steps_per_epoch: 40\n    train.n_envs: 1\n"
+              "    train.pretrain_epochs: 0\n    shield.release_prob: 0.25\n")
+    seen = []
+    monkeypatch.setattr(Trainer, "__init__", lambda self, task, run, seed, out: seen.append(run) or (_ for _ in ()).throw(KeyboardInterrupt))
+    with pytest.raises(KeyboardInterrupt):
+        train("safeplan/GoalNav-v0", "ppo_buffer_plus", 40, 0, tmp_path / "run", quiet=True)
+    assert (seen[0].train.steps_per_epoch, seen[0].shield.release_prob) == (40, 0.25)

@@ -133,8 +133,28 @@ def algo_file(algo: str) -> Path | None:
         return None
 
 
-def resolve(algo: str, overrides: dict | None = None) -> RunConfig:
-    """RunConfig from config/algos/<algo>.yaml plus ``overrides`` {"section.key": value}."""
+SECTIONS = ("train", "algo", "lagrange", "shield", "task")
+
+
+def per_task_overrides(data: dict, where: str) -> dict:
+    """The YAML's optional ``tasks`` section: {task short name: {"section.key": value}}, checked for shape and names."""
+    tasks = data.get("tasks") or {}
+    if not isinstance(tasks, dict):
+        raise ValueError(f"{where} [tasks]: must map task names to {{section.key: value}}, got {type(tasks).__name__}")
+    from safeplan_sim.registry import TASKS
+    out = {}
+    for task, values in tasks.items():
+        if task not in TASKS:
+            raise ValueError(f"{where} [tasks]: unknown task {task!r}; valid tasks: {', '.join(TASKS)}")
+        if not isinstance(values, dict) or not all(isinstance(key, str) for key in values):
+            raise ValueError(f"{where} [tasks.{task}]: must map section.key to a value")
+        out[task] = dict(values)
+    return out
+
+
+def resolve(algo: str, overrides: dict | None = None, task: str | None = None) -> RunConfig:
+    """RunConfig from config/algos/<algo>.yaml, then its ``tasks.<task>`` entries (when ``task``, a short name,
+    has one), then ``overrides`` {"section.key": value}: the later layer wins."""
     if algo not in ALGOS:
         raise ValueError(f"unknown algorithm {algo!r}; valid algorithms: {', '.join(ALGOS)}")
     spec = ALGOS[algo]
@@ -142,8 +162,13 @@ def resolve(algo: str, overrides: dict | None = None) -> RunConfig:
     data = {}
     if path is not None:
         data = yaml.safe_load(path.read_text()) or {}
-    sections = {name: dict(data.get(name) or {}) for name in ("train", "algo", "lagrange", "shield", "task")}
-    for dotted, value in (overrides or {}).items():
+    where = str(path) if path else algo
+    unknown = sorted(set(data) - {*SECTIONS, "tasks"})
+    if unknown:
+        raise ValueError(f"{where}: unknown section(s) {', '.join(unknown)}; valid: {', '.join((*SECTIONS, 'tasks'))}")
+    sections = {name: dict(data.get(name) or {}) for name in SECTIONS}
+    layered = {**per_task_overrides(data, where).get(task, {}), **(overrides or {})}
+    for dotted, value in layered.items():
         section, _, key = dotted.partition(".")
         if section not in sections or not key:
             raise ValueError(f"override {dotted!r} must be section.key with section one of train, algo, lagrange, shield, task")
@@ -152,7 +177,6 @@ def resolve(algo: str, overrides: dict | None = None) -> RunConfig:
         raise ValueError(f"{algo} has no lagrange section")
     if sections["shield"] and not spec.shield:
         raise ValueError(f"{algo} has no shield section (the *_buffer algorithms do)")
-    where = str(path) if path else algo
     train = _build(TrainConfig, sections["train"], f"{where} [train]")
     if train.n_envs < 1 or train.steps_per_epoch < train.n_envs:
         raise ValueError(f"{where} [train]: need n_envs >= 1 and steps_per_epoch >= n_envs")

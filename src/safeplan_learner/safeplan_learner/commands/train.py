@@ -17,7 +17,7 @@ def train(task: str, algo: str, steps: int, seed: int, out, resume: bool = False
     so when it rounds); returns a summary. Raises ValueError on bad input."""
     import safeplan_sim
     task = safeplan_sim.short_name(task)
-    run = resolve(algo, overrides)
+    run = resolve(algo, overrides, task=task)
     if steps < 1:
         raise ValueError(f"--steps must be >= 1, got {steps}")
     out = Path(out)

@@ -56,7 +56,9 @@ class LearnerNode(Node):
             raise ValueError(refused.reason)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         value = lambda name: self.get_parameter(name).value  # noqa: E731
-        run = resolve(value("algo"), {"train.steps_per_epoch": value("steps_per_epoch"), "train.n_envs": 1})
+        import safeplan_sim
+        run = resolve(value("algo"), {"train.steps_per_epoch": value("steps_per_epoch"), "train.n_envs": 1},
+                      task=safeplan_sim.short_name(value("task")))
         self.out = Path(value("out"))
         self.learner = RolloutLearner(value("task"), run, value("seed"), self.out)
         self.folders = [Path(f) for f in value("episode_folders")]
