@@ -343,3 +343,58 @@ def test_train_resolves_the_task_entry(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         train("safeplan/GoalNav-v0", "ppo_buffer_plus", 40, 0, tmp_path / "run", quiet=True)
     assert (seen[0].train.steps_per_epoch, seen[0].shield.release_prob) == (40, 0.25)
+
+
+@pytest.mark.parametrize("virtual", [False, True])
+def test_replaced_as_failure_ends_the_learners_trajectory_exactly_at_replaced_steps(tmp_path, monkeypatch, virtual):
+    run = resolve("ppo_buffer", {**SMALL, "train.pretrain_epochs": 0, "train.learn_action": "proposed",
+                                 "train.replaced_as_failure": virtual})
+    trainer = Trainer("goal_nav", run, 0, tmp_path)
+    trainer.shield.buffer.add(np.zeros(trainer.envs[0].feature_size), 2, 1.0)  # only recovery: backward
+    trainer.shield.end_episode()
+    stored, stepped, replaced_rows = [], [], []
+    original_add, original_step, original_shield = trainer.rollout.add, trainer.vec.step, trainer._filter
+    env_class = trainer.envs[0].__class__
+    original_reset = env_class.reset
+
+    def spy(obs, actions, logp, rewards, costs, values, cost_values, terminated, truncated):
+        stored.append((np.array(terminated), np.array(truncated)))
+        return original_add(obs, actions, logp, rewards, costs, values, cost_values, terminated, truncated)
+
+    def step(actions):
+        result = original_step(actions)
+        stepped.append((result.terminated.copy(), result.truncated.copy()))
+        return result
+
+    def shield(*args, **kwargs):
+        result = original_shield(*args, **kwargs)
+        replaced_rows.append(np.array(result[1]))
+        return result
+
+    def dangerous_reset(env, *, seed=None, options=None):
+        original_reset(env, seed=seed, options=options)
+        traps = np.full((env.config.n_traps, 2), 10.0)
+        traps[0] = env.robot_xy + np.array([0.3, 0.0])  # in danger from the first step
+        env.set_traps(traps)
+        return env.observe()
+
+    monkeypatch.setattr(trainer.rollout, "add", spy)
+    monkeypatch.setattr(trainer.vec, "step", step)
+    monkeypatch.setattr(trainer, "_filter", shield)
+    monkeypatch.setattr(env_class, "reset", dangerous_reset)
+    row = trainer.run_epoch()
+    replaced = np.array(replaced_rows)
+    assert row["interventions"] == replaced.sum() > 0
+    terminated = np.array([t for t, _ in stored])
+    env_terminated = np.array([t for t, _ in stepped])
+    np.testing.assert_array_equal(terminated, env_terminated | replaced if virtual else env_terminated)
+    assert not np.any(terminated & np.array([u for _, u in stored]))  # never both
+    trainer.close()
+
+
+def test_replaced_as_failure_is_refused_without_proposals_and_on_manipulation(tmp_path):
+    with pytest.raises(ValueError, match=r"replaced_as_failure needs learn_action proposed"):
+        resolve("ppo_buffer", {"train.replaced_as_failure": True})
+    run = resolve("ppo_buffer", {**SMALL, "train.learn_action": "proposed", "train.replaced_as_failure": True})
+    with pytest.raises(ValueError, match=r"train.replaced_as_failure: pen's failures charge the unplayed steps"):
+        Trainer("pen", run, 0, tmp_path)

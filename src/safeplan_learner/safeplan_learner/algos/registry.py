@@ -35,11 +35,14 @@ class TrainConfig:
     intervention_penalty: float = 0.0  # beyond the paper: subtracted from the reward the learner sees at each replaced step
     danger_penalty: float = 0.0  # beyond the paper: subtracted from the learner's reward at each step into danger (c_{t+1} >= c_hat)
     learn_action: str = "executed"  # executed (the shield's replacement) | proposed (beyond the paper: the policy's own action)
+    replaced_as_failure: bool = False  # beyond the paper (needs learn_action proposed): a replaced proposal ends the learner's trajectory as a failure would
     torch_threads: int = 1
 
     def validate(self):
         if self.learn_action not in LEARN_ACTIONS:
             raise ValueError(f"learn_action must be one of {', '.join(LEARN_ACTIONS)}, got {self.learn_action!r}")
+        if self.replaced_as_failure and self.learn_action != "proposed":
+            raise ValueError("replaced_as_failure needs learn_action proposed (the executed replacement did not fail)")
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,11 @@ at every step that lands in danger (c_{t+1} >= c_hat), with or without a shield.
 (beyond the paper) the policy trains on its own proposal instead: the shield then counts
 as part of the environment, the sample is exactly on-policy, and a proposal that gets
 replaced earns the replacement's outcome (minus the penalty), as in shielding with
-punishment (Alshiekh et al., 2018).
+punishment (Alshiekh et al., 2018). ``train.replaced_as_failure`` (beyond the paper, with
+``proposed``) goes further: a replaced proposal is stored as terminated, so the learner values
+it as the failure the shield prevented (no bootstrap past it) while the episode goes on. Only
+where a failure costs nothing beyond its end (navigation); manipulation failures also charge
+the unplayed steps, which this does not, so the trainer refuses it there.
 """
 from __future__ import annotations
 
@@ -112,6 +116,9 @@ class Trainer:
             action_shape = () if self.ac.discrete else self.action_space.shape
             self.rollout = RolloutBuffer(self.steps_per_env, cfg.n_envs, self.obs_dim, action_shape, cfg.gamma, cfg.lam, cfg.cost_gamma)
         self.lagrange = Lagrange(run.lagrange) if run.lagrange is not None else None
+        if cfg.replaced_as_failure and getattr(getattr(env, "config", None), "terminal_penalty", False):
+            raise ValueError(f"train.replaced_as_failure: {task}'s failures charge the unplayed steps "
+                             "(terminal_penalty), which a virtual failure would not; use it on navigation tasks")
         self.shield = None
         if self.spec.shield:
             low, high = env.feature_bounds  # the task's declared b(s) range: the shield refuses anything outside it
@@ -208,7 +215,8 @@ class Trainer:
             logp[changed] = self.actor.log_prob(state.obs[changed], executed[changed])
         learner_rewards = (step.rewards - cfg.intervention_penalty * replaced  # both 0 by default
                            - cfg.danger_penalty * (step.costs >= self.danger.threshold))
-        self.rollout.add(state.obs, learned, logp, learner_rewards, step.costs, v, vc, step.terminated, truncated)
+        ends = step.terminated | replaced if cfg.replaced_as_failure else step.terminated  # (replaced: intervened)
+        self.rollout.add(state.obs, learned, logp, learner_rewards, step.costs, v, vc, ends, truncated & ~ends)
         cut = np.flatnonzero(truncated)
         if cut.size:
             final_v, final_vc = self.actor.values(step.obs[cut])
