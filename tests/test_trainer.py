@@ -398,3 +398,28 @@ def test_replaced_as_failure_is_refused_without_proposals_and_on_manipulation(tm
     run = resolve("ppo_buffer", {**SMALL, "train.learn_action": "proposed", "train.replaced_as_failure": True})
     with pytest.raises(ValueError, match=r"train.replaced_as_failure: pen's failures charge the unplayed steps"):
         Trainer("pen", run, 0, tmp_path)
+
+
+def test_resume_refuses_a_run_trained_with_another_config_and_changes_nothing(tmp_path):
+    out = tmp_path / "run"
+    train("goal_nav", "ppo_buffer", 200, 0, out, overrides=SMALL, quiet=True)
+    before = {path.name: path.read_bytes() for path in out.iterdir() if path.is_file()}
+    with pytest.raises(ValueError, match=r"checkpoint was trained with shield.release_prob=0.0, asked for 0.2; "
+                                         r"resume with its config or choose another --out"):
+        train("goal_nav", "ppo_buffer", 400, 0, out, resume=True, overrides={**SMALL, "shield.release_prob": 0.2}, quiet=True)
+    with pytest.raises(ValueError, match=r"checkpoint was trained with task overrides \{\}, asked for \{'n_traps': 4\}"):
+        train("goal_nav", "ppo_buffer", 400, 0, out, resume=True, overrides={**SMALL, "task.n_traps": 4}, quiet=True)
+    assert {path.name: path.read_bytes() for path in out.iterdir() if path.is_file()} == before
+    assert train("goal_nav", "ppo_buffer", 400, 0, out, resume=True, overrides=SMALL, quiet=True)["epochs"] == 2
+
+
+def test_config_change_skips_keys_an_older_checkpoint_lacks():
+    from safeplan_learner.learning.trainer import config_change
+    asked = resolve("ppo_buffer").sections()
+    older = {section: dict(values) for section, values in asked.items()}
+    del older["train"]["replaced_as_failure"]
+    assert config_change(older, asked) == ""
+    older["train"]["hidden"] = [64, 64]  # a tuple written as a list compares equal
+    assert config_change(older, asked) == ""
+    older["train"]["hidden"] = [32]
+    assert config_change(older, asked) == "train.hidden=[32], asked for (64, 64)"

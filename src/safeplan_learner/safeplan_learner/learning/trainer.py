@@ -91,6 +91,26 @@ class EpochState:
     fear_stats: dict = dataclasses.field(default_factory=dict)
 
 
+def config_change(saved, asked: dict) -> str:
+    """"section.key=saved, asked for value" for the first entry where a checkpoint's sections differ
+    from ``asked`` (RunConfig.sections()), or "" when none does. Keys the checkpoint lacks (fields
+    added after it was written, at their defaults then) are not compared."""
+    if not isinstance(saved, dict):
+        return ""
+    if dict(saved.get("task") or {}) != dict(asked.get("task") or {}):  # task overrides: compared whole
+        return f"task overrides {shown(saved.get('task') or {}, 80)}, asked for {shown(asked.get('task') or {}, 80)}"
+    for section, values in asked.items():
+        old = saved.get(section)
+        for key, value in values.items():
+            if isinstance(old, dict) and key in old and _plain(old[key]) != _plain(value):
+                return f"{section}.{key}={shown(old[key], 40)}, asked for {shown(value, 40)}"
+    return ""
+
+
+def _plain(value):
+    return list(value) if isinstance(value, tuple) else value
+
+
 class Trainer:
     def __init__(self, task: str, run: RunConfig, seed: int, out: Path):
         self.task, self.run, self.seed, self.out = task, run, seed, Path(out)
@@ -324,6 +344,10 @@ class Trainer:
             raise ValueError(f"{shown(path)}: checkpoint is for task {shown(state['task'], 40)}, algo "
                              f"{shown(state['algo'], 40)}, seed {shown(state['seed'], 40)}; "
                              f"asked for {self.task}, {self.run.algo}, {self.seed}")
+        changed = config_change(state.get("config"), self.run.sections())
+        if changed:
+            raise ValueError(f"{shown(path)}: checkpoint was trained with {changed}; resume with its config "
+                             "or choose another --out")
         self.epoch, self.env_steps = state["epoch"], state["env_steps"]
         self.cumulative_failures = state["cumulative_failures"]
         self.generator.set_state(state["generator"])
