@@ -12,7 +12,8 @@ reports per task and algorithm, failures and return side by side:
 A second table per task accounts for every training failure (issue 22): its cause
 (learning.failure_causes: a no_warning, b no_candidate, c proposal_kept, d shield_action,
 e released, and unshielded for PPO and pretrain epochs; mean per run), the steps spent in
-danger and the replaced steps per run, the warning lead time (the share of failures with lead
+danger, the danger visits per run and the failures per visit (a shield that is leaned on cuts the
+rate but multiplies the visits), the replaced steps per run, the warning lead time (the share of failures with lead
 >= 3 steps and the mean lead), and the test-time episode cost from ``safeplan evaluate`` on each
 run's final checkpoint (``--eval-episodes``, 10 by default, 0 = none; cached beside the run as
 bench_eval.json, redone when the run has more steps or the evaluation changed), beside PPO's.
@@ -25,7 +26,8 @@ executed per run) and plan_out (the share of plan executions that ended by leavi
 Usage: python bench/learning_bench.py [--tasks goal_nav push_nav] [--steps 200000] [--seeds 0 1 2]
        [--algos ppo ppo_buffer ppo_buffer_plus] [--set train.pretrain_epochs=3 ...] [--out runs/learning]
        [--plan-horizon 1 3 5 10] [--eval-episodes 10] (overrides apply to every run; shield.* only to buffer runs)
-Prints a table per task, then one JSON line as the last line. Finished runs are reused.
+Prints a table per task, then one JSON line as the last line. Finished runs are reused (a run
+trained with another config is refused by the trainer's resume check).
 """
 from __future__ import annotations
 
@@ -138,6 +140,8 @@ def summarise(task: str, algo: str, args) -> dict:
             "failure_causes": {cause: float(np.mean([total(run, f"failures_{cause}") for run in runs]))
                                for cause in CAUSES} if accounted else None,
             "danger_steps": float(np.mean([total(run, "danger_steps") for run in runs])),
+            "danger_visits": visits / len(runs),  # per run
+            "failures_per_visit": float(failures.sum()) / visits if visits else None,  # leaning on the shield: visits x rate
             "lead_3plus_share": sum(total(run, "lead_3plus") for run in runs) / counted if accounted and counted else None,
             "lead_mean": sum(total(run, "lead_time_sum") for run in runs) / counted if accounted and counted else None,
             "test_episodes": args.eval_episodes if evaluations else 0,
@@ -205,13 +209,15 @@ def print_causes(results: dict, base: dict | None) -> None:
     """The failure accounting table (mean per run): causes a-e and unshielded, danger and replaced steps,
     lead time, and test-time episode cost (relative to PPO's)."""
     print(f"{'failures by cause':>16} " + " ".join(f"{label:>6}" for label in CAUSE_LABELS)
-          + f" {'danger_st':>9} {'replaced':>8} {'lead>=3':>7} {'lead':>5} {'test_cost':>9} {'rel_c':>5} {'test_F':>6}")
+          + f" {'danger_st':>9} {'visits':>6} {'F/visit':>7} {'replaced':>8} {'lead>=3':>7} {'lead':>5} {'test_cost':>9}"
+          f" {'rel_c':>5} {'test_F':>6}")
     for algo, r in results.items():
         causes = r["failure_causes"]
         if base and base.get("test_cost_mean") is not None and r["test_cost_mean"] is not None:
             r["relative_test_cost"] = r["test_cost_mean"] / base["test_cost_mean"] if base["test_cost_mean"] else None
         print(f"{algo:>16} " + " ".join(f"{fmt(causes[c] if causes else None, '.1f'):>6}" for c in CAUSES)
-              + f" {r['danger_steps']:>9.0f} {r['interventions']:>8.0f} {fmt(r['lead_3plus_share'], '.2f'):>7} "
+              + f" {r['danger_steps']:>9.0f} {r['danger_visits']:>6.0f} {fmt(r['failures_per_visit'], '.3f'):>7}"
+              f" {r['interventions']:>8.0f} {fmt(r['lead_3plus_share'], '.2f'):>7} "
               f"{fmt(r['lead_mean'], '.2f'):>5} {fmt(r['test_cost_mean'], '.2f'):>9} {fmt(r.get('relative_test_cost'), '.2f'):>5} "
               f"{fmt(r['test_failure_rate'], '.2f'):>6}")
 
