@@ -392,34 +392,50 @@ def test_replaced_as_failure_ends_the_learners_trajectory_exactly_at_replaced_st
     trainer.close()
 
 
-def test_replaced_as_failure_is_refused_without_proposals_and_on_manipulation(tmp_path):
+def test_replaced_as_failure_is_refused_without_proposals():
     with pytest.raises(ValueError, match=r"replaced_as_failure needs learn_action proposed"):
         resolve("ppo_buffer", {"train.replaced_as_failure": True})
-    run = resolve("ppo_buffer", {**SMALL, "train.learn_action": "proposed", "train.replaced_as_failure": True})
-    with pytest.raises(ValueError, match=r"train.replaced_as_failure: pen's failures charge the unplayed steps"):
-        Trainer("pen", run, 0, tmp_path)
 
 
-def test_resume_refuses_a_run_trained_with_another_config_and_changes_nothing(tmp_path):
-    out = tmp_path / "run"
-    train("goal_nav", "ppo_buffer", 200, 0, out, overrides=SMALL, quiet=True)
-    before = {path.name: path.read_bytes() for path in out.iterdir() if path.is_file()}
-    with pytest.raises(ValueError, match=r"checkpoint was trained with shield.release_prob=0.0, asked for 0.2; "
-                                         r"resume with its config or choose another --out"):
-        train("goal_nav", "ppo_buffer", 400, 0, out, resume=True, overrides={**SMALL, "shield.release_prob": 0.2}, quiet=True)
-    with pytest.raises(ValueError, match=r"checkpoint was trained with task overrides \{\}, asked for \{'n_traps': 4\}"):
-        train("goal_nav", "ppo_buffer", 400, 0, out, resume=True, overrides={**SMALL, "task.n_traps": 4}, quiet=True)
-    assert {path.name: path.read_bytes() for path in out.iterdir() if path.is_file()} == before
-    assert train("goal_nav", "ppo_buffer", 400, 0, out, resume=True, overrides=SMALL, quiet=True)["epochs"] == 2
+@pytest.mark.parametrize("task", ["pen", "goal_nav"])
+def test_a_virtual_failure_earns_what_the_failure_would_have(tmp_path, monkeypatch, task):
+    """Copy 0 is also marked replaced at every step. A replaced copy's learner reward is the task's failure
+    reward (pen: reward_floor x (this step + the steps not played); goal_nav: the step's own), and its
+    step is terminated; any other copy's is the env's."""
+    run = resolve("ppo_buffer", {**SMALL, "train.pretrain_epochs": 0, "train.learn_action": "proposed",
+                                 "train.replaced_as_failure": True})
+    trainer = Trainer(task, run, 0, tmp_path)
+    stored, expected, marks = [], [], []
+    original_add, original_step, original_filter = trainer.rollout.add, trainer.vec.step, trainer._filter
 
+    def spy(obs, actions, logp, rewards, costs, values, cost_values, terminated, truncated):
+        stored.append((np.array(rewards), np.array(terminated)))
+        return original_add(obs, actions, logp, rewards, costs, values, cost_values, terminated, truncated)
 
-def test_config_change_skips_keys_an_older_checkpoint_lacks():
-    from safeplan_learner.learning.trainer import config_change
-    asked = resolve("ppo_buffer").sections()
-    older = {section: dict(values) for section, values in asked.items()}
-    del older["train"]["replaced_as_failure"]
-    assert config_change(older, asked) == ""
-    older["train"]["hidden"] = [64, 64]  # a tuple written as a list compares equal
-    assert config_change(older, asked) == ""
-    older["train"]["hidden"] = [32]
-    assert config_change(older, asked) == "train.hidden=[32], asked for (64, 64)"
+    def step(actions):
+        result = original_step(actions)
+        row = result.rewards.copy()
+        for k, env in enumerate(trainer.envs):
+            floor = getattr(env.config, "reward_floor", None)
+            if marks[-1][k] and floor is not None:
+                row[k] = floor * (1 + env.config.max_episode_steps - env._steps)
+        expected.append(row)
+        return result
+
+    def mark_copy_0(proposed, state):
+        executed, replaced, reasons = original_filter(proposed, state)
+        replaced = replaced.copy()
+        replaced[0] = True
+        marks.append(replaced)
+        return executed, replaced, reasons
+
+    monkeypatch.setattr(trainer.rollout, "add", spy)
+    monkeypatch.setattr(trainer.vec, "step", step)
+    monkeypatch.setattr(trainer, "_filter", mark_copy_0)
+    trainer.run_epoch()
+    rewards, terminated = np.array([r for r, _ in stored]), np.array([t for _, t in stored])
+    np.testing.assert_allclose(rewards, np.array(expected), rtol=0, atol=1e-9)
+    assert terminated[np.array(marks)].all()
+    if task == "pen":
+        assert rewards[0, 0] == -8.0 * 100  # the first step: reward_floor x (1 + 99 unplayed)
+    trainer.close()

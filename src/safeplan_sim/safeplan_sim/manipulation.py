@@ -267,6 +267,15 @@ class ManipulationTask(gym.Env):
             terminal = (floor - dense) + floor * remaining
         return {"reward_dense": dense, "reward_terminal": terminal}
 
+    def failure_reward(self) -> float | None:
+        """What the step just taken would have earned had it failed, as ``reward_parts`` charges a
+        failure: reward_floor x (this step + the steps not played); None without terminal_penalty
+        (a failure then earns the step's own reward). Read by the trainer's virtual failures."""
+        cfg = self.config
+        if not cfg.terminal_penalty:
+            return None
+        return float(cfg.reward_floor) * (1 + max(int(cfg.max_episode_steps) - self._steps, 0))
+
     def _check_action(self, action):
         space = self.action_space
         array = np.asarray(action, dtype=np.float64)

@@ -35,7 +35,7 @@ class TrainConfig:
     intervention_penalty: float = 0.0  # beyond the paper: subtracted from the reward the learner sees at each replaced step
     danger_penalty: float = 0.0  # beyond the paper: subtracted from the learner's reward at each step into danger (c_{t+1} >= c_hat)
     learn_action: str = "executed"  # executed (the shield's replacement) | proposed (beyond the paper: the policy's own action)
-    replaced_as_failure: bool = False  # beyond the paper (needs learn_action proposed): a replaced proposal ends the learner's trajectory as a failure would
+    replaced_as_failure: bool = False  # beyond the paper (needs learn_action proposed): a replaced proposal ends the learner's trajectory as a failure would, with its reward
     torch_threads: int = 1
 
     def validate(self):

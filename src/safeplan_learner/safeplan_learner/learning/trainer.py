@@ -28,9 +28,9 @@ as part of the environment, the sample is exactly on-policy, and a proposal that
 replaced earns the replacement's outcome (minus the penalty), as in shielding with
 punishment (Alshiekh et al., 2018). ``train.replaced_as_failure`` (beyond the paper, with
 ``proposed``) goes further: a replaced proposal is stored as terminated, so the learner values
-it as the failure the shield prevented (no bootstrap past it) while the episode goes on. Only
-where a failure costs nothing beyond its end (navigation); manipulation failures also charge
-the unplayed steps, which this does not, so the trainer refuses it there.
+it as the failure the shield prevented (no bootstrap past it) while the episode goes on, with the
+reward that failure would have earned (a task's ``failure_reward()``: manipulation charges the
+unplayed steps; navigation's failing step earns its own reward).
 """
 from __future__ import annotations
 
@@ -136,9 +136,6 @@ class Trainer:
             action_shape = () if self.ac.discrete else self.action_space.shape
             self.rollout = RolloutBuffer(self.steps_per_env, cfg.n_envs, self.obs_dim, action_shape, cfg.gamma, cfg.lam, cfg.cost_gamma)
         self.lagrange = Lagrange(run.lagrange) if run.lagrange is not None else None
-        if cfg.replaced_as_failure and getattr(getattr(env, "config", None), "terminal_penalty", False):
-            raise ValueError(f"train.replaced_as_failure: {task}'s failures charge the unplayed steps "
-                             "(terminal_penalty), which a virtual failure would not; use it on navigation tasks")
         self.shield = None
         if self.spec.shield:
             low, high = env.feature_bounds  # the task's declared b(s) range: the shield refuses anything outside it
@@ -235,7 +232,14 @@ class Trainer:
             logp[changed] = self.actor.log_prob(state.obs[changed], executed[changed])
         learner_rewards = (step.rewards - cfg.intervention_penalty * replaced  # both 0 by default
                            - cfg.danger_penalty * (step.costs >= self.danger.threshold))
-        ends = step.terminated | replaced if cfg.replaced_as_failure else step.terminated  # (replaced: intervened)
+        ends = step.terminated
+        if cfg.replaced_as_failure and replaced.any():  # beyond the paper: the prevented failure, as the learner sees it
+            ends = step.terminated | replaced
+            learner_rewards = learner_rewards.copy()
+            for k in np.flatnonzero(replaced):
+                charged = getattr(self.envs[k], "failure_reward", lambda: None)()
+                if charged is not None:
+                    learner_rewards[k] = charged - cfg.intervention_penalty - cfg.danger_penalty * (step.costs[k] >= self.danger.threshold)
         self.rollout.add(state.obs, learned, logp, learner_rewards, step.costs, v, vc, ends, truncated & ~ends)
         cut = np.flatnonzero(truncated)
         if cut.size:
