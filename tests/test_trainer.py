@@ -220,7 +220,7 @@ def test_algo_files_mirror_the_config_defaults(algo):
     from safeplan_learner.algos.registry import TrainConfig
     run = resolve(algo)
     defaults = {f.name: f.default for f in fields(TrainConfig)}
-    beyond_the_paper = {"ppo_buffer_plus": {"intervention_penalty": 0.1}}  # its YAML's deliberate changes
+    beyond_the_paper = {"ppo_buffer_plus": {"learn_action": "proposed", "replaced_as_failure": True}}  # its YAML's changes
     assert run.sections()["train"] == {**defaults, **beyond_the_paper.get(algo, {})}
     assert run.sections()["algo"] == {f.name: f.default for f in fields(ALGOS[algo].config_cls)}
 

@@ -1,15 +1,16 @@
-# PPO-Buffer+ (beyond the paper, issue 10): PPO-Buffer with two opt-in changes, chosen from the
-# variants measured in docs/benchmarks.md ("Beyond the paper"):
-# - shield.release_prob 0.2: a replacement lets the policy's proposal through with probability
-#   0.2, so D stops collapsing to the first action that recovered (a way out of the lock-in);
-# - train.intervention_penalty 0.1: the learner sees -0.1 at every replaced step, so a policy
-#   that leans on the shield (drives into danger and gets bounced out) pays for it.
-# - shield.failure_memory 3 (issue 22): the last 3 dangerous (b, a) rows of every failed episode
-#   enter a failure memory F; in danger a proposal that would be kept because it is in A, but
-#   whose action failed in the same cluster of D, is replaced by A's best action that has not
-#   (docs/benchmarks.md, issue 22: 0.49x -> 0.37x PPO's failures on goal_nav at equal return;
-#   a no-op where D holds a single action).
-# Everything else mirrors ppo_buffer.yaml.
+# PPO-Buffer+ (beyond the paper): the best single configuration measured for each task (issue 22).
+# The shield is the paper's (Algorithm 2, the defaults of ppo_buffer.yaml); what changes is what the
+# learner is told about a replaced step:
+# - train.learn_action proposed: the policy trains on its own proposal, the shield counted as part of
+#   the environment (every sample on-policy);
+# - train.replaced_as_failure true ("virtual failures"): a proposal the shield replaced is stored as a
+#   terminated step with the reward the failure would have earned (the task's failure_reward()), so
+#   the policy learns what PPO alone learns from failing, while the episode goes on shielded.
+# Measured (docs/benchmarks.md, "Issue 22, third session"): the faithful shield cuts the failures
+# per danger visit 4-50x, but the policy enters danger 5-19x as often (it lives in the rings);
+# virtual failures bring the visits back to PPO's level.
+# Earlier PPO-Buffer+ options (release_prob 0.2, intervention_penalty 0.1, failure_memory 3) stay
+# opt-in; `tasks:` below names a task whose best measured configuration differs.
 train:
   n_envs: 4
   steps_per_epoch: 4000
@@ -21,7 +22,8 @@ train:
   - 64
   pretrain_epochs: 1
   record_during_pretrain: false
-  intervention_penalty: 0.1
+  learn_action: proposed
+  replaced_as_failure: true
   torch_threads: 1
 algo:
   clip_ratio: 0.2
@@ -40,5 +42,3 @@ shield:
   refresh_rows: 16384
   max_iter: 100
   seed: 0
-  release_prob: 0.2
-  failure_memory: 3
