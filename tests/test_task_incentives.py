@@ -80,6 +80,19 @@ def test_failing_at_once_scores_below_holding_still(envs, name, seed):
 
 
 @pytest.mark.parametrize("name", MANIPULATION)
+def test_failure_reward_is_what_the_failing_step_earns(envs, name):
+    """failure_reward() after a step is exactly the reward that step earns when it fails (virtual failures)."""
+    env = envs[name]
+    env.reset(seed=3)
+    for step in range(env.config.max_episode_steps):
+        _, reward, terminated, _, info = env.step(fail_action(name, env, step).astype(np.float32))
+        if terminated:
+            break
+        assert env.failure_reward() == env.config.reward_floor * (env.config.max_episode_steps - step)
+    assert info["failure"] and reward == pytest.approx(env.failure_reward(), abs=1e-9)
+
+
+@pytest.mark.parametrize("name", MANIPULATION)
 def test_reward_is_the_sum_of_its_parts_and_never_below_the_floor(envs, name):
     env = envs[name]
     env.reset(seed=3)
