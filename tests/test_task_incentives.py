@@ -117,6 +117,7 @@ def test_without_the_terminal_penalty_the_reward_is_the_dense_reward_alone():
         if terminated:
             break
     assert terminated and info["failure"]
+    assert env.failure_reward() is None  # a virtual failure then earns the step's own reward
     env.close()
 
 
