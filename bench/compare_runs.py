@@ -91,12 +91,18 @@ def plot(results: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     tasks = [task for task, rows in results.items() if rows]
-    figure, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 4), squeeze=False)
-    for axis, task in zip(axes[0], tasks):
+    columns = min(3, len(tasks))
+    rows = -(-len(tasks) // columns)
+    figure, axes = plt.subplots(rows, columns, figsize=(4.6 * columns, 4 * rows), squeeze=False)
+    for axis in axes.flat[len(tasks):]:
+        axis.set_visible(False)
+    labels = list(dict.fromkeys(label for rows in results.values() for label in rows))
+    colours = {label: f"C{i % 10}" for i, label in enumerate(labels)}  # one colour per variant in every panel
+    for axis, task in zip(axes.flat, tasks):
         axis.add_patch(plt.Rectangle((0, 0.9), 0.5, 10, color="tab:green", alpha=0.12, label="target"))
         for label, r in results[task].items():
             if r["relative_return"] is not None:
-                axis.scatter(r["relative_failures"], r["relative_return"], s=40)
+                axis.scatter(r["relative_failures"], r["relative_return"], s=40, color=colours[label])
                 axis.annotate(label, (r["relative_failures"], r["relative_return"]), fontsize=7,
                               xytext=(3, 3), textcoords="offset points")
         values = [r["relative_return"] for r in results[task].values() if r["relative_return"] is not None]
