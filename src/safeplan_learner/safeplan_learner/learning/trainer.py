@@ -230,16 +230,15 @@ class Trainer:
         if changed.size and cfg.learn_action == "executed":  # behaviour log-prob of the executed action, under the current policy
             logp = logp.copy()
             logp[changed] = self.actor.log_prob(state.obs[changed], executed[changed])
-        learner_rewards = (step.rewards - cfg.intervention_penalty * replaced  # both 0 by default
-                           - cfg.danger_penalty * (step.costs >= self.danger.threshold))
-        ends = step.terminated
+        rewards, ends = step.rewards, step.terminated
         if cfg.replaced_as_failure and replaced.any():  # beyond the paper: the prevented failure, as the learner sees it
-            ends = step.terminated | replaced
-            learner_rewards = learner_rewards.copy()
+            rewards, ends = rewards.copy(), step.terminated | replaced
             for k in np.flatnonzero(replaced):
-                charged = getattr(self.envs[k], "failure_reward", lambda: None)()
+                charged = getattr(self.envs[k], "failure_reward", lambda: None)()  # navigation: the step's own reward
                 if charged is not None:
-                    learner_rewards[k] = charged - cfg.intervention_penalty - cfg.danger_penalty * (step.costs[k] >= self.danger.threshold)
+                    rewards[k] = charged
+        learner_rewards = (rewards - cfg.intervention_penalty * replaced  # both 0 by default
+                           - cfg.danger_penalty * (step.costs >= self.danger.threshold))
         self.rollout.add(state.obs, learned, logp, learner_rewards, step.costs, v, vc, ends, truncated & ~ends)
         cut = np.flatnonzero(truncated)
         if cut.size:
