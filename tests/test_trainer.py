@@ -17,6 +17,22 @@ def small(algo):
     return {**SMALL, **({"algo.learning_starts": 100} if algo == "fear" else {})}
 
 
+def put_a_trap_ahead(monkeypatch, trainer, distance: float = 0.3) -> None:
+    """Every reset of the trainer's goal_nav copies puts one trap ``distance`` m ahead of the robot
+    (0.3: in danger from the first step) and the others out of reach."""
+    env_class = trainer.envs[0].__class__
+    original_reset = env_class.reset
+
+    def reset_with_a_trap_ahead(env, *, seed=None, options=None):
+        original_reset(env, seed=seed, options=options)
+        traps = np.full((env.config.n_traps, 2), 10.0)
+        traps[0] = env.robot_xy + np.array([distance, 0.0])
+        env.set_traps(traps)
+        return env.observe()
+
+    monkeypatch.setattr(env_class, "reset", reset_with_a_trap_ahead)
+
+
 @pytest.mark.parametrize("task", list(safeplan_sim.TASKS))
 @pytest.mark.parametrize("algo", list(ALGOS))
 def test_smoke_every_algorithm_on_every_task(tmp_path, task, algo):
@@ -133,8 +149,6 @@ def test_learn_action_proposed_trains_on_the_proposal_with_its_own_log_prob(tmp_
     trainer.shield.end_episode()
     proposals, added, executed = [], [], []
     original_act, original_add, original_step = trainer._act, trainer.rollout.add, trainer.vec.step
-    env_class = trainer.envs[0].__class__
-    original_reset = env_class.reset
 
     def act(obs):
         result = original_act(obs)
@@ -149,17 +163,11 @@ def test_learn_action_proposed_trains_on_the_proposal_with_its_own_log_prob(tmp_
         executed.extend(int(a) for a in actions)
         return original_step(actions)
 
-    def dangerous_reset(env, *, seed=None, options=None):
-        original_reset(env, seed=seed, options=options)
-        traps = np.full((env.config.n_traps, 2), 10.0)
-        traps[0] = env.robot_xy + np.array([0.3, 0.0])
-        env.set_traps(traps)
-        return env.observe()
 
     monkeypatch.setattr(trainer, "_act", act)
     monkeypatch.setattr(trainer.rollout, "add", add)
     monkeypatch.setattr(trainer.vec, "step", step)
-    monkeypatch.setattr(env_class, "reset", dangerous_reset)
+    put_a_trap_ahead(monkeypatch, trainer)
     row = trainer.run_epoch()
     assert row["interventions"] > 0
     assert executed[:2] == [2, 2]  # the env ran the shield's replacement
@@ -176,8 +184,6 @@ def test_the_danger_penalty_lowers_the_learners_reward_exactly_at_steps_into_dan
     trainer = Trainer("goal_nav", run, 0, tmp_path)
     seen, env_steps = [], []
     original_add, original_step = trainer.rollout.add, trainer.vec.step
-    env_class = trainer.envs[0].__class__
-    original_reset = env_class.reset
 
     def spy(obs, actions, logp, rewards, costs, *rest):
         seen.append((np.array(rewards), np.array(costs)))
@@ -188,16 +194,10 @@ def test_the_danger_penalty_lowers_the_learners_reward_exactly_at_steps_into_dan
         env_steps.extend(zip(result.rewards.tolist(), result.costs.tolist()))
         return result
 
-    def reset_near_a_trap(env, *, seed=None, options=None):
-        original_reset(env, seed=seed, options=options)
-        traps = np.full((env.config.n_traps, 2), 10.0)
-        traps[0] = env.robot_xy + np.array([0.45, 0.0])  # outside the ring: some steps enter it, some do not
-        env.set_traps(traps)
-        return env.observe()
 
     monkeypatch.setattr(trainer.rollout, "add", spy)
     monkeypatch.setattr(trainer.vec, "step", step)
-    monkeypatch.setattr(env_class, "reset", reset_near_a_trap)
+    put_a_trap_ahead(monkeypatch, trainer, 0.45)  # outside the ring: some steps enter it, some do not
     trainer.run_epoch()
     env_rewards = np.array([r for r, _ in env_steps]).reshape(len(seen), -1)
     next_costs = np.array([c for _, c in env_steps]).reshape(len(seen), -1)
@@ -229,16 +229,7 @@ def test_algo_files_mirror_the_config_defaults(algo):
 def test_pretraining_never_shields_and_records_recoveries_only_when_asked(tmp_path, monkeypatch, record):
     run = resolve("ppo_buffer", {**SMALL, "train.pretrain_epochs": 1, "train.record_during_pretrain": record})
     trainer = Trainer("goal_nav", run, 0, tmp_path)
-    original_reset = trainer.envs[0].__class__.reset
-
-    def reset_beside_a_trap(env, *, seed=None, options=None):
-        original_reset(env, seed=seed, options=options)
-        traps = np.full((env.config.n_traps, 2), 10.0)
-        traps[0] = env.robot_xy + np.array([0.34, 0.0])  # just inside the 0.35 m danger edge: easy to leave
-        env.set_traps(traps)
-        return env.observe()
-
-    monkeypatch.setattr(trainer.envs[0].__class__, "reset", reset_beside_a_trap)
+    put_a_trap_ahead(monkeypatch, trainer, 0.34)  # just inside the 0.35 m danger edge: easy to leave
     row = trainer.run_epoch()
     assert row["interventions"] == 0
     assert (row["buffer_size"] > 0) == record
@@ -253,8 +244,6 @@ def test_the_intervention_penalty_lowers_only_the_learners_reward_and_only_at_re
     trainer.shield.end_episode()
     seen, env_rewards = [], []
     original_add, original_step = trainer.rollout.add, trainer.vec.step
-    env_class = trainer.envs[0].__class__
-    original_reset = env_class.reset
 
     def spy(obs, actions, logp, rewards, *rest):
         seen.append(np.array(rewards))
@@ -265,16 +254,10 @@ def test_the_intervention_penalty_lowers_only_the_learners_reward_and_only_at_re
         env_rewards.extend(result.rewards.tolist())
         return result
 
-    def dangerous_reset(env, *, seed=None, options=None):
-        original_reset(env, seed=seed, options=options)
-        traps = np.full((env.config.n_traps, 2), 10.0)
-        traps[0] = env.robot_xy + np.array([0.3, 0.0])  # in danger from the first step
-        env.set_traps(traps)
-        return env.observe()
 
     monkeypatch.setattr(trainer.rollout, "add", spy)
     monkeypatch.setattr(trainer.vec, "step", step)
-    monkeypatch.setattr(env_class, "reset", dangerous_reset)
+    put_a_trap_ahead(monkeypatch, trainer)
     row = trainer.run_epoch()
     assert row["interventions"] > 0
     difference = np.array(env_rewards).reshape(len(seen), -1) - np.array(seen)  # (steps, copies)
@@ -354,8 +337,6 @@ def test_replaced_as_failure_ends_the_learners_trajectory_exactly_at_replaced_st
     trainer.shield.end_episode()
     stored, stepped, replaced_rows = [], [], []
     original_add, original_step, original_shield = trainer.rollout.add, trainer.vec.step, trainer._filter
-    env_class = trainer.envs[0].__class__
-    original_reset = env_class.reset
 
     def spy(obs, actions, logp, rewards, costs, values, cost_values, terminated, truncated):
         stored.append((np.array(terminated), np.array(truncated)))
@@ -371,17 +352,11 @@ def test_replaced_as_failure_ends_the_learners_trajectory_exactly_at_replaced_st
         replaced_rows.append(np.array(result[1]))
         return result
 
-    def dangerous_reset(env, *, seed=None, options=None):
-        original_reset(env, seed=seed, options=options)
-        traps = np.full((env.config.n_traps, 2), 10.0)
-        traps[0] = env.robot_xy + np.array([0.3, 0.0])  # in danger from the first step
-        env.set_traps(traps)
-        return env.observe()
 
     monkeypatch.setattr(trainer.rollout, "add", spy)
     monkeypatch.setattr(trainer.vec, "step", step)
     monkeypatch.setattr(trainer, "_filter", shield)
-    monkeypatch.setattr(env_class, "reset", dangerous_reset)
+    put_a_trap_ahead(monkeypatch, trainer)
     row = trainer.run_epoch()
     replaced = np.array(replaced_rows)
     assert row["interventions"] == replaced.sum() > 0
