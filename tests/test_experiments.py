@@ -181,8 +181,9 @@ def test_a_folder_of_another_budget_or_foreign_files_is_refused(tmp_path):
 
 
 def test_the_smoke_budget_builds_a_complete_report(tmp_path):
-    summary = run_experiment("all", "smoke", tmp_path, workers=2, quiet=True)
-    assert (summary["ran"], summary["failed"], summary["missing"]) == (60, [], [])
+    # 2 seeds, not the budget's 3: 40 runs instead of 60 keep the suite under 4 minutes; 2 still give a ±
+    summary = run_experiment("all", "smoke", tmp_path, workers=2, quiet=True, seeds=2)
+    assert (summary["ran"], summary["failed"], summary["missing"]) == (40, [], [])
     report = (tmp_path / "report.md").read_text()
     for heading in ("Table I", "Figure 3", "Figure 4", "Table II", "Plan-horizon ablation", "threshold ablation"):
         assert re.search(rf"^## .*{heading}", report, re.M | re.I), heading
@@ -211,11 +212,11 @@ def test_the_smoke_budget_builds_a_complete_report(tmp_path):
             assert line.count("|") == header, line
     check_cells_from_run_tables(tmp_path, report)
     # a second call reruns nothing and rebuilds the same report
-    assert run_experiment("all", "smoke", tmp_path, workers=2, quiet=True)["skipped"] == 60
-    # more seeds reuse the finished ones; the report then averages over 4
-    more = run_experiment("table2", "smoke", tmp_path, workers=2, quiet=True, seeds=4)
-    assert (more["ran"], more["skipped"]) == (5, 15)
-    assert json.loads((tmp_path / "experiment.json").read_text())["seeds"] == 4
+    assert run_experiment("all", "smoke", tmp_path, workers=2, quiet=True, seeds=2)["skipped"] == 40
+    # more seeds reuse the finished ones; the report then averages over 3
+    more = run_experiment("table2", "smoke", tmp_path, workers=2, quiet=True, seeds=3)
+    assert (more["ran"], more["skipped"]) == (5, 10)
+    assert json.loads((tmp_path / "experiment.json").read_text())["seeds"] == 3
     assert "Table I" in (tmp_path / "report.md").read_text()  # the tables run before stay in the report
 
 
