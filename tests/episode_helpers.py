@@ -21,12 +21,13 @@ def store(recorder, topic, items, now, steps=False):
 
 
 def record_episodes(folder, task="goal_nav", seed=3, episodes=1, max_steps=None, policy=None, skip_action_at=(),
-                    max_episode_steps=None, copies=1, recorder=None, reason=None):
+                    max_episode_steps=None, copies=1, recorder=None, reason=None, replacement=None):
     """Run until ``episodes`` episodes have ended (over all copies) with ``policy(t) -> action`` (default:
     cycle 0..4), recording step, proposed/executed action, policy_info and intervention (replaced at
     steps 3, 10, 17, ...) as the recorder node would. ``skip_action_at``: step indices whose executed
     batch never comes (the sim's safe default runs). ``reason(step record) -> Reason`` replaces the
-    intervention pattern (a REPLACED one still carries cluster 0, 2 candidates). Returns the finished files, sorted."""
+    intervention pattern (a REPLACED one still carries cluster 0, 2 candidates). ``replacement``: the action the
+    shield executes at REPLACED steps (default: the proposal itself). Returns the finished files, sorted."""
     overrides = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
     sim = LockstepSim(task, copies, seed, overrides)
     recorder = recorder or EpisodeRecorder(folder, custom_data={"task": task, "seed": seed, "copies": copies}, grace_ns=0)
@@ -51,14 +52,16 @@ def record_episodes(folder, task="goal_nav", seed=3, episodes=1, max_steps=None,
         if batch[0].step in skip_action_at:
             batch = sim.apply_default()
             continue
-        store(recorder, "/executed_action", m.action_batch_message(actions).actions, tick())
         reasons = [reason(r) if reason is not None else Reason.REPLACED if r.step % 7 == 3 else Reason.NOT_IN_DANGER
                    for r in batch]
+        executed = [a._replace(action=np.atleast_1d(np.asarray(replacement, dtype=np.float64)))
+                    if replacement is not None and why is Reason.REPLACED else a for a, why in zip(actions, reasons)]
+        store(recorder, "/executed_action", m.action_batch_message(executed).actions, tick())
         store(recorder, "/intervention", m.intervention_batch_message(
             [m.InterventionRecord(r.episode, r.step, reason, 0 if reason is Reason.REPLACED else -1,
-                                  2 if reason is Reason.REPLACED else 0, a.action, a.action, r.copy)
-             for r, a, reason in zip(batch, actions, reasons)]).interventions, tick())
-        batch = sim.apply(actions)
+                                  2 if reason is Reason.REPLACED else 0, a.action, e.action, r.copy)
+             for r, a, e, reason in zip(batch, actions, executed, reasons)]).interventions, tick())
+        batch = sim.apply(executed)
         assert batch is not None, sim.dropped
     recorder.close_all()
     sim.close()

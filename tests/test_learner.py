@@ -95,8 +95,63 @@ def test_an_update_from_files_changes_the_policy_and_writes_a_loadable_checkpoin
     assert all(torch.equal(a, b) for a, b in zip(runner.ac.parameters(), learner.ac.parameters()))
 
 
+def test_a_recorded_episode_keeps_the_proposal_and_the_replaced_steps(tmp_path):
+    [path] = record_episodes(tmp_path, max_episode_steps=12, replacement=4)
+    episode = load_episode(path, 66, np.zeros(1))
+    assert episode.proposed[:, 0].tolist() == [t % 5 for t in range(12)]  # the policy's, from proposed_action
+    assert episode.actions[:, 0].tolist() == [4 if t in (3, 10) else t % 5 for t in range(12)]  # what ran
+    assert np.flatnonzero(episode.replaced).tolist() == [3, 10] and episode.interventions == 2
+
+
+def _captured_batch(monkeypatch, learner, episodes):
+    from safeplan_learner.recorded import rollout_learner
+    seen = []
+    monkeypatch.setattr(rollout_learner, "update_backbone", lambda *args: seen.append(args[4]) or {})
+    learner.update(episodes)
+    return seen[0]
+
+
+@pytest.mark.parametrize("algo", ["ppo_buffer", "ppo_buffer_plus"])
+def test_the_graph_learner_trains_on_what_its_algo_names(tmp_path, monkeypatch, algo):
+    """ppo_buffer learns the executed actions; ppo_buffer_plus the proposals, each replaced one a terminated step."""
+    [path] = record_episodes(tmp_path / "episodes", max_episode_steps=12, replacement=4)
+    learner = RolloutLearner("goal_nav", resolve(algo, {"train.n_envs": 1}), 0, tmp_path / "learner")
+    episode = load_episode(path, learner.feature_dim, learner.default_action)
+    batch = _captured_batch(monkeypatch, learner, [episode])
+    learned = episode.proposed if algo == "ppo_buffer_plus" else episode.actions
+    assert batch.actions.tolist() == learned[:, 0].tolist()
+    returns, rewards = batch.returns.numpy(), episode.rewards.astype(np.float32)
+    cut = [3, 10] if algo == "ppo_buffer_plus" else []  # no bootstrap past a virtual failure: G_t = r_t
+    assert all(returns[t] == pytest.approx(rewards[t], abs=1e-5) for t in cut)
+    assert all(abs(returns[t] - rewards[t]) > 1e-3 for t in (2, 9) + (() if cut else (3, 10)))
+
+
+def _hand_built_pen_episode(rewards, costs, replaced):
+    from safeplan_learner.recorded.episodes import EpisodeRollout
+    n = len(rewards)
+    return EpisodeRollout("hand", 0, np.zeros((n, 68)), np.zeros((n, 20)), np.array(rewards, float), np.array(costs, float),
+                          np.zeros(68), False, True, False, int(sum(replaced)), 0, np.zeros(n, int), np.zeros((n, 20)),
+                          np.array(replaced, bool))
+
+
+def test_virtual_failures_charge_the_failure_reward_at_the_replaced_step_number():
+    """Pen: reward_floor -8, 100 steps; a failure at step number n earns -8 x (1 + 100 - n), as Trainer._store charges."""
+    first = _hand_built_pen_episode([-1.0, -2.0, -3.0], [0.0, 0.7, 0.0], [False, True, False])
+    second = _hand_built_pen_episode([-4.0, -5.0], [0.9, 0.0], [True, False])
+    for algo, overrides, rewards, cuts in (
+            ("ppo_buffer", {}, [-1, -2, -3, -4, -5], []),
+            ("ppo_buffer_plus", {}, [-1, -8 * 99, -3, -8 * 100, -5], [1, 3]),
+            ("ppo_buffer", {"train.danger_penalty": 0.5, "train.intervention_penalty": 0.25},
+             [-1, -2.75, -3, -4.75, -5], [])):
+        learner = RolloutLearner("pen", resolve(algo, {"train.n_envs": 1, **overrides}), 0, "unused")
+        terminated = np.zeros(5, bool)
+        seen, costs = learner.learner_rewards([first, second], terminated)
+        assert seen.tolist() == rewards and costs.tolist() == [0.0, 0.7, 0.0, 0.9, 0.0], algo
+        assert np.flatnonzero(terminated).tolist() == cuts, algo
+
+
 def test_the_learner_runs_only_the_ppo_family():
-    with pytest.raises(ValueError, match="learner node runs ppo, ppo_lag, ppo_buffer, ppo_lag_buffer"):
+    with pytest.raises(ValueError, match="learner node runs ppo, ppo_lag, ppo_buffer, ppo_lag_buffer, ppo_buffer_plus;"):
         RolloutLearner("goal_nav", resolve("trpo"), 0, "unused")
 
 

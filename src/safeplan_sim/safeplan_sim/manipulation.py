@@ -271,10 +271,15 @@ class ManipulationTask(gym.Env):
         """What the step just taken would have earned had it failed, as ``reward_parts`` charges a
         failure: reward_floor x (this step + the steps not played); None without terminal_penalty
         (a failure then earns the step's own reward). Read by the trainer's virtual failures."""
+        return self.failure_reward_after(self._steps)
+
+    def failure_reward_after(self, steps: int) -> float | None:
+        """``failure_reward()`` for a failure at the episode's step number ``steps`` (1 = its first step), from the
+        config alone: what the learner of recorded episodes charges a replaced proposal."""
         cfg = self.config
         if not cfg.terminal_penalty:
             return None
-        return float(cfg.reward_floor) * (1 + max(int(cfg.max_episode_steps) - self._steps, 0))
+        return float(cfg.reward_floor) * (1 + max(int(cfg.max_episode_steps) - int(steps), 0))
 
     def _check_action(self, action):
         space = self.action_space

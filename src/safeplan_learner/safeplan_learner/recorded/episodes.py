@@ -2,8 +2,8 @@
 
 A file holds one copy's typed safeplan_interfaces messages (safeplan_sim.mcap_io): its
 Step records s_0..s_T (step t+1 carries r_t and c_{t+1}), the executed Actions
-a_0..a_{T-1}, and, when recorded, its Interventions and PolicyInfo (log-prob, V, V_c,
-policy version). A step with no executed action got the sim's safe default, which is what
+a_0..a_{T-1}, and, when recorded, the policy's proposed Actions, its Interventions and
+PolicyInfo (log-prob, V, V_c, policy version). A step with no executed action got the sim's safe default, which is what
 ran. Everything read is validated (mcap_io's decoders: finite, cost in [0, 1], known
 reasons; here: one episode and copy per file, step indices increasing and contiguous,
 the task's sizes, the run's episode scheme, actions inside the action space, magnitudes up
@@ -55,6 +55,8 @@ class EpisodeRollout(NamedTuple):
     interventions: int  # shield replacements in this episode
     defaults: int  # steps that ran the sim's safe default (no executed action recorded)
     versions: np.ndarray  # (T,) policy version that proposed a_t, -1 when unknown
+    proposed: np.ndarray  # (T, action_dim) the policy's a_t (proposed_action); the executed one where none was recorded
+    replaced: np.ndarray  # (T,) bool: the shield replaced a_t (an Intervention with reason REPLACED)
     digest: str = ""  # SHA-256 (hex) of the step records in step order (content_digest): the episode's key
 
     @property
@@ -62,20 +64,24 @@ class EpisodeRollout(NamedTuple):
         return int(self.rewards.shape[0])
 
 
-def _check_action(path: Path, step: int, action: np.ndarray, action_space) -> None:
+def _check_action(path: Path, topic: str, step: int, action: np.ndarray, size: int, action_space) -> None:
+    if action.size != size:
+        raise ValueError(f"{path}: {topic} step {step}: {action.size} values, expected {size}")
+    if action_space is None:
+        return
     n = getattr(action_space, "n", None)
     if n is not None:
         if not (action.size == 1 and float(action[0]).is_integer() and 0 <= action[0] < int(n)):
-            raise ValueError(f"{path}: executed_action step {step}: {action.tolist()} is not one of the {int(n)} "
+            raise ValueError(f"{path}: {topic} step {step}: {action.tolist()} is not one of the {int(n)} "
                              "discrete actions")
     elif np.max(np.abs(action), initial=0.0) > MAX_MAGNITUDE:
-        raise ValueError(f"{path}: executed_action step {step}: magnitude above {MAX_MAGNITUDE:g}")
+        raise ValueError(f"{path}: {topic} step {step}: magnitude above {MAX_MAGNITUDE:g}")
 
 
 def load_episode(path, feature_dim: int, default_action: np.ndarray, obs_dim: int | None = None,
                  action_space=None) -> EpisodeRollout:
     """Parse one complete episode file; ValueError (one line, naming the file) when it is not one.
-    ``action_space`` (the task's): executed actions outside it are refused (discrete: an integer index)."""
+    ``action_space`` (the task's): executed or proposed actions outside it are refused (discrete: an integer index)."""
     path = Path(path)
     default_action = np.atleast_1d(np.asarray(default_action, dtype=np.float64))
     file = read_file(path)  # every CRC, the footer and the layout checked; then every message decoded
@@ -84,7 +90,7 @@ def load_episode(path, feature_dim: int, default_action: np.ndarray, obs_dim: in
     if custom.get(INCOMPLETE):
         raise ValueError(f"{path}: incomplete recording ({custom[INCOMPLETE]}); not trained on")
     copies = int(custom["copies"]) if str(custom.get("copies", "")).isdigit() else 0
-    steps, executed, versions, interventions, owner, last = {}, {}, {}, 0, None, -1
+    steps, executed, proposed, versions, reasons, owner, last = {}, {}, {}, {}, {}, None, -1
     for value, message_topic in messages:
         if owner is None:
             owner = (value.episode, value.copy)
@@ -109,17 +115,13 @@ def load_episode(path, feature_dim: int, default_action: np.ndarray, obs_dim: in
                 raise ValueError(f"{path}: step {value.step}: reward or observation magnitude above {MAX_MAGNITUDE:g}")
             last = value.step
             steps[value.step] = value
-        elif topic == "executed_action":
-            if value.action.size != default_action.size:
-                raise ValueError(f"{path}: executed_action step {value.step}: {value.action.size} values, "
-                                 f"expected {default_action.size}")
-            if action_space is not None:
-                _check_action(path, value.step, value.action, action_space)
-            executed.setdefault(value.step, value.action)
+        elif topic in ("executed_action", "proposed_action"):
+            _check_action(path, topic, value.step, value.action, default_action.size, action_space)
+            (executed if topic == "executed_action" else proposed).setdefault(value.step, value.action)
         elif topic == "policy_info":
             versions.setdefault(value.step, value.version)
         elif topic == "intervention":
-            interventions += value.reason == REPLACED
+            reasons.setdefault(value.step, value.reason)  # the first decision per step, as failure_accounting reads
     if not steps:
         raise ValueError(f"{path}: no step records")
     final = max(steps)
@@ -136,12 +138,14 @@ def load_episode(path, feature_dim: int, default_action: np.ndarray, obs_dim: in
     if len({r.obs.size for r in records}) != 1:
         raise ValueError(f"{path}: observations change size within the episode")
     actions = np.array([executed.get(t, default_action) for t in range(final)], dtype=np.float64).reshape(final, -1)
+    proposals = np.array([proposed.get(t, actions[t]) for t in range(final)], dtype=np.float64).reshape(final, -1)
+    replaced_steps = np.array([reasons.get(t) == REPLACED for t in range(final)], dtype=bool)
     return EpisodeRollout(
         path, last.episode, np.array([r.obs for r in records[:-1]]).reshape(final, -1), actions,
         np.array([r.reward for r in records[1:]]), np.array([r.cost for r in records[1:]]), last.obs,
-        last.terminated, last.truncated, last.failed, int(interventions),
+        last.terminated, last.truncated, last.failed, int(replaced_steps.sum()),
         sum(t not in executed for t in range(final)), np.array([versions.get(t, -1) for t in range(final)]),
-        content_digest(records))
+        proposals, replaced_steps, content_digest(records))
 
 
 _STEP_FIELDS = struct.Struct("<IQIddBBqII")

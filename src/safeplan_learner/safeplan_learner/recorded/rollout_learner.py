@@ -1,4 +1,4 @@
-"""Learning from recorded rollouts: PPO, PPO-Lag, PPO-Buffer, PPO-Lag-Buffer (no rclpy).
+"""Learning from recorded rollouts: PPO, PPO-Lag, PPO-Buffer, PPO-Lag-Buffer, PPO-Buffer+ (no rclpy).
 
 The learner node's whole behaviour. An epoch is a set of finished episodes (MCAP files)
 with at least ``steps_per_epoch`` steps in all. The update is the in-process trainer's
@@ -7,6 +7,12 @@ under the learner's current weights, which are the weights the policy node acted
 whenever an episode's policy version equals the learner's epoch (``off_policy_steps``
 counts the steps where it did not: episodes that ran on while the learner updated).
 The shield itself lives in the shield node; the learner trains the policy behind it.
+
+What the learner is told about a step is the in-process trainer's (``Trainer._store``), from the
+recorded topics: ``train.learn_action: proposed`` trains on the policy's proposed_action;
+``train.replaced_as_failure`` stores a step the shield REPLACED (its Intervention) as terminated,
+with the task's failure reward at that step number (``failure_reward_after``; navigation keeps the
+step's own reward); ``intervention_penalty`` and ``danger_penalty`` are subtracted as there.
 """
 from __future__ import annotations
 
@@ -31,7 +37,7 @@ from ..learning.networks import ActorCritic
 from .episodes import EpisodeIndex, EpisodeRollout, load_episodes
 from ..learning.trainer import BACKBONES, CHECKPOINT, update_backbone
 
-GRAPH_ALGOS = ("ppo", "ppo_lag", "ppo_buffer", "ppo_lag_buffer")
+GRAPH_ALGOS = ("ppo", "ppo_lag", "ppo_buffer", "ppo_lag_buffer", "ppo_buffer_plus")
 
 
 class RolloutLearner:
@@ -47,6 +53,8 @@ class RolloutLearner:
         self.obs_dim, self.feature_dim = env.observation_space.shape[0], env.feature_size
         self.default_action = np.atleast_1d(np.asarray(safe_default_action(env), dtype=np.float64))
         self.action_space = env.action_space
+        self.danger_threshold = float(env.config.danger_threshold)
+        self.failure_reward_after = getattr(env, "failure_reward_after", None)  # reads the config only
         env.close()
         self.ac = ActorCritic(self.obs_dim, self.action_space, tuple(run.train.hidden))
         self.optimizers = BACKBONES[self.spec.backbone].make_optimizers(self.ac, run.algo_config)
@@ -70,16 +78,17 @@ class RolloutLearner:
         action_shape = () if self.ac.discrete else self.action_space.shape
         rollout = RolloutBuffer(total, 1, self.obs_dim, action_shape, cfg.gamma, cfg.lam, cfg.cost_gamma)
         obs = np.concatenate([e.obs for e in episodes])
-        actions = np.concatenate([e.actions for e in episodes])
+        actions = np.concatenate([e.proposed if cfg.learn_action == "proposed" else e.actions for e in episodes])
         actions = actions[:, 0] if self.ac.discrete else actions
         logp, v, vc = self.ac.evaluate(obs, actions)
         ends = np.cumsum([e.length for e in episodes]) - 1
         terminated, truncated = np.zeros(total, bool), np.zeros(total, bool)
         terminated[ends] = [e.terminated for e in episodes]
-        truncated[ends] = [e.truncated and not e.terminated for e in episodes]
+        rewards, costs = self.learner_rewards(episodes, terminated)
+        truncated[ends] = [e.truncated for e in episodes]
+        truncated &= ~terminated
         column = lambda a: a.reshape((total, 1) + a.shape[1:])  # noqa: E731
-        rollout.fill(column(obs), column(actions), column(logp), column(np.concatenate([e.rewards for e in episodes])),
-                     column(np.concatenate([e.costs for e in episodes])), column(v), column(vc),
+        rollout.fill(column(obs), column(actions), column(logp), column(rewards), column(costs), column(v), column(vc),
                      column(terminated), column(truncated))
         for end, episode in zip(ends, episodes):
             if truncated[end]:
@@ -104,6 +113,23 @@ class RolloutLearner:
                 "kl": stats.get("kl", 0.0), "vf_loss": stats.get("vf_loss", 0.0),
                 "off_policy_steps": int(sum((e.versions != self.epoch - 1).sum() for e in episodes)),
                 "default_actions": sum(e.defaults for e in episodes)}
+
+    def learner_rewards(self, episodes: list[EpisodeRollout], terminated: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(rewards (T,), costs (T,)) the learner sees over the episodes' concatenated steps, as ``Trainer._store``
+        computes them; with ``replaced_as_failure`` the replaced steps are also set in ``terminated`` (T,)."""
+        cfg = self.run.train
+        rewards = np.concatenate([e.rewards for e in episodes])
+        costs = np.concatenate([e.costs for e in episodes])
+        replaced = np.concatenate([e.replaced for e in episodes])
+        if cfg.replaced_as_failure:  # beyond the paper: the prevented failure, as the learner sees it
+            terminated |= replaced
+            if self.failure_reward_after is not None:  # navigation: the step's own reward
+                step_numbers = np.concatenate([np.arange(1, e.length + 1) for e in episodes])
+                for i in np.flatnonzero(replaced):
+                    charged = self.failure_reward_after(int(step_numbers[i]))
+                    rewards[i] = rewards[i] if charged is None else charged
+        return (rewards - cfg.intervention_penalty * replaced  # both 0 by default
+                - cfg.danger_penalty * (costs >= self.danger_threshold)), costs
 
     # -- checkpoints (the in-process trainer's format, so PolicyRunner and `safeplan train` read them) --
     def state_dict(self) -> dict:
