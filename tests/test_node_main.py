@@ -89,3 +89,18 @@ def test_a_writer_that_never_stops_cannot_hold_the_drain_past_its_cap():
 
     assert not node_main.spin_until_idle(spin_once, lambda: taken[0], idle_s=3, max_s=20, clock=clock)
     assert taken[0] == 20 and clock.now == 20
+
+
+def test_the_recorder_node_drains_what_it_was_sent_before_it_finishes(monkeypatch):
+    """recorder_node.main wires run_node's drain to the messages it took, and finishes episodes after it."""
+    from safeplan_sim import recorder_node
+    seen = {}
+    monkeypatch.setattr(recorder_node, "run_node", lambda make, name, args=None, **kwargs: seen.update(
+        kwargs, make=make, name=name) or 0)
+    assert recorder_node.main([]) == 0
+    assert seen["make"] is recorder_node.RecorderNode and seen["name"] == "recorder_node"
+    assert seen["on_shutdown"] is recorder_node._finish
+
+    class Taken:
+        messages_taken = 7
+    assert seen["drain"](Taken()) == 7
