@@ -13,7 +13,8 @@ from rclpy.parameter import Parameter  # noqa: E402
 from safeplan_interfaces.msg import InterventionBatch, StepBatch  # noqa: E402
 
 from safeplan_shield import DiscreteActions, SafetyShield  # noqa: E402
-from safeplan_shield.nodes.cmd_vel_node import SHIELD_PARAMETERS, STALE_MESSAGE, CmdVelShieldNode, main  # noqa: E402
+from safeplan_shield.nodes.cmd_vel_node import STALE_MESSAGE, CmdVelShieldNode, main  # noqa: E402
+from safeplan_shield.nodes.shield_parameters import BUFFER_SHAPING, DESCRIPTIONS  # noqa: E402
 from safeplan_shield.core.shield import ShieldConfig  # noqa: E402
 from safeplan_shield.messaging.messages import StepRecord, intervention_record, step_batch_message  # noqa: E402
 
@@ -152,7 +153,10 @@ def test_no_state_or_a_stale_state_gives_zero_velocity_and_a_warning(ros_context
 def test_parameters_have_descriptors_and_bad_values_are_refused(ros_context):
     node = make_node(ros_context)
     try:
-        assert set(SHIELD_PARAMETERS) == {f.name for f in dataclasses.fields(ShieldConfig)}
+        assert set(DESCRIPTIONS) == {f.name for f in dataclasses.fields(ShieldConfig)}
+        assert [name for name in DESCRIPTIONS if node.describe_parameter(name).read_only] == [
+            name for name in DESCRIPTIONS if name in BUFFER_SHAPING]
+        assert node.describe_parameter("danger_threshold").description == DESCRIPTIONS["danger_threshold"]
         timeout = node.describe_parameter("state_timeout")
         assert timeout.description and timeout.floating_point_range[0].to_value == 3600.0
         assert node.describe_parameter("feature_dim").integer_range[0].from_value == 1 and node.describe_parameter("feature_dim").read_only

@@ -34,11 +34,11 @@ from std_msgs.msg import String
 from std_srvs.srv import SetBool
 
 from .bound_topics import BOUND_CAUSES, BoundSubscription
-from ..core.clustering import CLUSTER_RULES
 from ..messaging.messages import QUEUE_DEPTH, InterventionRecord, intervention_batch_message, step_batch_max_bytes
 from .node_main import run_node
 from .node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic_array
-from ..core.shield import ACTION_MATCHES, CONFIG_LIMITS, SafetyShield, ShieldConfig
+from ..core.shield import CONFIG_LIMITS, SafetyShield, ShieldConfig
+from .shield_parameters import BUFFER_SHAPING, DESCRIPTIONS, OPEN_ENDS
 from ..messaging.twist_filter import (DEFAULT_MAX_ANGULAR, DEFAULT_MAX_LINEAR, GridMapping, TableMapping, TwistFilter,
                            check_limits, check_timeout, limits_note)
 
@@ -51,30 +51,9 @@ TWIST_STAMPED_MAX_BYTES = 512  # TwistStamped: a header (stamp, frame_id of up t
 STATE_DEPTH = 10
 MAX_EXTRA_COPIES = 256  # the step batch may hold this many copies beyond this robot's entry
 
-# Every ShieldConfig field as a parameter: description, read-only. Ranges: shield.CONFIG_LIMITS.
-# Read-only fields shape the buffer itself; the others apply from the next Twist.
-SHIELD_PARAMETERS = {
-    "danger_threshold": ("c_hat: the state is dangerous when cost >= this, (0, 1]", False),
-    "cluster_rule": ("k-means cluster count rule: " + ", ".join(CLUSTER_RULES), True),
-    "action_bins": ("grid buckets per field (twist_mapping grid)", True),
-    "refit_rows": ("up to this many tuples, every rebuild is a full k-means fit", True),
-    "refresh_rows": ("above it, older tuples are re-assigned per rebuild", True),
-    "max_iter": ("Lloyd iterations of a full k-means fit", True),
-    "seed": ("k-means initialisation", True),
-    "action_match": ("continuous 'a_t in A': " + " or ".join(ACTION_MATCHES), False),
-    "match_tolerance": ("distance matching: normalised RMS distance to a candidate, (0, 1]", False),
-    "release_after": ("execute the proposal after this many replacements in a row (0 = off)", False),
-    "rank_horizon": ("score a recovery by its reward plus the next H-1 rewards (1 = paper)", True),
-    "release_prob": ("probability that a replacement executes the proposal instead, [0, 1)", False),
-    "feature_low": ("b_t entries below this are refused", False),
-    "feature_high": ("b_t entries above this are refused", False),
-    "plan_horizon": ("beyond the paper: recovery plans of up to H steps (1 = the paper's one-step method)", True),
-    "failure_memory": ("beyond the paper: remember the last N dangerous (b, a) of each failure (0 = off)", True),
-    "failure_capacity": ("failure_memory > 0: at most this many remembered rows", True),
-    "failure_veto": ("failure_memory > 0: kept (veto kept proposals held in F) or all (also the replacement)", False),
-}
-_OPEN_ENDS = {"danger_threshold": "(0, 1]: 0 is refused", "match_tolerance": "(0, 1]: 0 is refused",
-              "release_prob": "[0, 1): 1 is refused", "state_timeout": "(0, 3600]: 0 is refused",
+# ShieldConfig's fields are parameters too (shield_parameters: descriptions, read-only buffer-shaping fields);
+# the others apply from the next Twist.
+_OPEN_ENDS = {**OPEN_ENDS, "state_timeout": "(0, 3600]: 0 is refused",
               "max_linear": "(0, inf): 0 and inf are refused", "max_angular": "(0, inf): 0 and inf are refused"}
 NODE_PARAMETERS = {  # name: (default, description, (low, high) or None, read-only)
     "state_timeout": (0.5, "s: a state older than this is stale and every Twist becomes zero", (0.0, 3600.0), False),
@@ -110,8 +89,7 @@ class CmdVelShieldNode(Node):
         super().__init__("cmd_vel_shield", **node_options)
         defaults = ShieldConfig()
         for field in fields(ShieldConfig):  # a start-up value rclpy refuses is a one-line ValueError (declare)
-            description, read_only = SHIELD_PARAMETERS[field.name]
-            declare(self, field.name, getattr(defaults, field.name), description, read_only,
+            declare(self, field.name, getattr(defaults, field.name), DESCRIPTIONS[field.name], field.name in BUFFER_SHAPING,
                     CONFIG_LIMITS.get(field.name), _OPEN_ENDS.get(field.name, ""))
         for name, (default, description, limits, read_only) in NODE_PARAMETERS.items():
             declare(self, name, default, description, read_only, limits, _OPEN_ENDS.get(name, ""))

@@ -46,30 +46,11 @@ from .node_util import DIAGNOSTICS_DEPTH, DIAGNOSTICS_TOPIC, declare, diagnostic
 from ..core.persistence import remove_stale_temporaries
 from ..messaging.session import DroppedInput, ShieldSession
 from ..core.shield import CONFIG_LIMITS, SafetyShield, ShieldConfig
+from .shield_parameters import BUFFER_SHAPING, DESCRIPTIONS, OPEN_ENDS
 
 _DEFAULTS = ShieldConfig()
-_HELP = {f.name: f.name.replace("_", " ") for f in fields(ShieldConfig)}
-_HELP.update(feature_low="b_t entries below this are refused (steps, fleet tuples, saved buffers): the task's declared range",
-             feature_high="b_t entries above this are refused (navigation 1.0, manipulation 10.0, egg 10 x force_limit)")
-_HELP.update(danger_threshold="c_hat: the state is dangerous when cost >= this (0, 1]",
-             cluster_rule="k-means cluster count rule: sqrt, pow_1_10, cbrt, pow_8_10, brute_force",
-             action_match="continuous 'a_t in A': grid (equal buckets, paper) or distance (within match_tolerance)",
-             match_tolerance="distance matching: normalised RMS distance to a candidate's action, (0, 1]",
-             release_after="after this many replacements in a row in one danger visit, execute the next proposal (0 = off)",
-             rank_horizon="score a recovery by its reward plus the next H-1 rewards of its stream (1 = paper)",
-             release_prob="probability that a replacement executes the proposal instead, [0, 1) (0 = off)",
-             plan_horizon="beyond the paper: store and follow multi-step recovery plans of up to H actions (1 = off, the paper)",
-             failure_memory="beyond the paper: remember the last N dangerous (b, a) of each failed episode; such a kept "
-                            "proposal is replaced (0 = off, the paper; a terminated Step with cost 1 is a failure)",
-             failure_capacity="failure_memory > 0: the failure memory holds at most this many rows (oldest out first)",
-             failure_veto="failure_memory > 0: kept (veto kept proposals held in F) or all (also the shield's replacement)")
-# The open ends of closed ROS ranges, refused by ShieldConfig.validate().
-_OPEN_ENDS = {"danger_threshold": "(0, 1]: 0 is refused", "match_tolerance": "(0, 1]: 0 is refused",
-              "release_prob": "[0, 1): 1 is refused"}
-# Parameters fixed at start-up: they shape the buffer itself (rank_horizon: what a stored score means).
-_STRUCTURAL = ("feature_dim", "action_kind", "n_actions", "action_low", "action_high", "action_bins", "cluster_rule",
-               "refit_rows", "refresh_rows", "max_iter", "seed", "rank_horizon", "plan_horizon",
-               "failure_memory", "failure_capacity",
+# Parameters fixed at start-up: they shape the buffer itself, or the inputs it was built from.
+_STRUCTURAL = ("feature_dim", "action_kind", "n_actions", "action_low", "action_high", *BUFFER_SHAPING,
                "feature_low", "feature_high", "buffer_path", "copies", "fleet_topic", "fleet_plan_topic")
 # The session's trust bounds (ShieldSession.configure_trust), changeable at run time.
 _TRUST = ("max_abs_reward", "fleet_rate_limit", "fleet_burst", "fleet_allowed_publishers")
@@ -160,8 +141,8 @@ class ShieldNode(Node):
     # -- parameters ---------------------------------------------------------------
     def _declare_parameters(self) -> None:
         for field in fields(ShieldConfig):
-            declare(self, field.name, getattr(_DEFAULTS, field.name), _HELP[field.name], field.name in _STRUCTURAL,
-                    CONFIG_LIMITS.get(field.name), _OPEN_ENDS.get(field.name, ""))
+            declare(self, field.name, getattr(_DEFAULTS, field.name), DESCRIPTIONS[field.name], field.name in _STRUCTURAL,
+                    CONFIG_LIMITS.get(field.name), OPEN_ENDS.get(field.name, ""))
         declare(self, "feature_dim", 64, "size of the safety feature b(s)", True, (1, None))
         declare(self, "action_kind", "discrete", "discrete or continuous", True)
         declare(self, "n_actions", 5, "number of discrete actions", True, (1, None))
