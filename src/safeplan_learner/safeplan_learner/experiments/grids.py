@@ -64,16 +64,16 @@ BUDGETS = {
     "small": Budget("small", NAV_TASKS, 60_000, 4000, 4, 3, 10,
                     "about 40 minutes on 2 cores for `all` (180 distinct runs; 153 of them took 32 minutes, "
                     "measured before the plan-horizon table and the issue-14 speed-ups; see docs/benchmarks.md)"),
-    # All six tasks, every algorithm and table, 3 seeds, in about 3 hours on 2 cores (issue 14).
+    # All six tasks, every algorithm and table, 3 seeds, in about 1.5 hours on 2 cores (issues 14 and 22).
     # Steps per task: the smallest at which the learning curves separate (docs/benchmarks.md).
     "laptop": Budget("laptop", ALL_TASKS, 60_000, 4000, 4, 3, 10,
-                     "about 3 hours on 2 cores for `all` (360 distinct runs; measured: 2 h 51 min elapsed over three "
-                     "sittings, 19,242 seconds of runs on 2 workers; see docs/benchmarks.md)",
+                     "about 1.5 hours on 2 cores for `all` (360 distinct runs; measured in issue 22: 1 h 22 min "
+                     "elapsed, 9,825 seconds of runs on 2 workers; see docs/benchmarks.md)",
                      task_steps={"fetch_push": (24_000, 2000), "pen": (24_000, 2000), "egg": (24_000, 2000)}),
     "paper": Budget("paper", ALL_TASKS, 1_000_000, 4000, 4, 3, 100,
-                    "about 3.5 days on 2 cores for `all` (360 distinct runs of 1e6 steps; estimated from the "
-                    "laptop run's measured time per run, navigation ~1,400 and manipulation ~370 steps/s; "
-                    "about 3 hours on 64 cores with --backend ray)"),
+                    "about 2 days on 2 cores for `all` (360 distinct runs of 1e6 steps; estimated from the "
+                    "laptop run's measured time per run, navigation ~2,500 and manipulation ~750 steps/s; "
+                    "about 1.5 hours on 64 cores with --backend ray)"),
 }
 
 
