@@ -239,12 +239,21 @@ def test_the_grid_runs_on_a_local_ray_instance_bound_to_loopback(tmp_path, monke
     assert run_grid(specs, tmp_path, backend="ray", quiet=True)["skipped"] == 2
 
 
-def check_cells_from_run_tables(root, report):
+def check_cells_from_run_tables(root, report, tasks=("goal_nav",)):
     """Issue 22: both Table I normalisations and Table II's cells, recomputed from the runs_<table>.csv files alone."""
-    from safeplan_learner.experiments.paper import REPORT_ALGOS, TABLE2_RULES, TASK_NAMES
     from safeplan_learner.experiments.run_tables import read_run_table
-    runs = read_run_table(root / "runs_table1.csv")
-    assert len(runs) == len({r["key"] for r in runs}) > 0 and {r["task"] for r in runs} == {"goal_nav"}
+    every_run = read_run_table(root / "runs_table1.csv")
+    assert len(every_run) == len({r["key"] for r in every_run}) > 0 and {r["task"] for r in every_run} == set(tasks)
+    table2_runs = read_run_table(root / "runs_table2.csv")
+    for row_index, task in enumerate(tasks):
+        runs = [r for r in every_run if r["task"] == task]
+        _check_task_cells(report, task, row_index, runs, [r for r in table2_runs if r["task"] == task])
+    assert sorted(p.name for p in root.glob("runs_*.csv")) == [
+        "runs_plan_horizon.csv", "runs_table1.csv", "runs_table2.csv", "runs_threshold.csv"]
+
+
+def _check_task_cells(report, task, row_index, runs, table2_runs):
+    from safeplan_learner.experiments.paper import REPORT_ALGOS, TABLE2_RULES, TASK_NAMES
 
     def table(heading):
         lines = report.split(heading, 1)[1].splitlines()
@@ -252,19 +261,26 @@ def check_cells_from_run_tables(root, report):
 
     for heading, scale_of, none in (("## Table I: relative", lambda m: max(m.values()), "0.00"),
                                     ("## Table I by PPO", lambda m: m["ppo"], "n/a")):
-        row = table(heading)[0]
-        assert row.startswith(f"| {TASK_NAMES['goal_nav']} |")
+        row = table(heading)[row_index]
+        assert row.startswith(f"| {TASK_NAMES[task]} |")
         means = {a: np.mean([r["train_cumulative_failures"] for r in runs if r["algo"] == a]) for a in REPORT_ALGOS}
         scale = scale_of(means)
         shown = [c.strip().strip("*") for c in row.split("|")[2:-1]]
         expected = [f"{means[a] / scale:.2f}" if scale > 0 else none for a in REPORT_ALGOS]
         assert [c.split("±")[0].split(" ")[0] for c in shown] == expected, (heading, row)
-    table2_runs = read_run_table(root / "runs_table2.csv")
-    row = table("## Table II")[0]
+    row = table("## Table II")[row_index]
     cells = [c.strip() for c in row.split("|")[2:-1]]
     for i, rule in enumerate(TABLE2_RULES):
         picked = [r for r in table2_runs if r["overrides"].get("shield.cluster_rule", "sqrt") == rule]
         assert cells[2 * i].split("±")[0] == f"{np.mean([r['eval_return_mean'] for r in picked]):.2f}"
         assert cells[2 * i + 1].split("±")[0] == f"{np.mean([r['eval_failure_rate'] for r in picked]):.2f}"
-    assert sorted(p.name for p in root.glob("runs_*.csv")) == [
-        "runs_plan_horizon.csv", "runs_table1.csv", "runs_table2.csv", "runs_threshold.csv"]
+
+
+def test_the_committed_laptop_report_is_recomputed_from_its_run_tables():
+    """docs/experiments/laptop: every Table I cell (both normalisations) and Table II cell from the committed CSVs."""
+    from pathlib import Path
+    from safeplan_learner.experiments.grids import ALL_TASKS
+    root = Path(__file__).resolve().parents[1] / "docs" / "experiments" / "laptop"
+    report = (root / "report.md").read_text()
+    assert "360 of 360 runs finished" in report
+    check_cells_from_run_tables(root, report, ALL_TASKS)
