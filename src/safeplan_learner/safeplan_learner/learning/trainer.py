@@ -299,8 +299,12 @@ class Trainer:
         # The epoch's last step is truncated or terminated in every copy, so no value follows it.
         zeros = np.zeros(self.run.train.n_envs)
         batch = self.rollout.finish(zeros, zeros)
-        return update_backbone(self.spec.backbone, self.ac, self.optimizers, self.lagrange, batch, self.run.algo_config,
-                               self.generator, mean_episode_cost, mean_length)
+        try:
+            return update_backbone(self.spec.backbone, self.ac, self.optimizers, self.lagrange, batch,
+                                   self.run.algo_config, self.generator, mean_episode_cost, mean_length)
+        except UpdateDiverged as error:  # train() then writes nothing more: the checkpoint on disk is the last sound one
+            raise UpdateDiverged(f"{self.task} {self.run.algo} seed {self.seed}, epoch {self.epoch + 1}: {error}; "
+                                 f"the last checkpoint is epoch {self.epoch}'s") from None
 
     # -- checkpoints ---------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -375,17 +379,30 @@ class Trainer:
 def update_backbone(backbone: str, ac, optimizers, lagrange, batch, algo_config, generator,
                     mean_episode_cost: float, mean_length: float) -> dict:
     """One policy update on a finished RolloutBatch (CPO's own step, or PPO/TRPO with the
-    Lagrangian penalty when ``lagrange`` is set; PPO fits V_c only then). Returns the update's stats."""
+    Lagrangian penalty when ``lagrange`` is set; PPO fits V_c only then). Returns the update's stats.
+    UpdateDiverged when it leaves a weight non-finite: the caller then writes no checkpoint or metrics row."""
     module = BACKBONES[backbone]
     if backbone == "cpo":
-        return module.update(ac, optimizers, batch, algo_config, generator, mean_episode_cost, mean_length)
-    advantages = batch.advantages
-    if lagrange is not None:
-        lagrange.update(mean_episode_cost)
-        advantages = lagrange.penalised(batch.advantages, batch.cost_advantages)
-    if backbone == "ppo":  # V_c is only read by the Lagrangian penalty
-        return module.update(ac, optimizers, batch, algo_config, generator, advantages, cost_critic=lagrange is not None)
-    return module.update(ac, optimizers, batch, algo_config, generator, advantages)
+        stats = module.update(ac, optimizers, batch, algo_config, generator, mean_episode_cost, mean_length)
+    else:
+        advantages = batch.advantages
+        if lagrange is not None:
+            lagrange.update(mean_episode_cost)
+            advantages = lagrange.penalised(batch.advantages, batch.cost_advantages)
+        if backbone == "ppo":  # V_c is only read by the Lagrangian penalty
+            stats = module.update(ac, optimizers, batch, algo_config, generator, advantages, cost_critic=lagrange is not None)
+        else:
+            stats = module.update(ac, optimizers, batch, algo_config, generator, advantages)
+    broken = [name for name, weight in ac.named_parameters() if not torch.isfinite(weight).all()]
+    if broken:
+        raise UpdateDiverged(f"the {backbone} update left non-finite weights ({', '.join(broken[:3])}"
+                             f"{', ...' if len(broken) > 3 else ''}; its KL: {stats.get('kl', math.nan):.3g}); "
+                             "no checkpoint of it was written")
+    return stats
+
+
+class UpdateDiverged(ValueError):
+    """A policy update produced NaN or Inf weights (fail closed: nothing of that epoch is saved)."""
 
 
 def read_metrics(path: Path) -> list[dict]:

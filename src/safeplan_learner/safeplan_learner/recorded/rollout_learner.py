@@ -16,6 +16,7 @@ step's own reward); ``intervention_penalty`` and ``danger_penalty`` are subtract
 """
 from __future__ import annotations
 
+import copy
 import hashlib
 import io
 import math
@@ -35,7 +36,7 @@ from ..learning.checkpoint_trust import CheckpointRef
 from ..learning.rollout_buffer import RolloutBuffer
 from ..learning.networks import ActorCritic
 from .episodes import EpisodeIndex, EpisodeRollout, load_episodes
-from ..learning.trainer import BACKBONES, CHECKPOINT, update_backbone
+from ..learning.trainer import BACKBONES, CHECKPOINT, UpdateDiverged, update_backbone
 
 GRAPH_ALGOS = ("ppo", "ppo_lag", "ppo_buffer", "ppo_lag_buffer", "ppo_buffer_plus")
 
@@ -96,8 +97,15 @@ class RolloutLearner:
                 rollout.set_bootstrap(int(end), 0, fv[0], fvc[0])
         batch = rollout.finish(np.zeros(1), np.zeros(1))
         episode_costs = [float(e.costs.sum()) for e in episodes]
-        stats = update_backbone(self.spec.backbone, self.ac, self.optimizers, self.lagrange, batch, self.run.algo_config,
-                                self.generator, float(np.mean(episode_costs)), float(np.mean([e.length for e in episodes])))
+        before = copy.deepcopy({"ac": self.ac.state_dict(), "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()}})
+        try:
+            stats = update_backbone(self.spec.backbone, self.ac, self.optimizers, self.lagrange, batch, self.run.algo_config,
+                                    self.generator, float(np.mean(episode_costs)), float(np.mean([e.length for e in episodes])))
+        except UpdateDiverged as error:  # the node logs it and drops the episodes; the weights stay the last sound ones
+            self.ac.load_state_dict(before["ac"])
+            for key, optimizer in self.optimizers.items():
+                optimizer.load_state_dict(before["optimizers"][key])
+            raise UpdateDiverged(f"epoch {self.epoch + 1}: {error}; the weights of epoch {self.epoch} are kept") from None
         failures = sum(e.failure for e in episodes)
         interventions = sum(e.interventions for e in episodes)
         self.epoch += 1
