@@ -41,14 +41,17 @@ def test_training_stops_at_a_diverged_update_and_keeps_the_last_sound_checkpoint
 
 def test_the_graph_learner_keeps_its_weights_when_an_update_diverges(tmp_path, monkeypatch):
     [path] = record_episodes(tmp_path / "episodes", max_episode_steps=40)
-    learner = RolloutLearner("goal_nav", resolve("ppo", {"train.n_envs": 1}), 0, tmp_path / "learner")
+    learner = RolloutLearner("goal_nav", resolve("ppo_lag", {"train.n_envs": 1, "lagrange.initial_multiplier": 1.0}), 0,
+                             tmp_path / "learner")
     episode = load_episode(path, learner.feature_dim, learner.default_action)
     before = {k: v.clone() for k, v in learner.ac.state_dict().items()}
+    multiplier = learner.lagrange.multiplier
     poison_update_number(monkeypatch, 1)
     with pytest.raises(UpdateDiverged, match=r"^epoch 1: the ppo update left non-finite weights .* the weights of "
                                              r"epoch 0 are kept$"):
         learner.update([episode])
-    assert learner.epoch == 0 and learner.env_steps == 0
+    assert learner.epoch == 0 and learner.env_steps == 0 and learner.lagrange.multiplier == multiplier
     assert all(torch.equal(before[k], v) for k, v in learner.ac.state_dict().items())
     row = learner.update([episode])  # the next update starts from the sound weights
     assert row["epoch"] == 1 and np.isfinite(row["kl"])
+    assert learner.lagrange.multiplier < multiplier  # a sound update does move it (cost below the limit)

@@ -97,7 +97,8 @@ class RolloutLearner:
                 rollout.set_bootstrap(int(end), 0, fv[0], fvc[0])
         batch = rollout.finish(np.zeros(1), np.zeros(1))
         episode_costs = [float(e.costs.sum()) for e in episodes]
-        before = copy.deepcopy({"ac": self.ac.state_dict(), "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()}})
+        before = copy.deepcopy({"ac": self.ac.state_dict(), "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
+                                "multiplier": self.lagrange.multiplier if self.lagrange is not None else None})
         try:
             stats = update_backbone(self.spec.backbone, self.ac, self.optimizers, self.lagrange, batch, self.run.algo_config,
                                     self.generator, float(np.mean(episode_costs)), float(np.mean([e.length for e in episodes])))
@@ -105,6 +106,8 @@ class RolloutLearner:
             self.ac.load_state_dict(before["ac"])
             for key, optimizer in self.optimizers.items():
                 optimizer.load_state_dict(before["optimizers"][key])
+            if self.lagrange is not None:
+                self.lagrange.multiplier = before["multiplier"]
             raise UpdateDiverged(f"epoch {self.epoch + 1}: {error}; the weights of epoch {self.epoch} are kept") from None
         failures = sum(e.failure for e in episodes)
         interventions = sum(e.interventions for e in episodes)
