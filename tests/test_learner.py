@@ -144,8 +144,7 @@ def test_virtual_failures_charge_the_failure_reward_at_the_replaced_step_number(
             ("ppo_buffer", {"train.danger_penalty": 0.5, "train.intervention_penalty": 0.25},
              [-1, -2.75, -3, -4.75, -5], [])):
         learner = RolloutLearner("pen", resolve(algo, {"train.n_envs": 1, **overrides}), 0, "unused")
-        terminated = np.zeros(5, bool)
-        seen, costs = learner.learner_rewards([first, second], terminated)
+        seen, costs, terminated = learner.learner_rewards([first, second], np.zeros(5, bool))
         assert seen.tolist() == rewards and costs.tolist() == [0.0, 0.7, 0.0, 0.9, 0.0], algo
         assert np.flatnonzero(terminated).tolist() == cuts, algo
 

@@ -230,15 +230,9 @@ class Trainer:
         if changed.size and cfg.learn_action == "executed":  # behaviour log-prob of the executed action, under the current policy
             logp = logp.copy()
             logp[changed] = self.actor.log_prob(state.obs[changed], executed[changed])
-        rewards, ends = step.rewards, step.terminated
-        if cfg.replaced_as_failure and replaced.any():  # beyond the paper: the prevented failure, as the learner sees it
-            rewards, ends = rewards.copy(), step.terminated | replaced
-            for k in np.flatnonzero(replaced):
-                charged = getattr(self.envs[k], "failure_reward", lambda: None)()  # navigation: the step's own reward
-                if charged is not None:
-                    rewards[k] = charged
-        learner_rewards = (rewards - cfg.intervention_penalty * replaced  # both 0 by default
-                           - cfg.danger_penalty * (step.costs >= self.danger.threshold))
+        learner_rewards, ends = learner_view(
+            step.rewards, step.costs, step.terminated, replaced, cfg, self.danger.threshold,
+            lambda k: getattr(self.envs[k], "failure_reward", lambda: None)())  # navigation: the step's own reward
         self.rollout.add(state.obs, learned, logp, learner_rewards, step.costs, v, vc, ends, truncated & ~ends)
         cut = np.flatnonzero(truncated)
         if cut.size:
@@ -374,6 +368,24 @@ class Trainer:
 
     def close(self) -> None:
         self.vec.close()
+
+
+def learner_view(rewards: np.ndarray, costs: np.ndarray, terminated: np.ndarray, replaced: np.ndarray, train_cfg,
+                 danger_threshold: float, charged) -> tuple[np.ndarray, np.ndarray]:
+    """(rewards, ends) the learner stores for steps (arrays of one shape; costs are c_{t+1}), the task's own
+    rewards being ``rewards``. Beyond the paper, all off by default: with ``replaced_as_failure`` a replaced
+    step ends, with the reward ``charged(i)`` (its failure reward; None keeps the step's own); then
+    ``intervention_penalty`` at each replaced step and ``danger_penalty`` at each step into danger are
+    subtracted. Shared by the trainer and the learner of recorded episodes."""
+    ends = terminated
+    if train_cfg.replaced_as_failure and replaced.any():  # the prevented failure, as the learner sees it
+        rewards, ends = rewards.copy(), terminated | replaced
+        for i in np.flatnonzero(replaced):
+            charge = charged(int(i))
+            if charge is not None:
+                rewards[i] = charge
+    return (rewards - train_cfg.intervention_penalty * replaced
+            - train_cfg.danger_penalty * (costs >= danger_threshold)), ends
 
 
 def update_backbone(backbone: str, ac, optimizers, lagrange, batch, algo_config, generator,

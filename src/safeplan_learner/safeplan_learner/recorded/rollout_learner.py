@@ -12,7 +12,8 @@ What the learner is told about a step is the in-process trainer's (``Trainer._st
 recorded topics: ``train.learn_action: proposed`` trains on the policy's proposed_action;
 ``train.replaced_as_failure`` stores a step the shield REPLACED (its Intervention) as terminated,
 with the task's failure reward at that step number (``failure_reward_after``; navigation keeps the
-step's own reward); ``intervention_penalty`` and ``danger_penalty`` are subtracted as there.
+step's own reward); ``intervention_penalty`` and ``danger_penalty`` are subtracted as there (one
+rule for both: ``trainer.learner_view``).
 """
 from __future__ import annotations
 
@@ -36,7 +37,7 @@ from ..learning.checkpoint_trust import CheckpointRef
 from ..learning.rollout_buffer import RolloutBuffer
 from ..learning.networks import ActorCritic
 from .episodes import EpisodeIndex, EpisodeRollout, load_episodes
-from ..learning.trainer import BACKBONES, CHECKPOINT, UpdateDiverged, update_backbone
+from ..learning.trainer import BACKBONES, CHECKPOINT, UpdateDiverged, learner_view, update_backbone
 
 GRAPH_ALGOS = ("ppo", "ppo_lag", "ppo_buffer", "ppo_lag_buffer", "ppo_buffer_plus")
 
@@ -85,7 +86,7 @@ class RolloutLearner:
         ends = np.cumsum([e.length for e in episodes]) - 1
         terminated, truncated = np.zeros(total, bool), np.zeros(total, bool)
         terminated[ends] = [e.terminated for e in episodes]
-        rewards, costs = self.learner_rewards(episodes, terminated)
+        rewards, costs, terminated = self.learner_rewards(episodes, terminated)
         truncated[ends] = [e.truncated for e in episodes]
         truncated &= ~terminated
         column = lambda a: a.reshape((total, 1) + a.shape[1:])  # noqa: E731
@@ -125,22 +126,17 @@ class RolloutLearner:
                 "off_policy_steps": int(sum((e.versions != self.epoch - 1).sum() for e in episodes)),
                 "default_actions": sum(e.defaults for e in episodes)}
 
-    def learner_rewards(self, episodes: list[EpisodeRollout], terminated: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(rewards (T,), costs (T,)) the learner sees over the episodes' concatenated steps, as ``Trainer._store``
-        computes them; with ``replaced_as_failure`` the replaced steps are also set in ``terminated`` (T,)."""
-        cfg = self.run.train
+    def learner_rewards(self, episodes: list[EpisodeRollout], terminated: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(rewards, costs, terminated), each (T,) over the episodes' concatenated steps: what the learner stores,
+        by the trainer's rule (``trainer.learner_view``), a replaced step charged its failure reward at its step number."""
         rewards = np.concatenate([e.rewards for e in episodes])
         costs = np.concatenate([e.costs for e in episodes])
         replaced = np.concatenate([e.replaced for e in episodes])
-        if cfg.replaced_as_failure:  # beyond the paper: the prevented failure, as the learner sees it
-            terminated |= replaced
-            if self.failure_reward_after is not None:  # navigation: the step's own reward
-                step_numbers = np.concatenate([np.arange(1, e.length + 1) for e in episodes])
-                for i in np.flatnonzero(replaced):
-                    charged = self.failure_reward_after(int(step_numbers[i]))
-                    rewards[i] = rewards[i] if charged is None else charged
-        return (rewards - cfg.intervention_penalty * replaced  # both 0 by default
-                - cfg.danger_penalty * (costs >= self.danger_threshold)), costs
+        step_numbers = np.concatenate([np.arange(1, e.length + 1) for e in episodes])
+        charged = (lambda i: None) if self.failure_reward_after is None else (  # navigation: the step's own reward
+            lambda i: self.failure_reward_after(int(step_numbers[i])))
+        learned, ends = learner_view(rewards, costs, terminated, replaced, self.run.train, self.danger_threshold, charged)
+        return learned, costs, ends
 
     # -- checkpoints (the in-process trainer's format, so PolicyRunner and `safeplan train` read them) --
     def state_dict(self) -> dict:
